@@ -1,0 +1,252 @@
+"""The one typed configuration of a run: every parameter, its paper symbol and unit, defined once.
+
+Every process reads its parameters from here: the world its :class:`WorldParams`, each agent its
+:class:`AgentParams`, the recorder both (they travel on the wire as plain maps, see
+``docs/protocol.md``).  Invalid values are refused when a configuration is built, with a message
+that names the parameter, never deep inside a step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A parameter has an invalid value; the message names it."""
+
+
+def _param(default: Any, symbol: str, unit: str, doc: str) -> Any:
+    return field(default=default, metadata={"symbol": symbol, "unit": unit, "doc": doc})
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    """Parameters of one agent's law (paper sections II-IV).  One instance per agent."""
+
+    r: float = _param(13.0, "r_i", "m", "sensing range: j is sensed iff ||x_i - x_j|| < r_i (eq:connectivity)")
+    d0: float = _param(10.0, "d_ij(0)", "m", "initial desired separation to every new neighbour")
+    d_min: float = _param(5.0, "d_i,min", "m", "lower bound of the negotiated separation")
+    d_max: float = _param(15.0, "d_i,max", "m", "upper bound of the negotiated separation")
+    k_c: float = _param(1e5, "k_c", "-", "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)")
+    k_a: float = _param(2.0, "k_a", "1/s", "alignment gain (eq:Va); the author's code's value")
+    eps: float = _param(0.1, "epsilon", "-", "sigma-norm parameter of the alignment term")
+    h: float = _param(0.2, "beta", "-", "plateau of the alignment weight rho_h (eq:align1)")
+    k_nx: float = _param(2.0, "k_n,x", "1/s^2", "navigation position gain (eq:dVn)")
+    k_nv: float = _param(4.5, "k_n,v", "1/s", "navigation velocity gain (eq:dVn)")
+    x_r: tuple[float, ...] = _param((0.0, 0.0), "x_r", "m", "navigation target position")
+    v_r: tuple[float, ...] = _param((0.0, 0.0), "v_r", "m/s", "navigation target velocity")
+    tau: float = _param(0.5, "tau", "s", "time constant of the neighbour-separation filter (eq:filter)")
+    p: float = _param(4.0, "p", "-", "flatness of the bump function (eq:bump), p > 1")
+    k_d: float = _param(10.0, "k_d", "1/s", "negotiation gain (eq:Vd_PF, eq:dij_feedback); 0.2 per 0.02 s step")
+    negotiate: bool = _param(True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed")
+    bump: bool = _param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
+
+    def validate(self, ts: float, dim: int, who: str = "agent") -> None:
+        """Refuse invalid values; ``ts`` and ``dim`` come from the world."""
+        _check_finite(self, who)
+        _positive(self, "r", who)
+        _positive(self, "tau", who)
+        if not self.d_min < self.d_max:
+            raise ConfigError(f"{who}: d_min ({self.d_min}) must be < d_max ({self.d_max})")
+        if self.d_min <= 0:
+            raise ConfigError(f"{who}: d_min must be > 0, got {self.d_min}")
+        if self.d0 <= 0:
+            raise ConfigError(f"{who}: d0 must be > 0, got {self.d0}")
+        if not self.p > 1:
+            raise ConfigError(f"{who}: p must be > 1, got {self.p}")
+        for name in ("k_c", "k_a", "k_nx", "k_nv", "k_d", "eps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{who}: {name} must be >= 0, got {getattr(self, name)}")
+        if self.eps == 0:
+            raise ConfigError(f"{who}: eps must be > 0 (sigma-norm divides by it)")
+        if not 0 <= self.h < 1:
+            raise ConfigError(f"{who}: h must be in [0, 1), got {self.h}")
+        if ts * self.k_d > 1:
+            raise ConfigError(
+                f"{who}: ts * k_d = {ts * self.k_d} > 1 makes the d_ij update overshoot its target"
+            )
+        for name in ("x_r", "v_r"):
+            if len(getattr(self, name)) != dim:
+                raise ConfigError(f"{who}: {name} must have {dim} components (dim = {dim})")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["x_r"] = list(self.x_r)
+        d["v_r"] = list(self.v_r)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AgentParams:
+        return from_dict(cls, d)
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """Parameters of the world: physics (eq:dyn), actuator and speed limits, pin selection."""
+
+    ts: float = _param(0.02, "t_s", "s", "sample time: one step is ts seconds")
+    dim: int = _param(2, "-", "-", "dimension of positions and velocities (2 or 3)")
+    v_max: float = _param(5.0, "-", "m/s", "speed limit applied after integration")
+    u_max: float = _param(math.inf, "-", "m/s^2", "actuator limit applied to each command")
+    pin_period: int = _param(10, "-", "steps", "pins are recomputed when k % pin_period == 0")
+
+    def validate(self) -> None:
+        _check_finite(self, "world", allow_inf=("u_max", "v_max"))
+        _positive(self, "ts", "world")
+        _positive(self, "v_max", "world")
+        _positive(self, "u_max", "world")
+        if self.dim not in (2, 3):
+            raise ConfigError(f"world: dim must be 2 or 3, got {self.dim}")
+        if int(self.pin_period) != self.pin_period or self.pin_period < 1:
+            raise ConfigError(f"world: pin_period must be an integer >= 1, got {self.pin_period}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WorldParams:
+        return from_dict(cls, d)
+
+
+def _check_finite(obj: Any, who: str, allow_inf: tuple[str, ...] = ()) -> None:
+    for f in fields(obj):
+        val = getattr(obj, f.name)
+        vals = val if isinstance(val, tuple) else (val,)
+        for x in vals:
+            if isinstance(x, bool):
+                continue
+            if not isinstance(x, int | float):
+                raise ConfigError(f"{who}: {f.name} must be a number, got {x!r}")
+            if math.isnan(x) or (math.isinf(x) and f.name not in allow_inf):
+                raise ConfigError(f"{who}: {f.name} must be finite, got {x!r}")
+
+
+def _positive(obj: Any, name: str, who: str) -> None:
+    if not getattr(obj, name) > 0:
+        raise ConfigError(f"{who}: {name} must be > 0, got {getattr(obj, name)}")
+
+
+def field_docs(cls: type) -> list[tuple[str, str, str, Any, str]]:
+    """(name, symbol, unit, default, doc) of every parameter of ``cls``, for --help and docs."""
+    return [
+        (f.name, f.metadata["symbol"], f.metadata["unit"], f.default, f.metadata["doc"])
+        for f in fields(cls)
+    ]
+
+
+def from_dict(cls: type, d: dict[str, Any]) -> Any:
+    """Build ``cls`` from a plain map, refusing unknown keys and coercing numbers."""
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown parameter(s) {sorted(unknown)}")
+    kw: dict[str, Any] = {}
+    for name, val in d.items():
+        kw[name] = coerce(cls, name, val)
+    return cls(**kw)
+
+
+def coerce(cls: type, name: str, val: Any) -> Any:
+    """Convert ``val`` to the type of field ``name`` of ``cls``, or raise ConfigError."""
+    f = {f.name: f for f in fields(cls)}[name]
+    default = f.default
+    try:
+        if isinstance(default, bool):
+            if isinstance(val, str):
+                if val.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if val.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(val)
+            if not isinstance(val, bool):
+                raise ValueError(val)
+            return val
+        if isinstance(default, tuple):
+            if isinstance(val, str):
+                val = [float(s) for s in val.split(",")]
+            return tuple(float(x) for x in val)
+        if isinstance(default, int):
+            fv = float(val)
+            if fv != int(fv):
+                raise ValueError(val)
+            return int(fv)
+        if isinstance(val, bool):
+            raise ValueError(val)
+        return float(val)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{cls.__name__}: {name} has an invalid value {val!r}") from None
+
+
+def with_dim(a: AgentParams, dim: int) -> AgentParams:
+    """Resize the default all-zero targets to ``dim`` components (an explicit target is kept)."""
+    out = a
+    for name in ("x_r", "v_r"):
+        val = getattr(a, name)
+        if len(val) != dim and all(x == 0 for x in val):
+            out = replace(out, **{name: (0.0,) * dim})
+    return out
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A resolved run: everything needed to replay it, as stored in exports and recordings."""
+
+    name: str
+    seed: int
+    steps: int
+    spread: float
+    world: WorldParams
+    agents: tuple[AgentParams, ...]
+    x0: tuple[tuple[float, ...], ...]
+    v0: tuple[tuple[float, ...], ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.agents)
+
+    @property
+    def dim(self) -> int:
+        return self.world.dim
+
+    @property
+    def duration(self) -> float:
+        return self.steps * self.world.ts
+
+    def validate(self) -> None:
+        self.world.validate()
+        if self.steps < 0:
+            raise ConfigError(f"steps must be >= 0, got {self.steps}")
+        if len(self.x0) != self.n or len(self.v0) != self.n:
+            raise ConfigError("x0 and v0 must have one row per agent")
+        for i, a in enumerate(self.agents):
+            a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "seed": self.seed,
+            "steps": self.steps,
+            "spread": self.spread,
+            "world": self.world.to_dict(),
+            "agents": [a.to_dict() for a in self.agents],
+            "x0": [list(r) for r in self.x0],
+            "v0": [list(r) for r in self.v0],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        try:
+            return cls(
+                name=str(d["name"]),
+                seed=int(d["seed"]),
+                steps=int(d["steps"]),
+                spread=float(d["spread"]),
+                world=WorldParams.from_dict(d["world"]),
+                agents=tuple(AgentParams.from_dict(a) for a in d["agents"]),
+                x0=tuple(tuple(float(c) for c in r) for r in d["x0"]),
+                v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
+            )
+        except (KeyError, TypeError) as e:
+            raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None

@@ -1,0 +1,75 @@
+"""Command-line flags for scenarios, shared by ``tools/spawn.py`` and ``tools/trials.py``.
+
+Every scenario field and every agent and world parameter becomes a flag (``--k-c 1e5``), built
+from the one configuration in ``protocol.config`` so a new parameter gets its flag for free.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from protocol.config import AgentParams, WorldParams, field_docs
+from world import scenario
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_scenario_args(parser: argparse.ArgumentParser) -> None:
+    """Add --scenario, the scenario's fields and one flag per agent and world parameter."""
+    g = parser.add_argument_group("scenario")
+    g.add_argument(
+        "--scenario",
+        default="heterogeneous",
+        help=f"bundled scenario ({', '.join(scenario.available())}) or a TOML file "
+        "(default: %(default)s)",
+    )
+    g.add_argument("--seed", type=int, help="seed of every random draw")
+    g.add_argument("--n", type=int, help="number of agents")
+    g.add_argument("--dim", type=int, choices=(2, 3), help="dimension")
+    g.add_argument("--duration", type=float, help="simulated seconds")
+    g.add_argument("--steps", type=int, help="number of steps (overrides --duration)")
+    g.add_argument("--spread", type=float, help="side of the initial box, m")
+    a = parser.add_argument_group("agent parameters (the same for every agent; replace a draw)")
+    for name, symbol, unit, default, doc in field_docs(AgentParams):
+        a.add_argument(
+            flag(name),
+            dest=f"p_{name}",
+            metavar="V",
+            help=f"{doc} [{symbol}, {unit}; default {_fmt(default)}]".replace("%", "%%"),
+        )
+    w = parser.add_argument_group("world parameters")
+    for name, symbol, unit, default, doc in field_docs(WorldParams):
+        if name == "dim":
+            continue
+        w.add_argument(
+            flag(name),
+            dest=f"p_{name}",
+            metavar="V",
+            help=f"{doc} [{symbol}, {unit}; default {_fmt(default)}]".replace("%", "%%"),
+        )
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, tuple):
+        return ",".join(str(x) for x in v)
+    return str(v)
+
+
+def overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The scenario overrides given on the command line."""
+    out: dict[str, Any] = {}
+    for key in ("seed", "n", "dim", "duration", "steps", "spread"):
+        if getattr(args, key, None) is not None:
+            out[key] = getattr(args, key)
+    for key, val in vars(args).items():
+        if key.startswith("p_") and val is not None:
+            out[key[2:]] = val
+    return out
+
+
+def scenario_from_args(args: argparse.Namespace) -> scenario.Scenario:
+    """Load ``--scenario`` and apply every override flag."""
+    return scenario.override(scenario.load(args.scenario), overrides(args))

@@ -1,0 +1,110 @@
+"""Run metrics, defined once: the in-process runner, the world and the recorder all use these.
+
+Per step (state at the start of step k, before its commands): edges, components, pins, mean /
+min / max of D over edges, mean of D over all pairs, violations, separation error, max speed and
+centroid distance to x_r.  Over a run: settled time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.law import norm
+from world.physics import components, graph
+
+SETTLE_SPEED = 0.05  # m/s: "at rest" for the settled time
+METRIC_NAMES = (
+    "edges",
+    "components",
+    "pins",
+    "edge_mean",
+    "edge_min",
+    "edge_max",
+    "pair_mean",
+    "violations",
+    "sep_error",
+    "max_speed",
+    "centroid_dist",
+)
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Metrics of one step; NaN where a quantity is undefined (no edges, one agent)."""
+
+    edges: int
+    components: int
+    pins: int
+    edge_mean: float
+    edge_min: float
+    edge_max: float
+    pair_mean: float
+    violations: int
+    sep_error: float
+    max_speed: float
+    centroid_dist: float
+
+    def as_tuple(self) -> tuple[float, ...]:
+        return tuple(float(getattr(self, n)) for n in METRIC_NAMES)
+
+
+def step_metrics(
+    x: np.ndarray,
+    v: np.ndarray,
+    s: np.ndarray,
+    dist: np.ndarray,
+    pins: np.ndarray,
+    d: np.ndarray,
+    dhat: np.ndarray,
+    d_min: np.ndarray,
+    d_max: np.ndarray,
+    x_r: np.ndarray,
+) -> StepMetrics:
+    """Metrics of one step over n agents (rows in ascending id).
+
+    ``s`` and ``dist`` from :func:`world.physics.sense`; ``d[i, j]`` is agent i's d_ij and
+    ``dhat[i, j]`` its dhat_ji (NaN where never seen); ``d_min``, ``d_max`` per agent.
+
+    - violations: ordered pairs (i, j) with j in N_i and d_ji outside [d_min_i, d_max_i]
+      (paper Fig. 5, dashed); pairs where j has no d_ji yet are not counted.
+    - sep_error: mean over j in N_i of |e_ij|, e_ij = dhat_ji - d_ij (paper Fig. 6).
+    """
+    n = x.shape[0]
+    adj = graph(s)
+    iu = np.triu_indices(n, k=1)
+    edge_d = dist[iu][adj[iu]]
+    d_ji = d.T  # d_ji[i, j] = d[j, i], agent j's desired separation to i
+    with np.errstate(invalid="ignore"):
+        outside = (d_ji < d_min[:, None]) | (d_ji > d_max[:, None])
+    viol = int(np.sum(s & outside & ~np.isnan(d_ji)))
+    err = (dhat - d)[s]
+    err = err[~np.isnan(err)]
+    return StepMetrics(
+        edges=int(edge_d.size),
+        components=len(components(adj)) if n else 0,
+        pins=int(np.sum(pins)),
+        edge_mean=float(edge_d.mean()) if edge_d.size else math.nan,
+        edge_min=float(edge_d.min()) if edge_d.size else math.nan,
+        edge_max=float(edge_d.max()) if edge_d.size else math.nan,
+        pair_mean=float(dist[iu].mean()) if n > 1 else math.nan,
+        violations=viol,
+        sep_error=float(np.abs(err).mean()) if err.size else math.nan,
+        max_speed=float(norm(v).max()) if n else 0.0,
+        centroid_dist=float(norm(x.mean(axis=0) - x_r)) if n else math.nan,
+    )
+
+
+def settled_time(t: np.ndarray, max_speed: np.ndarray, comps: np.ndarray) -> float | None:
+    """First time after which max speed < 0.05 m/s and components == 1 hold to the end.
+
+    None if the condition does not hold at the last step.
+    """
+    ok = (np.asarray(max_speed) < SETTLE_SPEED) & (np.asarray(comps) == 1)
+    if ok.size == 0 or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    first = 0 if bad.size == 0 else int(bad[-1]) + 1
+    return float(t[first])

@@ -1,0 +1,111 @@
+"""In-process runner: N agents and one world in one process, no transport.
+
+It drives exactly the modules the processes use (``agent.law.Agent``, ``world.physics.World``),
+so a lockstep multi-process run gives the same numbers bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.law import Agent
+from protocol.config import RunConfig
+from world.metrics import METRIC_NAMES, step_metrics
+from world.physics import World
+
+
+@dataclass
+class StepState:
+    """The state at the start of step k (before its commands), as recorded and exported."""
+
+    k: int
+    t: float
+    x: np.ndarray  # (n, dim)
+    v: np.ndarray  # (n, dim)
+    pins: np.ndarray  # (n,) bool
+    s: np.ndarray  # (n, n) sensing
+    dist: np.ndarray  # (n, n)
+    d: np.ndarray  # (n, n), NaN where never seen
+    dhat: np.ndarray  # (n, n)
+
+
+@dataclass
+class RunResult:
+    """Arrays of a run, k = 0..K (see the export format in ``docs/model.md``)."""
+
+    config: RunConfig
+    t: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    pins: np.ndarray
+    d: np.ndarray
+    dhat: np.ndarray
+    metrics: np.ndarray  # (K+1, len(METRIC_NAMES))
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def metric(self, name: str) -> np.ndarray:
+        return self.metrics[:, METRIC_NAMES.index(name)]
+
+
+def make_world(config: RunConfig) -> World:
+    """The world of a run, with every agent at its initial state."""
+    world = World(config.world)
+    for i, a in enumerate(config.agents):
+        world.add(i, config.x0[i], config.v0[i], a.r)
+    return world
+
+
+def make_agents(config: RunConfig) -> list[Agent]:
+    """One :class:`Agent` per agent of the run, ids 0..n-1."""
+    return [Agent(i, a, config.world.ts) for i, a in enumerate(config.agents)]
+
+
+def memory(agents: list[Agent], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(d, dhat) matrices of every agent's memory, NaN where never seen."""
+    rows = [a.memory_rows(n) for a in agents]
+    return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+
+def run(
+    config: RunConfig,
+    record: bool = True,
+    on_step: Callable[[StepState], None] | None = None,
+    agents: list[Agent] | None = None,
+) -> RunResult:
+    """Run ``config.steps`` steps in-process and return the arrays of k = 0..K.
+
+    ``record=False`` keeps only metrics (for benchmarks); ``on_step`` sees every StepState;
+    ``agents`` replaces the honest agents (anything with ``step(obs)`` and ``memory_rows(n)``).
+    """
+    n, dim, steps = config.n, config.dim, config.steps
+    world = make_world(config)
+    agents = agents if agents is not None else make_agents(config)
+    d_min = np.array([a.d_min for a in config.agents])
+    d_max = np.array([a.d_max for a in config.agents])
+    x_r = np.asarray(config.agents[0].x_r, dtype=float) if n else np.zeros(dim)
+    ts = config.world.ts
+    shape = (steps + 1) if record else 0
+    xs = np.zeros((shape, n, dim))
+    vs = np.zeros((shape, n, dim))
+    pins = np.zeros((shape, n), dtype=bool)
+    ds = np.zeros((shape, n, n))
+    dhs = np.zeros((shape, n, n))
+    mets = np.zeros((steps + 1, len(METRIC_NAMES)))
+    for k in range(steps + 1):
+        obs, s, dist = world.observe()
+        _, x, v, _ = world.arrays()
+        pin = np.array([obs[i].pinned for i in range(n)], dtype=bool)
+        d, dh = memory(agents, n)
+        mets[k] = step_metrics(x, v, s, dist, pin, d, dh, d_min, d_max, x_r).as_tuple()
+        if record:
+            xs[k], vs[k], pins[k], ds[k], dhs[k] = x, v, pin, d, dh
+        if on_step is not None:
+            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh))
+        if k == steps:
+            break
+        world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
+    t = np.arange(steps + 1) * ts
+    return RunResult(config, t, xs, vs, pins, ds, dhs, mets)

@@ -1,0 +1,204 @@
+"""Scenarios are data (TOML files in ``world/scenarios/``); this module resolves them into runs.
+
+A scenario has a name, n, dim, duration, spread, seed, base ``[agent]`` and ``[world]``
+parameters and per-agent ``[draw]`` rules.  :func:`resolve` turns it, plus any overrides, into a
+:class:`protocol.config.RunConfig`: initial positions and every agent's parameters, all drawn
+from the one seed.  See ``docs/model.md`` for the exact drawing order.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.law import norm
+from protocol.config import (
+    AgentParams,
+    ConfigError,
+    RunConfig,
+    WorldParams,
+    coerce,
+    with_dim,
+)
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+MIN_GAP = 2.0  # m: initial positions are redrawn until every pair is at least this far apart
+MAX_TRIES = 10_000  # redraws of one agent's position before the spread is declared too small
+TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
+AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
+WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
+
+
+@dataclass
+class Scenario:
+    """A scenario file's content, before drawing."""
+
+    name: str
+    n: int = 7
+    dim: int = 2
+    duration: float = 60.0
+    spread: float = 20.0
+    seed: int = 0
+    steps: int | None = None  # overrides duration when set
+    agent: dict[str, Any] = field(default_factory=dict)
+    world: dict[str, Any] = field(default_factory=dict)
+    draw: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def available() -> list[str]:
+    """Names of the bundled scenarios."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load(name_or_path: str) -> Scenario:
+    """Load a bundled scenario by name, or a TOML file by path."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise ConfigError(
+            f"no scenario {name_or_path!r}: give a TOML file or one of {', '.join(available())}"
+        )
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    return from_dict(data, default_name=path.stem)
+
+
+def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
+    """Build a Scenario from a parsed TOML map, refusing unknown keys."""
+    known = set(TOP_FIELDS) | {"name", "agent", "world", "draw"}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
+    for section, allowed in (("agent", AGENT_FIELDS), ("world", WORLD_FIELDS), ("draw", AGENT_FIELDS)):
+        bad = set(data.get(section, {})) - set(allowed)
+        if bad:
+            raise ConfigError(f"scenario [{section}]: unknown parameter(s) {sorted(bad)}")
+    for name, rule in data.get("draw", {}).items():
+        if not isinstance(rule, dict) or set(rule) - {"uniform", "clip"} or "uniform" not in rule:
+            raise ConfigError(f"scenario [draw] {name}: expected {{ uniform = [lo, hi] }}")
+        lo_hi = rule["uniform"]
+        if len(lo_hi) != 2 or not all(isinstance(v, int | float) for v in lo_hi):
+            raise ConfigError(f"scenario [draw] {name}: uniform needs two numbers")
+        if lo_hi[0] > lo_hi[1]:
+            raise ConfigError(f"scenario [draw] {name}: uniform lower bound above upper bound")
+        clip = rule.get("clip")
+        if clip is not None and (len(clip) != 2 or not all(c in AGENT_FIELDS for c in clip)):
+            raise ConfigError(f"scenario [draw] {name}: clip names two agent parameters")
+    sc = Scenario(
+        name=str(data.get("name", default_name)),
+        agent=dict(data.get("agent", {})),
+        world=dict(data.get("world", {})),
+        draw=dict(data.get("draw", {})),
+    )
+    return override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
+
+
+def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
+    """Apply overrides: top-level fields, or any agent or world parameter by name.
+
+    An agent parameter given here is the same for every agent and replaces its draw.
+    """
+    sc = replace(sc, agent=dict(sc.agent), world=dict(sc.world), draw=dict(sc.draw))
+    for key, val in values.items():
+        if val is None:
+            continue
+        if key in ("n", "dim", "seed", "steps"):
+            try:
+                iv = int(val)
+                if iv != float(val):
+                    raise ValueError
+            except (TypeError, ValueError):
+                raise ConfigError(f"scenario: {key} must be an integer, got {val!r}") from None
+            setattr(sc, key, iv)
+        elif key in ("duration", "spread"):
+            try:
+                setattr(sc, key, float(val))
+            except (TypeError, ValueError):
+                raise ConfigError(f"scenario: {key} must be a number, got {val!r}") from None
+        elif key in AGENT_FIELDS:
+            sc.agent[key] = val
+            sc.draw.pop(key, None)
+        elif key in WORLD_FIELDS:
+            sc.world[key] = val
+        else:
+            raise ConfigError(f"scenario: unknown field {key!r}")
+    return sc
+
+
+def _check_top(sc: Scenario) -> None:
+    if sc.n < 1:
+        raise ConfigError(f"scenario: n must be >= 1, got {sc.n}")
+    if not (math.isfinite(sc.duration) and sc.duration >= 0):
+        raise ConfigError(f"scenario: duration must be finite and >= 0, got {sc.duration}")
+    if not (math.isfinite(sc.spread) and sc.spread > 0):
+        raise ConfigError(f"scenario: spread must be finite and > 0, got {sc.spread}")
+    if sc.steps is not None and sc.steps < 0:
+        raise ConfigError(f"scenario: steps must be >= 0, got {sc.steps}")
+    if sc.seed < 0:
+        raise ConfigError(f"scenario: seed must be >= 0, got {sc.seed}")
+
+
+def place(rng: np.random.Generator, others: np.ndarray, spread: float, dim: int) -> np.ndarray:
+    """One position uniform in [-spread/2, spread/2]^dim, redrawn until >= MIN_GAP from others."""
+    for _ in range(MAX_TRIES):
+        x = rng.uniform(-spread / 2, spread / 2, size=dim)
+        if len(others) == 0 or float(np.min(norm(others - x))) >= MIN_GAP:
+            return x
+    raise ConfigError(
+        f"scenario: spread {spread} is too small to place {len(others) + 1} agents "
+        f"at least {MIN_GAP} m apart"
+    )
+
+
+def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(positions, parameters) generators, both from the run's one seed."""
+    return np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
+
+
+def joiner_rng(seed: int, agent_id: int) -> np.random.Generator:
+    """Generator that places agent ``agent_id`` joining late (derived from the run's seed)."""
+    return np.random.default_rng([seed, 2, agent_id])
+
+
+def resolve(sc: Scenario) -> RunConfig:
+    """Draw positions and per-agent parameters; validate everything; return the run."""
+    _check_top(sc)
+    world = WorldParams.from_dict({**sc.world, "dim": sc.dim})
+    world.validate()
+    steps = sc.steps if sc.steps is not None else int(round(sc.duration / world.ts))
+    base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
+    rng_pos, rng_par = rngs(sc.seed)
+    x0 = np.zeros((0, sc.dim))
+    for _ in range(sc.n):
+        x0 = np.vstack([x0, place(rng_pos, x0, sc.spread, sc.dim)])
+    agents = []
+    for _ in range(sc.n):
+        vals = {name: float(rng_par.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
+        a = base
+        if vals:
+            a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
+        for name, rule in sc.draw.items():
+            if "clip" in rule:
+                lo, hi = (getattr(a, c) for c in rule["clip"])
+                a = replace(a, **{name: float(min(max(getattr(a, name), lo), hi))})
+        agents.append(a)
+    run = RunConfig(
+        name=sc.name,
+        seed=sc.seed,
+        steps=steps,
+        spread=sc.spread,
+        world=world,
+        agents=tuple(agents),
+        x0=tuple(tuple(r) for r in x0.tolist()),
+        v0=tuple((0.0,) * sc.dim for _ in range(sc.n)),
+    )
+    run.validate()
+    return run
