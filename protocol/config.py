@@ -201,6 +201,16 @@ class RunConfig:
     agents: tuple[AgentParams, ...]
     x0: tuple[tuple[float, ...], ...]
     v0: tuple[tuple[float, ...], ...]
+    # per agent: "honest", or an adversary kind (agent/adversary.py); empty means all honest
+    roles: tuple[str, ...] = ()
+    # per agent: the adversary's parameters (empty map for honest agents); empty means none
+    adversary: tuple[dict[str, Any], ...] = ()
+
+    def role(self, i: int) -> str:
+        return self.roles[i] if self.roles else "honest"
+
+    def adversary_params(self, i: int) -> dict[str, Any]:
+        return dict(self.adversary[i]) if self.adversary else {}
 
     @property
     def n(self) -> int:
@@ -222,6 +232,10 @@ class RunConfig:
             raise ConfigError("x0 and v0 must have one row per agent")
         for i, a in enumerate(self.agents):
             a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
+        if self.roles and len(self.roles) != self.n:
+            raise ConfigError("roles must have one entry per agent")
+        if self.adversary and len(self.adversary) != self.n:
+            raise ConfigError("adversary must have one entry per agent")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -233,6 +247,8 @@ class RunConfig:
             "agents": [a.to_dict() for a in self.agents],
             "x0": [list(r) for r in self.x0],
             "v0": [list(r) for r in self.v0],
+            "roles": [self.role(i) for i in range(self.n)],
+            "adversary": [self.adversary_params(i) for i in range(self.n)],
         }
 
     @classmethod
@@ -247,6 +263,8 @@ class RunConfig:
                 agents=tuple(AgentParams.from_dict(a) for a in d["agents"]),
                 x0=tuple(tuple(float(c) for c in r) for r in d["x0"]),
                 v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
+                roles=tuple(str(r) for r in d.get("roles", ())),
+                adversary=tuple(dict(a) for a in d.get("adversary", ())),
             )
         except (KeyError, TypeError) as e:
             raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None
