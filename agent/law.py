@@ -24,7 +24,10 @@ def norm(v: np.ndarray) -> np.ndarray:
 
 
 def sigma(z: np.ndarray | float, eps: float) -> np.ndarray | float:
-    """sigma-norm of a distance: sigma(z) = (sqrt(1 + eps z^2) - 1) / eps (paper, below eq:Va; the spec's form, see docs/model.md)."""
+    """sigma-norm of a distance: sigma(z) = (sqrt(1 + eps z^2) - 1) / eps.
+
+    The paper's ||.||_epsilon (below eq:Va) as the spec writes it; see docs/model.md.
+    """
     return (np.sqrt(1.0 + eps * np.square(z)) - 1.0) / eps
 
 
@@ -131,7 +134,7 @@ class Agent:
         return cohesion(d, dist, rel, p.k_c) + w[:, None] * dv
 
     def negotiate(self, ids: list[int], d: np.ndarray, dist: np.ndarray) -> None:
-        """Filter (eq:filter) then bump-weighted descent of d_ij (eq:d_c, eq:dij_feedback), per neighbour.
+        """Filter (eq:filter), then bump-weighted descent of d_ij (eq:d_c, eq:dij_feedback).
 
         dhat_ji += (ts / tau)(D - dhat_ji);  d_ij -= ts k_d V_b(dhat_ji) (d_ij - dhat_ji).
         """

@@ -25,11 +25,15 @@ def _param(default: Any, symbol: str, unit: str, doc: str) -> Any:
 class AgentParams:
     """Parameters of one agent's law (paper sections II-IV).  One instance per agent."""
 
-    r: float = _param(13.0, "r_i", "m", "sensing range: j is sensed iff ||x_i - x_j|| < r_i (eq:connectivity)")
+    r: float = _param(
+        13.0, "r_i", "m", "sensing range: j is sensed iff ||x_i - x_j|| < r_i (eq:connectivity)"
+    )
     d0: float = _param(10.0, "d_ij(0)", "m", "initial desired separation to every new neighbour")
     d_min: float = _param(5.0, "d_i,min", "m", "lower bound of the negotiated separation")
     d_max: float = _param(15.0, "d_i,max", "m", "upper bound of the negotiated separation")
-    k_c: float = _param(1e5, "k_c", "-", "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)")
+    k_c: float = _param(
+        1e5, "k_c", "-", "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)"
+    )
     k_a: float = _param(2.0, "k_a", "1/s", "alignment gain (eq:Va); the author's code's value")
     eps: float = _param(0.1, "epsilon", "-", "sigma-norm parameter of the alignment term")
     h: float = _param(0.2, "beta", "-", "plateau of the alignment weight rho_h (eq:align1)")
@@ -37,10 +41,16 @@ class AgentParams:
     k_nv: float = _param(4.5, "k_n,v", "1/s", "navigation velocity gain (eq:dVn)")
     x_r: tuple[float, ...] = _param((0.0, 0.0), "x_r", "m", "navigation target position")
     v_r: tuple[float, ...] = _param((0.0, 0.0), "v_r", "m/s", "navigation target velocity")
-    tau: float = _param(0.5, "tau", "s", "time constant of the neighbour-separation filter (eq:filter)")
+    tau: float = _param(
+        0.5, "tau", "s", "time constant of the neighbour-separation filter (eq:filter)"
+    )
     p: float = _param(4.0, "p", "-", "flatness of the bump function (eq:bump), p > 1")
-    k_d: float = _param(10.0, "k_d", "1/s", "negotiation gain (eq:Vd_PF, eq:dij_feedback); 0.2 per 0.02 s step")
-    negotiate: bool = _param(True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed")
+    k_d: float = _param(
+        10.0, "k_d", "1/s", "negotiation gain (eq:Vd_PF, eq:dij_feedback); 0.2 per 0.02 s step"
+    )
+    negotiate: bool = _param(
+        True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed"
+    )
     bump: bool = _param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:

@@ -17,7 +17,7 @@ from protocol.config import WorldParams
 
 
 def sense(x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(S, D): S[i, j] iff j != i and D_ij < r_i (paper eq:connectivity, model step 1); D the distances."""
+    """(S, D): S[i, j] iff j != i and D_ij < r_i (eq:connectivity, model step 1); D distances."""
     dist = norm(x[:, None, :] - x[None, :, :])
     s = dist < r[:, None]
     np.fill_diagonal(s, False)

@@ -77,7 +77,11 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
-    for section, allowed in (("agent", AGENT_FIELDS), ("world", WORLD_FIELDS), ("draw", AGENT_FIELDS)):
+    for section, allowed in (
+        ("agent", AGENT_FIELDS),
+        ("world", WORLD_FIELDS),
+        ("draw", AGENT_FIELDS),
+    ):
         bad = set(data.get(section, {})) - set(allowed)
         if bad:
             raise ConfigError(f"scenario [{section}]: unknown parameter(s) {sorted(bad)}")
