@@ -28,14 +28,14 @@ import argparse
 import csv
 import hashlib
 import importlib.util
-import inspect
 import json
 import math
 import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import world.runner as runner_mod  # noqa: E402
 from agent import adversary  # noqa: E402
 from protocol.config import ConfigError, RunConfig  # noqa: E402
 from world import cli, scenario  # noqa: E402
@@ -287,30 +288,49 @@ def run_inprocess(config: RunConfig, record: str | None = None) -> dict[str, Any
     """One trial in this process (world.runner.run with agent.adversary.make_agents).
 
     ``record``: a path stem; keeps ``STEM.npz`` (the export, with ``role``) and, when
-    recorder/inprocess.py exists, ``STEM.rrd`` from ``recorder.inprocess.record_run``.
+    recorder/inprocess.py exists, ``STEM.rrd`` from ``recorder.inprocess.record_run`` (then
+    the metrics come from the recorded arrays, the same numbers as the live tracker).
     """
-    tracker = HonestTracker(config)
+    rec = recorder_fn() if record is not None else None
+    if rec is not None and record is not None:
+        with _adversaries_in_runner():
+            res, _ = rec(config, record + ".rrd", Path(record).name, record=True)
+        out = metrics_from_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+    else:
+        tracker = HonestTracker(config)
 
-    def on_step(st: StepState) -> None:
-        tracker.update(st.s, st.dist, st.d, st.dhat)
+        def on_step(st: StepState) -> None:
+            tracker.update(st.s, st.dist, st.d, st.dhat)
 
-    res = run(
-        config, record=record is not None, on_step=on_step, agents=adversary.make_agents(config)
-    )
-    out = {**_flock_metrics(res.t, res.metrics), **tracker.result()}
+        res = run(
+            config,
+            record=record is not None,
+            on_step=on_step,
+            agents=adversary.make_agents(config),
+        )
+        out = {**_flock_metrics(res.t, res.metrics), **tracker.result()}
     if record is not None:
         extra = {**res.extra, "role": adversary.role_array(config)}
         write_npz(
             record + ".npz",
             export_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat, extra),
         )
-        rec = recorder_fn()
-        if rec is not None:
-            kw = {}
-            if "agents" in inspect.signature(rec).parameters:
-                kw["agents"] = adversary.make_agents(config)
-            rec(config, record + ".rrd", Path(record).name, **kw)
     return out
+
+
+@contextmanager
+def _adversaries_in_runner() -> Iterator[None]:
+    """Make ``world.runner.run`` build its agents with agent.adversary.make_agents.
+
+    recorder.inprocess.record_run calls ``world.runner.run(config)`` without ``agents``; until
+    the runner builds agents by role itself, this keeps a recorded trial's adversaries.
+    """
+    saved = runner_mod.make_agents
+    runner_mod.make_agents = adversary.make_agents
+    try:
+        yield
+    finally:
+        runner_mod.make_agents = saved
 
 
 def recorder_fn() -> Callable[..., Any] | None:
@@ -338,9 +358,9 @@ def processes_unavailable() -> str:
             "run without --processes for in-process trials"
         )
     return (
-        "--processes: world.__main__ exists but tools/trials.py has no per-run function for it "
-        "yet: set RUNNERS['processes'] to fn(config, record_stem) -> metrics dict (e.g. run, "
-        "export the recording, then metrics_from_arrays)"
+        "--processes: not yet available: world.__main__ exists but tools/trials.py has no "
+        "per-run function for it yet (set RUNNERS['processes'] to fn(config, record_stem) -> "
+        "metrics dict: run, export the recording, then metrics_from_arrays)"
     )
 
 

@@ -1,0 +1,176 @@
+"""tools/trials.py: grid, resume, aggregation and the per-run metrics on a tiny grid."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.adversary import assign, make_agents
+from protocol.config import ConfigError
+from world import scenario
+from world.runner import run
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("trials", ROOT / "tools" / "trials.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["trials"] = mod  # so pool workers (fork) can unpickle its functions
+    spec.loader.exec_module(mod)
+    return mod
+
+
+trials = _load()
+TINY = ["--seeds", "0-1", "--adversaries", "0,1", "--kinds", "close", "--bump", "on,off"]
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_parsing_and_grid() -> None:
+    assert trials.parse_ints("0-3,7,2", "seeds") == [0, 1, 2, 3, 7]
+    assert trials.parse_switch("on,off", "bump") == [True, False]
+    with pytest.raises(ConfigError, match="seeds"):
+        trials.parse_ints("3-1", "seeds")
+    with pytest.raises(ConfigError, match="bump"):
+        trials.parse_switch("maybe", "bump")
+    with pytest.raises(ConfigError, match="kinds"):
+        trials.parse_kinds("close,sneaky")
+    cells = trials.grid(["close", "far"], [0, 2], [True], [True, False])
+    # a count of 0 is one cell whatever the kinds
+    assert [(c.kind, c.adversaries, c.bump) for c in cells] == [
+        ("none", 0, True),
+        ("close", 2, True),
+        ("far", 2, True),
+        ("none", 0, False),
+        ("close", 2, False),
+        ("far", 2, False),
+    ]
+
+
+def test_resume_skips_finished_runs(tmp_path: Path) -> None:
+    base = scenario.override(scenario.load("heterogeneous"), {"steps": 60})
+    cells = trials.grid(["close"], [0, 1], [True], [True, False])
+    tasks = trials.build_tasks(base, cells, [0, 1], {})
+    assert len(tasks) == 8 and len({t.key for t in tasks}) == 8
+    first = trials.run_grid(tasks[:5], tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    assert (first.executed, first.skipped) == (5, 0)
+    assert len(rows(tmp_path / "results.csv")) == 5
+    again = trials.run_grid(tasks, tmp_path, jobs=2, stream=open("/dev/null", "w"))
+    assert (again.executed, again.skipped) == (3, 5)  # only the unfinished runs, in a pool
+    assert len(rows(tmp_path / "results.csv")) == 8 and len(again.rows) == 8
+    done = trials.run_grid(tasks, tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    assert (done.executed, done.skipped) == (0, 8)
+    assert len(rows(tmp_path / "results.csv")) == 8
+    # a changed configuration (more steps) is a different run, not a finished one
+    longer = trials.build_tasks(scenario.override(base, {"steps": 61}), cells[:1], [0], {})
+    assert trials.run_grid(longer, tmp_path, stream=open("/dev/null", "w")).executed == 1
+
+
+def test_main_writes_tables_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "out"
+    args = TINY + ["--steps", "200", "--out", str(out), "--jobs", "1"]
+    assert trials.main(args) == 0
+    err = capsys.readouterr().err
+    assert "8 run(s)" in err and "0 skipped" in err
+    got = rows(out / "results.csv")
+    assert len(got) == 8
+    assert {r["bump"] for r in got} == {"on", "off"}
+    # the paper's guarantee on this tiny grid: no honest bound violation with the bump on
+    assert all(int(r["honest_viol"]) == 0 for r in got if r["bump"] == "on")
+    assert all(r["closest_adv"] == "" for r in got if r["adversaries"] == "0")
+    table = (out / "summary.md").read_text()
+    assert table.count("\n") == 2 + 4 and "1 close" in table
+    assert (out / "summary.csv").is_file()
+    assert trials.main(args) == 0
+    err = capsys.readouterr().err
+    assert "0 run(s)" in err and "8 skipped" in err
+    assert len(rows(out / "results.csv")) == 8
+
+
+def test_aggregation_means_and_spreads() -> None:
+    cell = trials.Cell("close", 1, True, False)
+    other = trials.Cell("none", 0, True, False)
+    base = {c: "" for c in trials.COLUMNS}
+    mk = [
+        {
+            **base,
+            "kind": "close",
+            "adversaries": "1",
+            "negotiate": "on",
+            "bump": "off",
+            "honest_viol": v,
+            "settled_time": st,
+            "closest_adv": "2.5",
+        }
+        for v, st in (("10", "20.0"), ("20", ""), ("30", "40.0"))
+    ]
+    mk.append(
+        {
+            **base,
+            "kind": "none",
+            "adversaries": "0",
+            "negotiate": "on",
+            "bump": "off",
+            "honest_viol": "0",
+            "settled_time": "5.0",
+        }
+    )
+    s_cell, s_other = trials.aggregate(mk, [cell, other])
+    assert (s_cell.runs, s_cell.settled, s_cell.honest_viol_runs) == (3, 2, 3)
+    m, sd, n = s_cell.stats["honest_viol"]
+    assert (m, n) == (20.0, 3) and sd == pytest.approx(10.0)  # sample sd
+    assert s_cell.stats["settled_time"][:3] == (30.0, pytest.approx(math.sqrt(200)), 2)
+    assert (s_other.runs, s_other.honest_viol_runs) == (1, 0)
+    assert math.isnan(s_other.stats["closest_adv"][0])
+    table = trials.markdown([s_cell, s_other])
+    assert "| 1 close | on | off | 3 | 2/3 | 3/3 | 30.0 ± 14.1 | 20 ± 10 |" in table
+    assert "| 0 | on | off | 1 | 1/1 | 0/1 | 5.0 | 0 |" in table
+
+
+def test_metrics_from_arrays_match_the_in_process_tracker() -> None:
+    cfg = assign(
+        scenario.resolve(
+            scenario.override(scenario.load("heterogeneous"), {"steps": 150, "bump": False})
+        ),
+        2,
+        "close",
+    )
+    live = trials.run_inprocess(cfg)
+    res = run(cfg, agents=make_agents(cfg))
+    again = trials.metrics_from_arrays(cfg, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+    assert live.keys() == again.keys()
+    for k in live:
+        assert live[k] == pytest.approx(again[k], nan_ok=True), k
+    assert live["honest_viol"] > 0 and np.isfinite(live["closest_adv"])
+
+
+def test_record_keeps_an_export_with_roles(tmp_path: Path) -> None:
+    args = ["--seeds", "0", "--adversaries", "1", "--kinds", "far", "--bump", "on"]
+    args += ["--steps", "20", "--out", str(tmp_path), "--record", "--jobs", "1"]
+    assert trials.main(args) == 0
+    (npz,) = sorted((tmp_path / "runs").glob("*.npz"))
+    with np.load(npz) as z:
+        assert list(z["role"]) == ["honest"] * 6 + ["far"]
+        assert z["x"].shape == (21, 7, 2)
+
+
+def test_processes_is_refused_clearly(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    assert trials.main(TINY + ["--steps", "5", "--processes", "--out", str(tmp_path)]) == 2
+    assert "not yet available" in capsys.readouterr().err
+
+
+def test_bad_flags_are_refused(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    assert trials.main(["--seed", "3", "--out", str(tmp_path)]) == 2
+    assert "--seeds" in capsys.readouterr().err
+    assert trials.main(["--kinds", "close", "--adv-rate", "1", "--out", str(tmp_path)]) == 2
+    assert "--adv-rate" in capsys.readouterr().err
