@@ -172,6 +172,32 @@ def joiner_rng(seed: int, agent_id: int) -> np.random.Generator:
     return np.random.default_rng([seed, 2, agent_id])
 
 
+def draw_params(sc: Scenario, base: AgentParams, rng: np.random.Generator) -> AgentParams:
+    """One agent's parameters: base, then the [draw] rules in order, then their clips."""
+    vals = {name: float(rng.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
+    a = base
+    if vals:
+        a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
+    for name, rule in sc.draw.items():
+        if "clip" in rule:
+            lo, hi = (getattr(a, c) for c in rule["clip"])
+            a = replace(a, **{name: float(min(max(getattr(a, name), lo), hi))})
+    return a
+
+
+def extra_params(sc: Scenario, agent_id: int) -> AgentParams:
+    """Parameters of an agent beyond the scenario's n (joining late), drawn from the seed."""
+    base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
+    return draw_params(sc, base, np.random.default_rng([sc.seed, 3, agent_id]))
+
+
+def params_for(sc: Scenario, config: RunConfig, agent_id: int) -> AgentParams:
+    """Agent ``agent_id``'s parameters: the run's for ids < n, else :func:`extra_params`."""
+    if agent_id < config.n:
+        return config.agents[agent_id]
+    return extra_params(sc, agent_id)
+
+
 def resolve(sc: Scenario) -> RunConfig:
     """Draw positions and per-agent parameters; validate everything; return the run."""
     _check_top(sc)
@@ -183,17 +209,7 @@ def resolve(sc: Scenario) -> RunConfig:
     x0 = np.zeros((0, sc.dim))
     for _ in range(sc.n):
         x0 = np.vstack([x0, place(rng_pos, x0, sc.spread, sc.dim)])
-    agents = []
-    for _ in range(sc.n):
-        vals = {name: float(rng_par.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
-        a = base
-        if vals:
-            a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
-        for name, rule in sc.draw.items():
-            if "clip" in rule:
-                lo, hi = (getattr(a, c) for c in rule["clip"])
-                a = replace(a, **{name: float(min(max(getattr(a, name), lo), hi))})
-        agents.append(a)
+    agents = [draw_params(sc, base, rng_par) for _ in range(sc.n)]
     run = RunConfig(
         name=sc.name,
         seed=sc.seed,

@@ -1,0 +1,252 @@
+"""The agent process: ``python -m agent --run-id R --id I|auto [scenario flags]``.
+
+A thin shell around :class:`agent.law.Agent`: it subscribes to its own beacon key only,
+answers every beacon with a command, and publishes its memory on its telemetry key.  It never
+subscribes to another agent's keys nor to telemetry.  See ``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import threading
+import time
+import uuid
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from agent.law import Agent, Observation
+from protocol import messages as m
+from protocol.config import ConfigError
+from protocol.keys import Keys
+from protocol.transport import (
+    Stopper,
+    add_transport_args,
+    config_from_args,
+    open_session,
+    setup_logging,
+)
+from world import cli, scenario
+
+PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many steps
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m agent", description=__doc__)
+    p.add_argument("--run-id", required=True, help="run to join (keys flock/<run-id>/...)")
+    p.add_argument("--id", default="auto", help="agent id, or 'auto' for the lowest free id")
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to keep asking the world to join (default %(default)s)",
+    )
+    p.add_argument(
+        "--world-timeout",
+        type=float,
+        default=5.0,
+        help="seconds to wait for a vanished world to come back (default %(default)s)",
+    )
+    p.add_argument("--log-level", default="INFO")
+    add_adversary_args(p)
+    add_transport_args(p)
+    cli.add_scenario_args(p)
+    args = p.parse_args(argv)
+    if args.id != "auto":
+        try:
+            args.id = int(args.id)
+            if args.id < 0:
+                raise ValueError
+        except ValueError:
+            p.error(f"--id must be a non-negative integer or 'auto', got {args.id!r}")
+    return args
+
+
+def add_adversary_args(p: argparse.ArgumentParser) -> None:
+    """Adversary flags, when agent.adversary provides them."""
+    try:
+        from agent import adversary
+    except ImportError:
+        return
+    if hasattr(adversary, "add_process_args"):
+        adversary.add_process_args(p)
+
+
+def build_law(args: argparse.Namespace, sc: scenario.Scenario, config: Any, i: int) -> Any:
+    """The law object of agent i: honest, or an adversary by the run's roles or --adversary."""
+    params = scenario.params_for(sc, config, i)
+    try:
+        from agent import adversary
+    except ImportError:
+        adversary = None
+    if adversary is None or not hasattr(adversary, "make_process_agent"):
+        return Agent(i, params, config.world.ts)
+    return adversary.make_process_agent(i, params, config, args)
+
+
+class AgentProcess:
+    """One agent on the wire."""
+
+    def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
+        self.args = args
+        self.log = log
+        self.sc = cli.scenario_from_args(args)
+        self.config = scenario.resolve(self.sc)
+        self.dim = self.config.dim
+        self.keys = Keys(args.run_id)
+        self.stop = Stopper()
+        self.rejects = m.RejectLog(log)
+        self.law: Any = None
+        self.id: int | None = None
+        self.last_step = -1
+        self.steps_done = 0
+        self.end_reason = ""
+        self.world_alive = threading.Event()
+        self.world_gone_at: float | None = None
+        self.lock = threading.Lock()
+
+    # -- callbacks (Zenoh threads) --------------------------------------------------------
+    def on_beacon(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = m.decode_beacon(sample.payload.to_bytes(), self.id, self.dim)
+        except m.ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), str(e))
+            return
+        with self.lock:
+            if msg["type"] == "end":
+                self.end_reason = msg["reason"]
+                self.stop.set()
+                return
+            k = msg["step"]
+            if k <= self.last_step or self.law is None:
+                return  # a duplicate, or a beacon before we are ready
+            self.last_step = k
+            nb = msg["nb"]
+            obs = Observation(
+                step=k,
+                x=np.array(msg["x"]),
+                v=np.array(msg["vel"]),
+                pinned=msg["pinned"],
+                ids=nb,
+                xs=np.array(msg["nx"], dtype=float).reshape(len(nb), self.dim),
+                vs=np.array(msg["nv"], dtype=float).reshape(len(nb), self.dim),
+            )
+            u = self.law.step(obs)
+            self.cmd_pub.put(m.command(k, self.id, u.tolist()))
+            ids = sorted(self.law.d)
+            params = None
+            if self.steps_done % PARAMS_EVERY == 0:
+                params = self.law.params.to_dict()
+            self.tel_pub.put(
+                m.telemetry(
+                    k + 1,
+                    self.id,
+                    ids,
+                    [self.law.d[j] for j in ids],
+                    [self.law.dhat[j] for j in ids],
+                    params,
+                )
+            )
+            self.steps_done += 1
+
+    def on_world_presence(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.world_alive.set()
+            self.world_gone_at = None
+        else:
+            self.world_alive.clear()
+            self.world_gone_at = time.monotonic()
+            self.log.warning("the world vanished; waiting %.1f s for it", self.args.world_timeout)
+
+    # -- main -----------------------------------------------------------------------------
+    def join(self, session: zenoh.Session) -> int:
+        """Ask the world to join until it answers; returns our id (exits when refused)."""
+        nonce = uuid.uuid4().hex
+        want = None if self.args.id == "auto" else self.args.id
+        r = None
+        if want is not None:
+            r = scenario.params_for(self.sc, self.config, want).r
+        payload = m.join(want, r, nonce)
+        deadline = time.monotonic() + self.args.join_timeout
+        while not self.stop.is_set():
+            if time.monotonic() > deadline:
+                raise SystemExit(
+                    f"agent: no world answered on {self.keys.join} within "
+                    f"{self.args.join_timeout} s (is the world running with --run-id "
+                    f"{self.args.run_id}?)"
+                )
+            for reply in session.get(self.keys.join, payload=payload, timeout=1.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    msg = m.decode_join_reply(reply.ok.payload.to_bytes())
+                except m.ProtocolError as e:
+                    self.rejects.reject("world", str(e))
+                    continue
+                if msg.get("nonce") != nonce:
+                    continue
+                if not msg["ok"]:
+                    raise SystemExit(f"agent: the world refused to let us join: {msg['reason']}")
+                return int(msg["id"])
+            self.stop.wait(0.2)  # back off between unanswered attempts
+        raise SystemExit(0)
+
+    def run(self) -> int:
+        args = self.args
+        conf = config_from_args(args)
+        session = open_session(conf, "agent")
+        try:
+            return self._run(session)
+        finally:
+            session.close()
+
+    def _run(self, session: zenoh.Session) -> int:
+        args, keys = self.args, self.keys
+        self._keep = [
+            session.liveliness().declare_subscriber(
+                keys.world_presence, self.on_world_presence, history=True
+            )
+        ]
+        want = None if args.id == "auto" else args.id
+        if want is not None:
+            self._declare(session, want)
+        i = self.join(session)
+        if want is None:
+            self._declare(session, i)
+        self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
+        self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
+        while not self.stop.wait(0.2):
+            gone = self.world_gone_at
+            if gone is not None and time.monotonic() - gone > args.world_timeout:
+                self.log.error("the world is gone for %.1f s: exiting", args.world_timeout)
+                return 4
+        if self.end_reason:
+            self.log.info("run ended (%s) after %d steps", self.end_reason, self.steps_done)
+        if self.rejects.count:
+            self.log.warning("rejected %d message(s)", self.rejects.count)
+        return 0
+
+    def _declare(self, session: zenoh.Session, i: int) -> None:
+        """Publishers and our one subscription, before joining so no beacon is missed."""
+        with self.lock:
+            self.id = i
+            self.law = build_law(self.args, self.sc, self.config, i)
+        self.cmd_pub = session.declare_publisher(self.keys.command(i))
+        self.tel_pub = session.declare_publisher(self.keys.telemetry(i))
+        self.beacon_sub = session.declare_subscriber(self.keys.beacon(i), self.on_beacon)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    log = setup_logging(f"agent[{args.id}]", args.log_level)
+    try:
+        proc = AgentProcess(args, log)
+    except (ConfigError, ValueError) as e:
+        print(f"agent: {e}", file=sys.stderr)
+        return 2
+    proc.stop.install()
+    return proc.run()

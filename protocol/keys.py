@@ -1,0 +1,66 @@
+"""Zenoh key expressions of a run, defined once.  Everything lives under ``flock/<run_id>/``.
+
+| key | publisher | subscribers |
+|---|---|---|
+| ``flock/<run>/beacon/<id>`` | world | agent ``id`` only |
+| ``flock/<run>/command/<id>`` | agent ``id`` | world, recorder |
+| ``flock/<run>/telemetry/<id>`` | agent ``id`` | recorder (never an agent) |
+| ``flock/<run>/state`` | world | recorder, spawn |
+| ``flock/<run>/lifecycle/start`` and ``.../end`` | world | recorder, spawn |
+| ``flock/<run>/summary`` | recorder | spawn |
+| ``flock/<run>/join`` | world (queryable) | agents (get) |
+| ``flock/<run>/presence/agent/<id>`` | agent ``id`` (liveliness token) | world, recorder |
+| ``flock/<run>/presence/world`` | world (liveliness token) | agents, recorder, spawn |
+| ``flock/<run>/presence/recorder`` | recorder (liveliness token) | world, spawn |
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "flock"
+RUN_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id is 1-64 characters of letters, digits, '_', '.', '-' (no key separators)."""
+    if not RUN_ID_RE.match(run_id):
+        raise ValueError(f"invalid run id {run_id!r}: use 1-64 letters, digits, '_', '.' or '-'")
+    return run_id
+
+
+class Keys:
+    """The key expressions of one run."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = check_run_id(run_id)
+        self.root = f"{PREFIX}/{run_id}"
+        self.state = f"{self.root}/state"
+        self.start = f"{self.root}/lifecycle/start"
+        self.end = f"{self.root}/lifecycle/end"
+        self.lifecycle_all = f"{self.root}/lifecycle/*"
+        self.summary = f"{self.root}/summary"
+        self.join = f"{self.root}/join"
+        self.command_all = f"{self.root}/command/*"
+        self.telemetry_all = f"{self.root}/telemetry/*"
+        self.agent_presence_all = f"{self.root}/presence/agent/*"
+        self.world_presence = f"{self.root}/presence/world"
+        self.recorder_presence = f"{self.root}/presence/recorder"
+
+    def beacon(self, i: int) -> str:
+        return f"{self.root}/beacon/{i}"
+
+    def command(self, i: int) -> str:
+        return f"{self.root}/command/{i}"
+
+    def telemetry(self, i: int) -> str:
+        return f"{self.root}/telemetry/{i}"
+
+    def agent_presence(self, i: int) -> str:
+        return f"{self.root}/presence/agent/{i}"
+
+    @staticmethod
+    def last_id(key: str) -> int | None:
+        """The trailing agent id of a key such as ``.../command/3``, or None."""
+        tail = str(key).rsplit("/", 1)[-1]
+        return int(tail) if tail.isdigit() and len(tail) < 10 else None

@@ -1,0 +1,364 @@
+"""Message schemas of the wire: msgpack maps with a schema version, plain lists for vectors.
+
+Every message is a map with ``"v"`` (schema version, :data:`VERSION`) and ``"type"``.  Decoding
+validates everything a receiver relies on (types, version, ids, steps, finite numbers, sizes)
+and raises :class:`ProtocolError` with a reason; receivers count and log those, once per
+sender (:class:`RejectLog`), and go on.  ``docs/protocol.md`` documents every field.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import msgpack
+
+VERSION = 1
+MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
+MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
+MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
+
+_isfinite = math.isfinite
+
+
+class ProtocolError(ValueError):
+    """A received message is malformed; the message says why."""
+
+
+def encode(msg: dict[str, Any]) -> bytes:
+    """msgpack bytes of ``msg`` (which must already carry ``v`` and ``type``)."""
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def unpack(payload: bytes, expected_type: str | Sequence[str]) -> dict[str, Any]:
+    """Decode msgpack bytes into a map and check ``v`` and ``type``; no other check."""
+    if len(payload) > MAX_BYTES:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_BYTES}")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several types for garbage
+        raise ProtocolError(f"not msgpack: {type(e).__name__}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError(f"expected a map, got {type(msg).__name__}")
+    v = msg.get("v")
+    if v != VERSION:
+        raise ProtocolError(f"schema version {v!r}, expected {VERSION}")
+    t = msg.get("type")
+    types = (expected_type,) if isinstance(expected_type, str) else tuple(expected_type)
+    if t not in types:
+        raise ProtocolError(f"type {t!r}, expected {' or '.join(types)}")
+    return msg
+
+
+# -- field checks ---------------------------------------------------------------------------
+
+
+def _int(msg: dict[str, Any], name: str, lo: int, hi: int) -> int:
+    val = msg.get(name)
+    if type(val) is not int:
+        raise ProtocolError(f"{name} must be an integer, got {type(val).__name__}")
+    if not lo <= val < hi:
+        raise ProtocolError(f"{name} = {val} out of range [{lo}, {hi})")
+    return val
+
+
+def _num(val: Any, name: str) -> float:
+    if type(val) is float or (type(val) is int):
+        if _isfinite(val):
+            return float(val)
+        raise ProtocolError(f"{name} is not finite")
+    raise ProtocolError(f"{name} must be a number, got {type(val).__name__}")
+
+
+def vector(val: Any, name: str, dim: int) -> list[float]:
+    """A list of ``dim`` finite numbers."""
+    if type(val) is not list or len(val) != dim:
+        raise ProtocolError(f"{name} must be a list of {dim} numbers")
+    out = []
+    for c in val:
+        if type(c) is not float:
+            if type(c) is not int:
+                raise ProtocolError(f"{name} must contain numbers")
+            c = float(c)
+        if not _isfinite(c):
+            raise ProtocolError(f"{name} is not finite")
+        out.append(c)
+    return out
+
+
+def _vectors(val: Any, name: str, count: int, dim: int) -> list[list[float]]:
+    if type(val) is not list or len(val) != count:
+        raise ProtocolError(f"{name} must be a list of {count} vectors")
+    return [vector(r, name, dim) for r in val]
+
+
+def _ids(val: Any, name: str) -> list[int]:
+    if type(val) is not list or len(val) > MAX_AGENTS:
+        raise ProtocolError(f"{name} must be a list of at most {MAX_AGENTS} ids")
+    prev = -1
+    for j in val:
+        if type(j) is not int or not 0 <= j < MAX_AGENTS:
+            raise ProtocolError(f"{name} must contain ids in [0, {MAX_AGENTS})")
+        if j <= prev:
+            raise ProtocolError(f"{name} must be strictly ascending")
+        prev = j
+    return val
+
+
+def _nums(val: Any, name: str, count: int) -> list[float]:
+    if type(val) is not list or len(val) != count:
+        raise ProtocolError(f"{name} must be a list of {count} numbers")
+    return [_num(c, name) for c in val]
+
+
+def _bool(msg: dict[str, Any], name: str) -> bool:
+    val = msg.get(name)
+    if type(val) is not bool:
+        raise ProtocolError(f"{name} must be a boolean")
+    return val
+
+
+# -- beacon: world -> agent i ---------------------------------------------------------------
+
+
+def beacon(
+    step: int,
+    i: int,
+    x: list[float],
+    v: list[float],
+    pinned: bool,
+    nb: list[int],
+    xs: list[list[float]],
+    vs: list[list[float]],
+) -> bytes:
+    """Model step 4: agent i's own state, its pin flag and its neighbours, ordered by id."""
+    return encode(
+        {
+            "v": VERSION,
+            "type": "beacon",
+            "step": step,
+            "id": i,
+            "x": x,
+            "vel": v,
+            "pinned": pinned,
+            "nb": nb,
+            "nx": xs,
+            "nv": vs,
+        }
+    )
+
+
+def end_beacon(step: int, i: int, reason: str) -> bytes:
+    """The run is over: sent on the agent's beacon key, the only key an agent listens to."""
+    return encode({"v": VERSION, "type": "end", "step": step, "id": i, "reason": reason})
+
+
+def decode_beacon(payload: bytes, my_id: int, dim: int) -> dict[str, Any]:
+    """Validate a beacon (or an end message) addressed to ``my_id``."""
+    msg = unpack(payload, ("beacon", "end"))
+    if _int(msg, "id", 0, MAX_AGENTS) != my_id:
+        raise ProtocolError(f"addressed to agent {msg['id']}, not {my_id}")
+    _int(msg, "step", 0, MAX_STEP)
+    if msg["type"] == "end":
+        if type(msg.get("reason")) is not str:
+            raise ProtocolError("reason must be a string")
+        return msg
+    msg["x"] = vector(msg.get("x"), "x", dim)
+    msg["vel"] = vector(msg.get("vel"), "vel", dim)
+    _bool(msg, "pinned")
+    nb = _ids(msg.get("nb"), "nb")
+    if my_id in nb:
+        raise ProtocolError("an agent is not its own neighbour")
+    msg["nx"] = _vectors(msg.get("nx"), "nx", len(nb), dim)
+    msg["nv"] = _vectors(msg.get("nv"), "nv", len(nb), dim)
+    return msg
+
+
+# -- command: agent i -> world --------------------------------------------------------------
+
+
+def command(step: int, i: int, u: list[float]) -> bytes:
+    """Agent i's acceleration command for step k."""
+    return encode({"v": VERSION, "type": "command", "step": step, "id": i, "u": u})
+
+
+def decode_command(payload: bytes, key_id: int | None, dim: int) -> dict[str, Any]:
+    """Validate a command; its id must match the key it came on."""
+    msg = unpack(payload, "command")
+    i = _int(msg, "id", 0, MAX_AGENTS)
+    if key_id is not None and i != key_id:
+        raise ProtocolError(f"id {i} does not match the key's id {key_id}")
+    _int(msg, "step", 0, MAX_STEP)
+    msg["u"] = vector(msg.get("u"), "u", dim)
+    return msg
+
+
+# -- telemetry: agent i -> recorder ---------------------------------------------------------
+
+
+def telemetry(
+    step: int,
+    i: int,
+    ids: list[int],
+    d: list[float],
+    dhat: list[float],
+    params: dict[str, Any] | None,
+) -> bytes:
+    """Agent i's memory at the start of step k: d_ij and dhat_ji for every j it has seen."""
+    msg: dict[str, Any] = {
+        "v": VERSION,
+        "type": "telemetry",
+        "step": step,
+        "id": i,
+        "nb": ids,
+        "d": d,
+        "dhat": dhat,
+    }
+    if params is not None:
+        msg["params"] = params
+    return encode(msg)
+
+
+def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
+    msg = unpack(payload, "telemetry")
+    i = _int(msg, "id", 0, MAX_AGENTS)
+    if key_id is not None and i != key_id:
+        raise ProtocolError(f"id {i} does not match the key's id {key_id}")
+    _int(msg, "step", 0, MAX_STEP)
+    nb = _ids(msg.get("nb"), "nb")
+    msg["d"] = _nums(msg.get("d"), "d", len(nb))
+    msg["dhat"] = _nums(msg.get("dhat"), "dhat", len(nb))
+    if "params" in msg and type(msg["params"]) is not dict:
+        raise ProtocolError("params must be a map")
+    return msg
+
+
+# -- world state, lifecycle, summary --------------------------------------------------------
+
+
+def state(
+    step: int,
+    t: float,
+    ids: list[int],
+    x: list[list[float]],
+    v: list[list[float]],
+    pins: list[int],
+    stats: dict[str, Any],
+) -> bytes:
+    """The world's true state at the start of step k (before its commands)."""
+    return encode(
+        {
+            "v": VERSION,
+            "type": "state",
+            "step": step,
+            "t": t,
+            "ids": ids,
+            "x": x,
+            "vel": v,
+            "pins": pins,
+            "stats": stats,
+        }
+    )
+
+
+def decode_state(payload: bytes, dim: int) -> dict[str, Any]:
+    msg = unpack(payload, "state")
+    _int(msg, "step", 0, MAX_STEP)
+    _num(msg.get("t"), "t")
+    ids = _ids(msg.get("ids"), "ids")
+    msg["x"] = _vectors(msg.get("x"), "x", len(ids), dim)
+    msg["vel"] = _vectors(msg.get("vel"), "vel", len(ids), dim)
+    pins = _ids(msg.get("pins"), "pins")
+    if not set(pins) <= set(ids):
+        raise ProtocolError("pins must be live ids")
+    if type(msg.get("stats")) is not dict:
+        raise ProtocolError("stats must be a map")
+    return msg
+
+
+def lifecycle(kind: str, **fields: Any) -> bytes:
+    """``start`` (with ``config``, ``mode``) or ``end`` (with ``step``, ``reason``, ``stats``)."""
+    return encode({"v": VERSION, "type": kind, **fields})
+
+
+def decode_lifecycle(payload: bytes) -> dict[str, Any]:
+    msg = unpack(payload, ("start", "end"))
+    if msg["type"] == "start" and type(msg.get("config")) is not dict:
+        raise ProtocolError("start must carry the run's config map")
+    if msg["type"] == "end":
+        _int(msg, "step", 0, MAX_STEP)
+    return msg
+
+
+def summary(fields: dict[str, Any]) -> bytes:
+    return encode({"v": VERSION, "type": "summary", **fields})
+
+
+def decode_summary(payload: bytes) -> dict[str, Any]:
+    return unpack(payload, "summary")
+
+
+# -- join handshake: agent -> world (query) -------------------------------------------------
+
+
+def join(i: int | None, r: float | None, nonce: str) -> bytes:
+    """Ask to join; ``i`` None asks for the lowest free id (``--id auto``).
+
+    ``r`` is the agent's sensing range r_i for the world's sensor model (None: the world
+    takes the run's configuration for that id).
+    """
+    return encode({"v": VERSION, "type": "join", "id": i, "r": r, "nonce": nonce})
+
+
+def decode_join(payload: bytes) -> dict[str, Any]:
+    msg = unpack(payload, "join")
+    if msg.get("id") is not None:
+        _int(msg, "id", 0, MAX_AGENTS)
+    if msg.get("r") is not None and _num(msg.get("r"), "r") <= 0:
+        raise ProtocolError("r must be > 0")
+    if type(msg.get("nonce")) is not str or len(msg["nonce"]) > 64:
+        raise ProtocolError("nonce must be a short string")
+    return msg
+
+
+def join_reply(ok: bool, i: int | None, nonce: str, step: int, reason: str = "") -> bytes:
+    return encode(
+        {
+            "v": VERSION,
+            "type": "join_reply",
+            "ok": ok,
+            "id": i,
+            "nonce": nonce,
+            "step": step,
+            "reason": reason,
+        }
+    )
+
+
+def decode_join_reply(payload: bytes) -> dict[str, Any]:
+    msg = unpack(payload, "join_reply")
+    _bool(msg, "ok")
+    if msg["ok"]:
+        _int(msg, "id", 0, MAX_AGENTS)
+    return msg
+
+
+class RejectLog:
+    """Counts rejected messages and logs the first reason from each sender."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        self.count = 0
+        self.by_sender: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def reject(self, sender: str, reason: str) -> None:
+        with self._lock:
+            self.count += 1
+            n = self.by_sender.get(sender, 0)
+            self.by_sender[sender] = n + 1
+        if n == 0:
+            self.logger.warning("rejected message from %s: %s", sender, reason)

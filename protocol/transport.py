@@ -1,0 +1,125 @@
+"""How every process joins the wire: Zenoh configuration, sessions, and clean shutdown.
+
+Every process is a Zenoh *client* of a router (``python -m protocol.router``), with multicast
+and gossip scouting off and shared memory off (first messages over shared memory were seen
+to vanish).  ``--connect``, ``--listen`` and ``--zenoh-config FILE`` are the same on every
+process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+from typing import Any
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) -> None:
+    """--connect / --listen / --zenoh-config / --run-id, shared by every process."""
+    g = parser.add_argument_group("transport")
+    if not router:
+        g.add_argument(
+            "--connect",
+            action="append",
+            metavar="ENDPOINT",
+            help=f"router endpoint to connect to, repeatable (default {DEFAULT_ENDPOINT})",
+        )
+    g.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable"
+        + (f" (default {DEFAULT_ENDPOINT})" if router else ""),
+    )
+    g.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh JSON5 config file, applied first (TLS, ACL, ...); flags override it",
+    )
+
+
+def make_config(
+    mode: str = "client",
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    config_file: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """A Zenoh config for this project's processes (see the module docstring)."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if mode == "client":
+        conf.insert_json5("connect/endpoints", json.dumps(connect or [DEFAULT_ENDPOINT]))
+    elif connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif mode == "client":
+        conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    if mode == "router":
+        conf.insert_json5("transport/unicast/max_sessions", "10000")
+        conf.insert_json5("transport/unicast/max_links", "4")
+    for key, val in (extra or {}).items():
+        conf.insert_json5(key, json.dumps(val))
+    return conf
+
+
+def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
+    return make_config(
+        mode=mode,
+        connect=getattr(args, "connect", None),
+        listen=getattr(args, "listen", None),
+        config_file=getattr(args, "zenoh_config", None),
+    )
+
+
+def open_session(conf: zenoh.Config, what: str, timeout: float = 10.0) -> zenoh.Session:
+    """Open a session, turning Zenoh's failure into a one-line error."""
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
+
+
+class Stopper:
+    """A stop flag set by SIGINT or SIGTERM (or by code), to wait on with a timeout."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+
+    def install(self) -> Stopper:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.signal = signum
+        self.event.set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float | None) -> bool:
+        return self.event.wait(timeout)
+
+
+def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    return logging.getLogger(name)

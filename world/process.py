@@ -1,0 +1,474 @@
+"""The world process: ``python -m world --run-id R [scenario flags] [--realtime]``.
+
+A thin shell around :class:`world.physics.World`: it admits agents (join queryable plus their
+liveliness tokens), publishes one beacon per agent per step on that agent's key only, collects
+commands, integrates, and publishes its true state for the recorder.  See ``docs/protocol.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import messages as m
+from protocol.config import ConfigError
+from protocol.keys import Keys
+from protocol.transport import (
+    Stopper,
+    add_transport_args,
+    config_from_args,
+    open_session,
+    setup_logging,
+)
+from world import cli, scenario
+from world.metrics import settled_time
+from world.physics import World, components, graph
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m world", description=__doc__)
+    p.add_argument("--run-id", required=True, help="run id (keys flock/<run-id>/...)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="step on the wall clock at ts with each agent's latest command",
+    )
+    p.add_argument(
+        "--deadline",
+        type=float,
+        default=1.0,
+        help="lockstep: seconds to wait for a step's commands (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-misses",
+        type=int,
+        default=5,
+        help="drop an agent after this many missed steps in a row (default %(default)s)",
+    )
+    p.add_argument(
+        "--expect", type=int, help="agents to wait for before step 0 (default: the scenario's n)"
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=120.0,
+        help="seconds to wait for the expected agents (default %(default)s)",
+    )
+    p.add_argument(
+        "--wait-recorder", action="store_true", help="do not start before a recorder is present"
+    )
+    p.add_argument("--trace", metavar="NPZ", help="write t, ids, x, v, pins of every step here")
+    p.add_argument("--log-level", default="INFO")
+    add_transport_args(p)
+    cli.add_scenario_args(p)
+    args = p.parse_args(argv)
+    if args.deadline <= 0 or args.max_misses < 1:
+        p.error("--deadline must be > 0 and --max-misses >= 1")
+    return args
+
+
+class WorldProcess:
+    """The world on the wire."""
+
+    def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
+        self.args = args
+        self.log = log
+        self.sc = cli.scenario_from_args(args)
+        self.config = scenario.resolve(self.sc)
+        self.dim = self.config.dim
+        self.keys = Keys(args.run_id)
+        self.world = World(self.config.world)
+        self.stop = Stopper()
+        self.rejects = m.RejectLog(log)
+        self.lock = threading.Lock()
+        self.claimed: dict[int, str] = {}  # id -> nonce of the process that joined with it
+        self.r_of: dict[int, float] = {}
+        self.present: set[int] = set()  # ids whose liveliness token is up
+        self.to_remove: set[int] = set()
+        self.dropped: set[int] = set()
+        self.recorder_present = threading.Event()
+        self.gone = threading.Event()  # set when no agent token is left
+        self.ended = False
+        # the step in flight
+        self.k = -1
+        self.expect: set[int] = set()
+        self.cmds: dict[int, list[float]] = {}
+        self.all_in = threading.Event()
+        self.latest: dict[int, tuple[int, list[float], float]] = {}  # realtime
+        self.misses: dict[int, int] = {}
+        self.stats: dict[str, Any] = {
+            "missed": 0,
+            "joined": [],
+            "left": [],
+            "dropped": [],
+            "ages": [],
+        }
+
+    # -- callbacks (Zenoh threads) --------------------------------------------------------
+    def on_join(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            msg = m.decode_join(payload)
+        except m.ProtocolError as e:
+            self.rejects.reject("join", str(e))
+            query.reply(self.keys.join, m.join_reply(False, None, "", 0, f"bad join: {e}"))
+            return
+        nonce, want = msg["nonce"], msg.get("id")
+        with self.lock:
+            if self.ended:
+                ok, i, reason = False, want, "the run is over"
+            elif want is not None and want in self.claimed and self.claimed[want] != nonce:
+                ok, i, reason = False, want, f"id {want} is already taken by a live agent"
+            elif want is not None and want in self.dropped:
+                ok, i, reason = False, want, f"id {want} was dropped from this run"
+            else:
+                i = want
+                if i is None:
+                    i = next((c for c, n in self.claimed.items() if n == nonce), None)
+                if i is None:
+                    i = 0
+                    while i in self.claimed or i in self.dropped:
+                        i += 1
+                ok, reason = True, ""
+                if i not in self.claimed:
+                    self.claimed[i] = nonce
+                    if msg.get("r") is not None:
+                        self.r_of[i] = float(msg["r"])
+                    self.log.info("agent %d joined (step %d)", i, max(self.k, 0))
+        query.reply(self.keys.join, m.join_reply(ok, i, nonce, max(self.k, 0), reason))
+        if not ok:
+            self.log.warning("refused a join: %s", reason)
+
+    def on_presence(self, sample: zenoh.Sample) -> None:
+        i = Keys.last_id(sample.key_expr)
+        if i is None:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.present.add(i)
+            else:
+                self.present.discard(i)
+                self.claimed.pop(i, None)
+                if not self.present:
+                    self.gone.set()
+                if i in self.world.x or i in self.expect:
+                    self.to_remove.add(i)
+                    self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
+                if i in self.expect:
+                    self.expect.discard(i)
+                    if len(self.cmds.keys() & self.expect) >= len(self.expect):
+                        self.all_in.set()
+
+    def on_recorder(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.recorder_present.set()
+        else:
+            self.recorder_present.clear()
+
+    def on_command(self, sample: zenoh.Sample) -> None:
+        key_id = Keys.last_id(sample.key_expr)
+        try:
+            msg = m.decode_command(sample.payload.to_bytes(), key_id, self.dim)
+        except m.ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), str(e))
+            return
+        i, k = msg["id"], msg["step"]
+        with self.lock:
+            if self.args.realtime:
+                if i in self.world.x:
+                    prev = self.latest.get(i)
+                    if prev is None or k > prev[0]:
+                        self.latest[i] = (k, msg["u"], time.monotonic())
+                return
+            if k != self.k or i not in self.expect or i in self.cmds:
+                return  # late, unknown or duplicate
+            self.cmds[i] = msg["u"]
+            if len(self.cmds) >= len(self.expect):
+                self.all_in.set()
+
+    # -- the run --------------------------------------------------------------------------
+    def run(self) -> int:
+        session = open_session(config_from_args(self.args), "world")
+        try:
+            return self._run(session)
+        finally:
+            session.close()
+
+    def _run(self, session: zenoh.Session) -> int:
+        keys, args = self.keys, self.args
+        self.state_pub = session.declare_publisher(keys.state)
+        self.life_pub = session.declare_publisher(keys.lifecycle_all.replace("*", "start"))
+        self.end_pub = session.declare_publisher(keys.end)
+        self.beacon_pub: dict[int, zenoh.Publisher] = {}
+        live = session.liveliness()
+        self._keep = [  # declarations live as long as these references
+            session.declare_subscriber(keys.command_all, self.on_command),
+            session.declare_queryable(keys.join, self.on_join),
+            live.declare_subscriber(keys.agent_presence_all, self.on_presence, history=True),
+            live.declare_subscriber(keys.recorder_presence, self.on_recorder, history=True),
+            live.declare_token(keys.world_presence),
+        ]
+        self.session = session
+        expect = args.expect if args.expect is not None else self.config.n
+        mode = "realtime" if args.realtime else "lockstep"
+        self.log.info(
+            "run %s: %s, %d agents expected, %d steps (%s)",
+            keys.run_id,
+            self.config.name,
+            expect,
+            self.config.steps,
+            mode,
+        )
+        if not self.wait_start(expect):
+            return 1 if not self.stop.is_set() else 0
+        self.life_pub.put(
+            m.lifecycle("start", run=keys.run_id, mode=mode, config=self.config.to_dict())
+        )
+        t0 = time.perf_counter()
+        reason = self.loop()
+        wall = time.perf_counter() - t0
+        self.finish(reason, wall)
+        return 0 if reason == "done" else 130
+
+    def ready(self) -> set[int]:
+        """Ids that joined and whose presence token is up."""
+        return self.claimed.keys() & self.present
+
+    def wait_start(self, expect: int) -> bool:
+        deadline = time.monotonic() + self.args.start_timeout
+        while not self.stop.is_set():
+            with self.lock:
+                n_ready = len(self.ready())
+            rec_ok = self.recorder_present.is_set() or not self.args.wait_recorder
+            if n_ready >= expect and rec_ok:
+                return True
+            if time.monotonic() > deadline:
+                if n_ready == 0:
+                    self.log.error("no agent joined within %.0f s", self.args.start_timeout)
+                    return False
+                self.log.warning(
+                    "starting with %d of %d agents%s",
+                    n_ready,
+                    expect,
+                    "" if rec_ok else " and no recorder",
+                )
+                return True
+            self.stop.wait(0.01)
+        return False
+
+    def admit(self, k: int) -> None:
+        """Apply joins and departures between steps (the new flock holds from step k)."""
+        w, cfg = self.world, self.config
+        with self.lock:
+            gone = set(self.to_remove)
+            self.to_remove.clear()
+            new = sorted(self.ready() - set(w.x) - gone - self.dropped)
+        for i in sorted(gone):
+            if i in w.x:
+                w.remove(i)
+                self.stats["left"].append([i, k])
+            pub = self.beacon_pub.pop(i, None)
+            if pub is not None:
+                pub.undeclare()
+        for i in new:
+            r = self.r_of.get(i, scenario.params_for(self.sc, cfg, i).r)
+            if k == 0 and i < cfg.n:
+                x, v = cfg.x0[i], cfg.v0[i]
+            else:
+                _, xs, _, _ = w.arrays()
+                rng = scenario.joiner_rng(cfg.seed, i)
+                x, v = scenario.place(rng, xs, cfg.spread, self.dim), (0.0,) * self.dim
+                self.log.info("agent %d enters at step %d", i, k)
+            w.add(i, x, v, r)
+            self.beacon_pub[i] = self.session.declare_publisher(self.keys.beacon(i))
+            self.misses[i] = 0
+            self.stats["joined"].append([i, k])
+
+    def loop(self) -> str:
+        args, cfg, w = self.args, self.config, self.world
+        ts = cfg.world.ts
+        self.trace: list[tuple[int, list[int], np.ndarray, np.ndarray, list[int]]] = []
+        self.speeds: list[float] = []
+        self.comps: list[int] = []
+        self.edges: list[int] = []
+        t_start = time.monotonic()
+        for k in range(cfg.steps + 1):
+            if self.stop.is_set():
+                return "interrupted"
+            self.admit(k)
+            obs, s, _ = w.observe()
+            ids, x, v, _ = w.arrays()
+            adj = graph(s)
+            n_comp = len(components(adj)) if ids else 0
+            vmax = float(np.sqrt((v * v).sum(axis=1)).max()) if ids else 0.0
+            self.speeds.append(vmax)
+            self.comps.append(n_comp)
+            self.edges.append(int(adj.sum()) // 2)
+            pins = sorted(w.pins)
+            stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
+            self.state_pub.put(m.state(k, k * ts, ids, x.tolist(), v.tolist(), pins, stats))
+            if args.trace:
+                self.trace.append((k, ids, x.copy(), v.copy(), pins))
+            if k == cfg.steps:
+                break
+            with self.lock:
+                self.k = k
+                self.expect = set(obs)
+                self.cmds = {}
+                self.all_in.clear()
+            for i, o in obs.items():
+                self.beacon_pub[i].put(
+                    m.beacon(
+                        k,
+                        i,
+                        o.x.tolist(),
+                        o.v.tolist(),
+                        o.pinned,
+                        o.ids,
+                        o.xs.tolist(),
+                        o.vs.tolist(),
+                    )
+                )
+            if args.realtime:
+                cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(obs))
+            else:
+                cmds = self.collect_lockstep(k, set(obs))
+            w.integrate(cmds)
+        return "done"
+
+    def collect_lockstep(self, k: int, asked: set[int]) -> dict[int, Any]:
+        if asked:
+            self.all_in.wait(self.args.deadline)
+        with self.lock:
+            cmds = dict(self.cmds)
+        for i in sorted(asked):
+            if i in cmds:
+                self.misses[i] = 0
+                continue
+            if i not in self.world.x:
+                continue
+            self.stats["missed"] += 1
+            self.misses[i] = self.misses.get(i, 0) + 1
+            self.log.warning("agent %d missed step %d (%d in a row)", i, k, self.misses[i])
+            if self.misses[i] >= self.args.max_misses:
+                self.drop(i, k)
+        return cmds
+
+    def collect_realtime(self, k: int, tick: float, asked: set[int]) -> dict[int, Any]:
+        delay = tick - time.monotonic()
+        if delay > 0:
+            self.stop.wait(delay)
+        with self.lock:
+            latest = dict(self.latest)
+        cmds = {}
+        for i in asked:
+            got = latest.get(i)
+            if got is None:
+                self.stats["missed"] += 1
+                continue
+            step, u, _ = got
+            self.stats["ages"].append(k - step)
+            if step < k:
+                self.stats["missed"] += 1
+            cmds[i] = u
+        return cmds
+
+    def drop(self, i: int, k: int) -> None:
+        self.log.error("dropping agent %d after %d missed steps", i, self.misses[i])
+        with self.lock:
+            self.dropped.add(i)
+            self.to_remove.add(i)
+        self.stats["dropped"].append([i, k])
+        pub = self.beacon_pub.get(i)
+        if pub is not None:
+            pub.put(m.end_beacon(k, i, "dropped: missed too many steps"))
+
+    def finish(self, reason: str, wall: float) -> None:
+        cfg = self.config
+        ts = cfg.world.ts
+        t = np.arange(len(self.speeds)) * ts
+        settled = settled_time(t, np.array(self.speeds), np.array(self.comps))
+        ages = np.array(self.stats["ages"], dtype=float)
+        k_last = len(self.speeds) - 1
+        summary = {
+            "steps": k_last,
+            "settled": settled,
+            "edges": self.edges[-1] if self.edges else 0,
+            "components": self.comps[-1] if self.comps else 0,
+            "wall": wall,
+            "steps_per_s": (k_last / wall) if wall > 0 else math.nan,
+            "missed": self.stats["missed"],
+            "joined": self.stats["joined"],
+            "left": self.stats["left"],
+            "dropped": self.stats["dropped"],
+            "rejected": self.rejects.count,
+            "mode": "realtime" if self.args.realtime else "lockstep",
+        }
+        if ages.size:
+            summary["age_median_steps"] = float(np.median(ages))
+            summary["age_p99_steps"] = float(np.percentile(ages, 99))
+        with self.lock:
+            self.ended = True
+        self.end_pub.put(m.lifecycle("end", step=max(k_last, 0), reason=reason, stats=summary))
+        self.say_goodbye(k_last, reason)
+        if self.args.trace:
+            self.write_trace()
+        self.log.info(
+            "run %s ended (%s): %d steps in %.2f s (%.0f steps/s), %d missed",
+            self.keys.run_id,
+            reason,
+            k_last,
+            wall,
+            summary["steps_per_s"],
+            self.stats["missed"],
+        )
+
+    def say_goodbye(self, k: int, reason: str) -> None:
+        """Tell every agent the run is over, until their presence tokens are gone (<= 2 s)."""
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            with self.lock:
+                left = sorted(self.present)
+            if not left:
+                return
+            for i in left:
+                pub = self.beacon_pub.get(i)
+                if pub is None:
+                    pub = self.beacon_pub[i] = self.session.declare_publisher(self.keys.beacon(i))
+                pub.put(m.end_beacon(max(k, 0), i, reason))
+            self.gone.wait(0.25)
+
+    def write_trace(self) -> None:
+        cfg = self.config
+        width = max([cfg.n] + [max(ids) + 1 for _, ids, _, _, _ in self.trace if ids])
+        steps = len(self.trace)
+        x = np.full((steps, width, self.dim), np.nan)
+        v = np.full((steps, width, self.dim), np.nan)
+        pins = np.zeros((steps, width), dtype=bool)
+        for row, (_, ids, xs, vs, pn) in enumerate(self.trace):
+            if ids:
+                x[row, ids] = xs
+                v[row, ids] = vs
+            pins[row, pn] = True
+        t = np.array([k for k, *_ in self.trace]) * cfg.world.ts
+        np.savez(self.args.trace, t=t, x=x, v=v, pins=pins)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    log = setup_logging("world", args.log_level)
+    try:
+        proc = WorldProcess(args, log)
+    except (ConfigError, ValueError) as e:
+        print(f"world: {e}", file=sys.stderr)
+        return 2
+    proc.stop.install()
+    return proc.run()
