@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agent import adversary
 from agent.law import Agent, Observation
 from protocol import messages as m
-from protocol.config import ConfigError
+from protocol.config import ConfigError, RunConfig
 from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
@@ -67,25 +68,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def add_adversary_args(p: argparse.ArgumentParser) -> None:
-    """Adversary flags, when agent.adversary provides them."""
-    try:
-        from agent import adversary
-    except ImportError:
-        return
-    if hasattr(adversary, "add_process_args"):
-        adversary.add_process_args(p)
+    p.add_argument(
+        "--adversary",
+        choices=list(adversary.KINDS),
+        help="run as this adversary kind whatever the run's roles say (parameters: --adv-*)",
+    )
 
 
-def build_law(args: argparse.Namespace, sc: scenario.Scenario, config: Any, i: int) -> Any:
-    """The law object of agent i: honest, or an adversary by the run's roles or --adversary."""
+def build_law(args: argparse.Namespace, sc: scenario.Scenario, config: RunConfig, i: int) -> Agent:
+    """The law of agent i: by the run's roles, or the adversary that --adversary names."""
     params = scenario.params_for(sc, config, i)
-    try:
-        from agent import adversary
-    except ImportError:
-        adversary = None
-    if adversary is None or not hasattr(adversary, "make_process_agent"):
-        return Agent(i, params, config.world.ts)
-    return adversary.make_process_agent(i, params, config, args)
+    if args.adversary:
+        behaviour = adversary.kind_params(
+            args.adversary, adversary.params_from_args(args.adversary, args)
+        )
+        return adversary.Adversary(i, params, config.world.ts, behaviour, seed=config.seed)
+    if i < config.n:
+        return adversary.make_agent(i, config)
+    return Agent(i, params, config.world.ts)
 
 
 class AgentProcess:
@@ -95,6 +95,8 @@ class AgentProcess:
         self.args = args
         self.log = log
         self.sc = cli.scenario_from_args(args)
+        if args.adversary and args.adversaries:
+            raise ConfigError("give either --adversary (this process) or --adversaries (the run)")
         self.config = scenario.resolve(self.sc)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)

@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+CONNECT_TIMEOUT_MS = 15_000  # a client waits this long for its router at start
 
 
 def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) -> None:
@@ -56,6 +57,11 @@ def make_config(
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "client":
         conf.insert_json5("connect/endpoints", json.dumps(connect or [DEFAULT_ENDPOINT]))
+        # keep trying for a while when the router is not up yet, instead of failing at once
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5(
+            "connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
+        )
     elif connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:

@@ -1,60 +1,458 @@
 #!/usr/bin/env python
-"""Run a flocking scenario.  ``--in-process`` runs every agent and the world in this process."""
+"""Run a flocking scenario with every agent its own process, talking only through Zenoh.
+
+Starts a Zenoh router (unless --connect names one), the world, the recorder and n agent
+processes; shows progress; prints a summary table and the recording's path.  With
+--in-process, the same law runs in this one process without any transport.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
-from protocol.config import ConfigError  # noqa: E402
+from agent import process as agent_process  # noqa: E402  (imported once, then forked)
+from protocol import messages as m  # noqa: E402
+from protocol.config import ConfigError, RunConfig  # noqa: E402
+from protocol.keys import Keys, check_run_id  # noqa: E402
+from protocol.transport import make_config  # noqa: E402
 from world import cli, scenario  # noqa: E402
-from world.export import export_arrays, write_npz  # noqa: E402
-from world.metrics import settled_time  # noqa: E402
-from world.runner import run  # noqa: E402
+
+STOP_GRACE = 1.5  # s: children get SIGTERM, then SIGKILL after this (all gone within 2 s)
+PR_SET_PDEATHSIG = 1
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--in-process", action="store_true", help="run without any transport")
+    p.add_argument("--realtime", action="store_true", help="world steps on the wall clock")
+    p.add_argument("--run-id", help="run id (default: <scenario>-<seed>-<time>)")
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="join this Zenoh router instead of starting one (tcp/HOST:PORT)",
+    )
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file for every process")
+    p.add_argument("--record-dir", default="runs", help="where recordings go (default runs)")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
+    p.add_argument("--export", metavar="NPZ", help="--in-process: write the run's arrays here")
+    p.add_argument(
+        "--no-agents",
+        action="store_true",
+        help="start no agent processes (they join from elsewhere)",
+    )
+    p.add_argument("--deadline", type=float, default=1.0, help="lockstep per-step deadline, s")
+    p.add_argument("--max-misses", type=int, default=5, help="drop an agent after this many")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    cli.add_scenario_args(p)
+    return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--in-process", action="store_true", help="run without any transport")
-    parser.add_argument("--export", metavar="NPZ", help="write the run's arrays to this file")
-    cli.add_scenario_args(parser)
-    args = parser.parse_args(argv)
+    args = parse_args(argv)
     try:
-        config = scenario.resolve(cli.scenario_from_args(args))
-    except ConfigError as e:
+        sc = cli.scenario_from_args(args)
+        config = scenario.resolve(sc)
+        run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
+    except (ConfigError, ValueError) as e:
         print(f"spawn: {e}", file=sys.stderr)
         return 2
+    if args.in_process:
+        return run_in_process(args, config, run_id)
+    return Spawner(args, config, run_id).run()
+
+
+# -- in-process --------------------------------------------------------------------------
+
+
+def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> int:
+    from world.export import export_arrays, write_npz
+    from world.runner import run
+
     t0 = time.perf_counter()
-    res = run(config)
+    path = None
+    if args.no_record:
+        res = run(config)
+    else:
+        from recorder.inprocess import record_run
+
+        res, path = record_run(config, Path(args.record_dir) / f"{run_id}.rrd", run_id)
     wall = time.perf_counter() - t0
+    from world.metrics import settled_time
+
     settled = settled_time(res.t, res.metric("max_speed"), res.metric("components"))
-    print(summary_table(config.name, config.n, res, settled, wall))
-    if args.export:
-        path = write_npz(
-            args.export,
-            export_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat, res.extra),
+    print(
+        table(
+            {
+                "run": run_id,
+                "scenario": config.name,
+                "agents": config.n,
+                "steps": len(res.t) - 1,
+                "settled": settled,
+                "edges": res.metric("edges")[-1],
+                "components": res.metric("components")[-1],
+                "violations": res.metric("violations")[-1],
+                "wall": wall,
+            }
         )
-        print(f"export: {path}")
+    )
+    if args.export:
+        from agent.adversary import role_array
+
+        arrays = export_arrays(
+            config, res.t, res.x, res.v, res.pins, res.d, res.dhat, {"role": role_array(config)}
+        )
+        print(f"export: {write_npz(args.export, arrays)}")
+    if path is not None:
+        print(f"recording: {path}")
     return 0
 
 
-def summary_table(name: str, n: int, res, settled: float | None, wall: float) -> str:
+def table(s: dict[str, Any]) -> str:
+    """The final summary table."""
+
+    def fmt(v: Any, unit: str = "") -> str:
+        if v is None:
+            return "n/a"
+        if isinstance(v, float):
+            return f"{v:.0f}{unit}" if v == int(v) and not unit else f"{v:.2f}{unit}"
+        return f"{v}{unit}"
+
     rows = [
-        ("scenario", name),
-        ("agents", str(n)),
-        ("steps", str(len(res.t) - 1)),
-        ("settled time", "never" if settled is None else f"{settled:.2f} s"),
-        ("edges", f"{res.metric('edges')[-1]:.0f}"),
-        ("components", f"{res.metric('components')[-1]:.0f}"),
-        ("violations", f"{res.metric('violations')[-1]:.0f}"),
-        ("wall time", f"{wall:.2f} s"),
+        ("run", fmt(s.get("run"))),
+        ("scenario", fmt(s.get("scenario"))),
+        ("agents", fmt(s.get("agents"))),
+        ("steps", fmt(s.get("steps"))),
+        ("settled time", "never" if s.get("settled") is None else fmt(s["settled"], " s")),
+        ("edges", fmt(s.get("edges"))),
+        ("components", fmt(s.get("components"))),
+        ("violations", fmt(s.get("violations"))),
+        ("wall time", fmt(s.get("wall"), " s")),
     ]
+    for key, label, unit in (
+        ("steps_per_s", "steps/s", ""),
+        ("missed", "missed steps", ""),
+        ("dropped", "dropped agents", ""),
+        ("left", "agents lost", ""),
+        ("age_median_steps", "command age median", " steps"),
+        ("age_p99_steps", "command age p99", " steps"),
+    ):
+        if s.get(key) not in (None, []):
+            val = s[key]
+            rows.append((label, fmt(len(val) if isinstance(val, list) else val, unit)))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+# -- multi-process -----------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_port(endpoint: str, timeout: float, alive: Any) -> bool:
+    """Wait until tcp/HOST:PORT accepts connections (False on timeout or if not alive())."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and alive():
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex((host, int(port))) == 0:
+                return True
+        time.sleep(0.02)
+    return False
+
+
+def die_with_parent() -> None:
+    """In a child: get SIGKILL when the parent dies, so no process outlives spawn."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+class Spawner:
+    """Starts and supervises every process of one run."""
+
+    def __init__(self, args: argparse.Namespace, config: RunConfig, run_id: str) -> None:
+        self.args = args
+        self.config = config
+        self.run_id = run_id
+        self.keys = Keys(run_id)
+        self.children: dict[str, subprocess.Popen | int] = {}
+        self.stop = threading.Event()
+        self.end: dict[str, Any] | None = None
+        self.summary: dict[str, Any] | None = None
+        self.state: dict[str, Any] | None = None
+        self.got_end = threading.Event()
+        self.got_summary = threading.Event()
+        self.record_dir = Path(args.record_dir)
+        self.record_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = self.record_dir / f"{run_id}.log"
+        self.scen_flags = cli.flags(cli.overrides(args))
+        self.scen_flags = ["--scenario", args.scenario, *self.scen_flags]
+
+    def _signal(self, signum: int, _frame: Any) -> None:
+        self.stop.set()
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._signal)
+        self.log = open(self.log_path, "ab", buffering=0)  # noqa: SIM115
+        try:
+            return self._run()
+        finally:
+            self.shutdown()
+            self.log.close()
+
+    def _python(self, name: str, module: str, extra: list[str]) -> None:
+        cmd = [sys.executable, "-m", module, *extra]
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.children[name] = subprocess.Popen(
+            cmd,
+            stdout=self.log,
+            stderr=self.log,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            preexec_fn=die_with_parent,
+            cwd=os.getcwd(),
+        )
+
+    def _fork_agent(self, i: int, common: list[str]) -> None:
+        pid = os.fork()
+        if pid == 0:  # child: become agent i
+            code = 1
+            try:
+                die_with_parent()
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    signal.signal(sig, signal.SIG_DFL)
+                os.dup2(self.log.fileno(), 1)
+                os.dup2(self.log.fileno(), 2)
+                code = agent_process.main(["--id", str(i), *common])
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else 1
+                if not isinstance(e.code, int) and e.code is not None:
+                    print(e.code, file=sys.stderr)
+            except BaseException:
+                import traceback
+
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        self.children[f"agent {i}"] = pid
+
+    def _run(self) -> int:
+        args, cfg = self.args, self.config
+        transport: list[str] = []
+        if args.zenoh_config:
+            transport += ["--zenoh-config", args.zenoh_config]
+        if args.connect:
+            endpoint = args.connect
+        else:
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            self._python("router", "protocol.router", ["--listen", endpoint, *transport])
+            if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
+                print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
+                tail(self.log_path)
+                return 1
+        transport += ["--connect", endpoint]
+        common = ["--run-id", self.run_id, *transport, *self.scen_flags]
+        # agents first: forked from this process, before it opens any Zenoh session
+        if not args.no_agents:
+            for i in range(cfg.n):
+                self._fork_agent(i, common)
+        rec_path = self.record_dir / f"{self.run_id}.rrd"
+        if not args.no_record:
+            extra = ["--out", str(rec_path)] + (["--serve"] if args.serve else [])
+            self._python("recorder", "recorder", [*common, *extra])
+        wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
+        if args.realtime:
+            wflags.append("--realtime")
+        if not args.no_record:
+            wflags.append("--wait-recorder")
+        self._python("world", "world", [*common, *wflags])
+        print(
+            f"run {self.run_id}: {cfg.n} agent processes, router {endpoint}, log {self.log_path}",
+            file=sys.stderr,
+        )
+        import zenoh
+
+        conf = make_config("client", connect=[endpoint], config_file=args.zenoh_config)
+        with zenoh.open(conf) as session:
+            subs = [  # noqa: F841  (declarations live while referenced)
+                session.declare_subscriber(self.keys.state, self.on_state),
+                session.declare_subscriber(self.keys.end, self.on_end),
+                session.declare_subscriber(self.keys.summary, self.on_summary),
+            ]
+            code = self.supervise()
+        if self.end is None:
+            return code or 1
+        s = dict(self.end.get("stats", {}))
+        s.update(run=self.run_id, scenario=cfg.name, agents=cfg.n)
+        if self.summary is not None:
+            for key in ("violations", "settled", "edges", "components"):
+                if key in self.summary:
+                    s[key] = self.summary[key]
+        else:
+            s["violations"] = None
+        print(table(s))
+        if self.summary is not None and self.summary.get("path"):
+            print(f"recording: {self.summary['path']}")
+        return code
+
+    # -- supervision ---------------------------------------------------------------------
+    def on_state(self, sample: Any) -> None:
+        with contextlib.suppress(m.ProtocolError):
+            self.state = m.decode_state(sample.payload.to_bytes(), self.config.dim)
+
+    def on_end(self, sample: Any) -> None:
+        with contextlib.suppress(m.ProtocolError):
+            self.end = m.decode_lifecycle(sample.payload.to_bytes())
+            self.got_end.set()
+
+    def on_summary(self, sample: Any) -> None:
+        with contextlib.suppress(m.ProtocolError):
+            self.summary = m.decode_summary(sample.payload.to_bytes())
+            self.got_summary.set()
+
+    def alive(self, name: str) -> bool:
+        child = self.children.get(name)
+        if child is None:
+            return False
+        if isinstance(child, int):
+            try:
+                pid, _ = os.waitpid(child, os.WNOHANG)
+            except ChildProcessError:
+                return False
+            return pid == 0
+        return child.poll() is None
+
+    def supervise(self) -> int:
+        """Show progress until the run ends, then wait for the summary; returns exit code."""
+        cfg = self.config
+        bar = Progress(cfg.steps, cfg.world.ts, enabled=not self.args.quiet)
+        while not self.stop.is_set():
+            if self.got_end.wait(0.1):
+                break
+            bar.update(self.state)
+            if not self.alive("world"):
+                self.got_end.wait(1.0)  # the end message may still be in flight
+                if self.end is None:
+                    bar.close()
+                    print(f"spawn: the world exited early; see {self.log_path}", file=sys.stderr)
+                    tail(self.log_path)
+                    return 1
+                break
+        bar.update(self.state)
+        bar.close()
+        if self.stop.is_set():
+            print("spawn: interrupted, stopping every process", file=sys.stderr)
+            self.got_end.wait(1.0)
+            return 130
+        if not self.args.no_record:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and not self.got_summary.wait(0.2):
+                if self.stop.is_set() or not self.alive("recorder"):
+                    self.got_summary.wait(0.5)
+                    break
+        reason = (self.end or {}).get("reason")
+        return 0 if reason == "done" else 1
+
+    def shutdown(self) -> None:
+        """SIGTERM every child still running, SIGKILL after STOP_GRACE; reap them all."""
+        order = [n for n in self.children if n.startswith("agent")] + ["recorder", "world"]
+        order = [n for n in order if n in self.children] + (
+            ["router"] if "router" in self.children else []
+        )
+        # agents and world exit by themselves at the end of the run: give them a moment
+        deadline = time.monotonic() + (0.0 if self.stop.is_set() else 1.0)
+        while time.monotonic() < deadline and any(self.alive(n) for n in order[:-1]):
+            self.stop.wait(0.05)
+        for name in order:
+            if self.alive(name):
+                self._kill(name, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE
+        while time.monotonic() < deadline and any(self.alive(n) for n in order):
+            time.sleep(0.02)
+        for name in order:
+            if self.alive(name):
+                self._kill(name, signal.SIGKILL)
+        for name in order:
+            child = self.children[name]
+            with contextlib.suppress(ChildProcessError):
+                if isinstance(child, int):
+                    os.waitpid(child, 0)
+                else:
+                    child.wait()
+
+    def _kill(self, name: str, sig: int) -> None:
+        child = self.children[name]
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(child if isinstance(child, int) else child.pid, sig)
+
+
+class Progress:
+    """One status line on stderr: sim time, steps/s, edges, components."""
+
+    def __init__(self, steps: int, ts: float, enabled: bool = True) -> None:
+        self.steps, self.ts = steps, ts
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.monotonic()
+        self.last_print = 0.0
+        self.last_decile = -1
+
+    def update(self, state: dict[str, Any] | None) -> None:
+        if not self.enabled or state is None:
+            return
+        k = state["step"]
+        now = time.monotonic()
+        frac = k / self.steps if self.steps else 1.0
+        rate = k / (now - self.t0) if now > self.t0 else 0.0
+        st = state.get("stats", {})
+        width = 24
+        bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
+        line = (
+            f"[{bar}] t={k * self.ts:6.2f}/{self.steps * self.ts:.2f} s  "
+            f"{rate:6.0f} steps/s  edges {st.get('edges', '?'):>3}  "
+            f"components {st.get('components', '?')}"
+        )
+        if self.tty:
+            if now - self.last_print > 0.1:
+                print("\r" + line, end="", file=sys.stderr, flush=True)
+                self.last_print = now
+        elif int(frac * 10) > self.last_decile:
+            self.last_decile = int(frac * 10)
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            print(file=sys.stderr)
+
+
+def tail(path: Path, lines: int = 15) -> None:
+    try:
+        text = path.read_text(errors="replace").splitlines()[-lines:]
+    except OSError:
+        return
+    for line in text:
+        print(f"  {line}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from protocol.config import AgentParams, WorldParams, field_docs
+from protocol.config import AgentParams, ConfigError, WorldParams, field_docs
 from world import scenario
 
 
@@ -40,6 +40,9 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
             metavar="V",
             help=f"{doc} [{symbol}, {unit}; default {_fmt(default)}]".replace("%", "%%"),
         )
+    from agent import adversary
+
+    adversary.add_cli_args(parser)
     w = parser.add_argument_group("world parameters")
     for name, symbol, unit, default, doc in field_docs(WorldParams):
         if name == "dim":
@@ -67,6 +70,41 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
     for key, val in vars(args).items():
         if key.startswith("p_") and val is not None:
             out[key[2:]] = val
+    from agent import adversary
+
+    kind = getattr(args, "adversary_kind", None) or "close"
+    count = getattr(args, "adversaries", 0) or 0
+    bad = adversary.unused_flags([kind] if count else [], args)
+    if bad:
+        why = f"kind {kind}" if count else "no --adversaries"
+        raise ConfigError(f"{', '.join(bad)} do(es) not apply with {why}")
+    if count:
+        out["adversaries"] = {
+            "count": count,
+            "kind": kind,
+            **adversary.params_from_args(kind, args),
+        }
+    return out
+
+
+def flags(values: dict[str, Any]) -> list[str]:
+    """Command-line flags that reproduce ``overrides()`` (to pass a scenario to a process)."""
+    out: list[str] = []
+    for key, val in values.items():
+        if key == "adversaries":
+            from agent.adversary import kind_flags
+
+            table = dict(val)
+            out += ["--adversaries", str(table.pop("count")), "--adversary-kind", table.pop("kind")]
+            names = {
+                name: fl for fl, (_, _, uses) in kind_flags().items() for _, name, _, _ in uses
+            }
+            for name, v in table.items():
+                out += [names[name], repr(float(v))]
+        elif isinstance(val, tuple | list):
+            out += [flag(key), ",".join(repr(float(c)) for c in val)]
+        else:
+            out += [flag(key), str(val)]
     return out
 
 

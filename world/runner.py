@@ -59,8 +59,10 @@ def make_world(config: RunConfig) -> World:
 
 
 def make_agents(config: RunConfig) -> list[Agent]:
-    """One :class:`Agent` per agent of the run, ids 0..n-1."""
-    return [Agent(i, a, config.world.ts) for i, a in enumerate(config.agents)]
+    """One law per agent of the run, ids 0..n-1: honest, or the adversary its role names."""
+    from agent.adversary import make_agent
+
+    return [make_agent(i, config) for i in range(config.n)]
 
 
 def memory(agents: list[Agent], n: int) -> tuple[np.ndarray, np.ndarray]:

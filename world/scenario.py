@@ -48,6 +48,7 @@ class Scenario:
     agent: dict[str, Any] = field(default_factory=dict)
     world: dict[str, Any] = field(default_factory=dict)
     draw: dict[str, dict[str, Any]] = field(default_factory=dict)
+    adversaries: dict[str, Any] = field(default_factory=dict)  # see agent/adversary.py
 
 
 def available() -> list[str]:
@@ -73,7 +74,7 @@ def load(name_or_path: str) -> Scenario:
 
 def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     """Build a Scenario from a parsed TOML map, refusing unknown keys."""
-    known = set(TOP_FIELDS) | {"name", "agent", "world", "draw"}
+    known = set(TOP_FIELDS) | {"name", "agent", "world", "draw", "adversaries"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
@@ -101,6 +102,7 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         agent=dict(data.get("agent", {})),
         world=dict(data.get("world", {})),
         draw=dict(data.get("draw", {})),
+        adversaries=dict(data.get("adversaries", {})),
     )
     return override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
 
@@ -110,7 +112,13 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
 
     An agent parameter given here is the same for every agent and replaces its draw.
     """
-    sc = replace(sc, agent=dict(sc.agent), world=dict(sc.world), draw=dict(sc.draw))
+    sc = replace(
+        sc,
+        agent=dict(sc.agent),
+        world=dict(sc.world),
+        draw=dict(sc.draw),
+        adversaries=dict(sc.adversaries),
+    )
     for key, val in values.items():
         if val is None:
             continue
@@ -132,6 +140,8 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
             sc.draw.pop(key, None)
         elif key in WORLD_FIELDS:
             sc.world[key] = val
+        elif key == "adversaries":
+            sc.adversaries = dict(val)
         else:
             raise ConfigError(f"scenario: unknown field {key!r}")
     return sc
@@ -221,4 +231,9 @@ def resolve(sc: Scenario) -> RunConfig:
         v0=tuple((0.0,) * sc.dim for _ in range(sc.n)),
     )
     run.validate()
+    if sc.adversaries:
+        from agent.adversary import from_scenario_table
+
+        run = from_scenario_table(run, sc.adversaries)
+        run.validate()
     return run

@@ -1,0 +1,284 @@
+"""The recorder process: ``python -m recorder --run-id R [scenario flags] [--out F.rrd]``.
+
+Subscribes to everything of its run, assembles each step from the world's true state and the
+agents' telemetry, computes the metrics with :mod:`world.metrics` (the module the in-process
+runner uses) and writes them with :class:`recorder.rrd.RunRecorder`.  At the end of the run it
+publishes a summary (for ``tools/spawn.py``) and closes the file cleanly; SIGTERM does too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import messages as m
+from protocol.config import ConfigError
+from protocol.keys import Keys
+from protocol.transport import (
+    Stopper,
+    add_transport_args,
+    config_from_args,
+    open_session,
+    setup_logging,
+)
+from world import cli, scenario
+from world.metrics import METRIC_NAMES, settled_time, step_metrics
+from world.physics import sense
+
+LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m recorder", description=__doc__)
+    p.add_argument("--run-id", required=True, help="run to record (keys flock/<run-id>/...)")
+    p.add_argument("--record-dir", default="runs", help="directory of recordings (default runs)")
+    p.add_argument("--out", help="recording path (default <record-dir>/<run-id>.rrd)")
+    p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
+    p.add_argument("--grpc-port", type=int, default=9876, help="port of the live stream")
+    p.add_argument(
+        "--world-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to wait for a vanished world before closing (default %(default)s)",
+    )
+    p.add_argument("--log-level", default="INFO")
+    add_transport_args(p)
+    cli.add_scenario_args(p)
+    return p.parse_args(argv)
+
+
+class RecorderProcess:
+    """The recorder on the wire."""
+
+    def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
+        self.args = args
+        self.log = log
+        self.sc = cli.scenario_from_args(args)
+        self.config = scenario.resolve(self.sc)
+        self.dim = self.config.dim
+        self.keys = Keys(args.run_id)
+        self.path = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
+        self.stop = Stopper()
+        self.rejects = m.RejectLog(log)
+        self.inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self.states: dict[int, dict[str, Any]] = {}
+        self.tel: dict[int, dict[int, dict[str, Any]]] = {}
+        self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
+        self.next_k = 0
+        self.series: list[tuple[float, ...]] = []
+        self.t: list[float] = []
+        self.counts = {"beacons": 0, "commands": 0, "telemetry_missing": 0}
+        self.end: dict[str, Any] | None = None
+        self.world_gone_at: float | None = None
+        self.telemetry_params: dict[int, dict[str, Any]] = {}
+
+    # -- callbacks: decode and queue; the main thread does the work ----------------------
+    def on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put(("state", m.decode_state(sample.payload.to_bytes(), self.dim)))
+        except m.ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), str(e))
+
+    def on_telemetry(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = m.decode_telemetry(sample.payload.to_bytes(), Keys.last_id(sample.key_expr))
+            self.inbox.put(("telemetry", msg))
+        except m.ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), str(e))
+
+    def on_lifecycle(self, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put(("lifecycle", m.decode_lifecycle(sample.payload.to_bytes())))
+        except m.ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), str(e))
+
+    def on_beacon(self, _sample: zenoh.Sample) -> None:
+        self.counts["beacons"] += 1
+
+    def on_command(self, _sample: zenoh.Sample) -> None:
+        self.counts["commands"] += 1
+
+    def on_world(self, sample: zenoh.Sample) -> None:
+        self.world_gone_at = None if sample.kind == zenoh.SampleKind.PUT else time.monotonic()
+
+    # -- assembling steps -----------------------------------------------------------------
+    def handle(self, kind: str, msg: dict[str, Any]) -> None:
+        if kind == "state":
+            self.states[msg["step"]] = msg
+        elif kind == "telemetry":
+            self.tel.setdefault(msg["step"], {})[msg["id"]] = msg
+            if "params" in msg:
+                self.telemetry_params[msg["id"]] = msg["params"]
+        elif kind == "lifecycle":
+            if msg["type"] == "start":
+                self.log.info("run %s started (%s)", self.keys.run_id, msg.get("mode"))
+            else:
+                self.end = msg
+
+    def ready(self, k: int, final: bool) -> bool:
+        """Step k can be written: its telemetry is complete, LAG later steps exist, or final."""
+        st = self.states.get(k)
+        if st is None:
+            return False
+        if final or (k + LAG) in self.states:
+            return True
+        prev = self.states.get(k - 1)
+        want = set(st["ids"]) & set(prev["ids"]) if prev is not None else set()
+        return want <= set(self.tel.get(k, {}))
+
+    def write_ready(self, final: bool = False) -> None:
+        while self.ready(self.next_k, final):
+            self.write(self.next_k)
+            self.states.pop(self.next_k - LAG - 1, None)
+            self.next_k += 1
+
+    def write(self, k: int) -> None:
+        st = self.states[k]
+        ids = st["ids"]
+        tel = self.tel.pop(k, {})
+        prev = self.states.get(k - 1)
+        for i, msg in tel.items():
+            self.memory[i] = (msg["nb"], msg["d"], msg["dhat"])
+        if prev is not None:
+            missing = (set(ids) & set(prev["ids"])) - set(tel)
+            self.counts["telemetry_missing"] += len(missing)
+        n = len(ids)
+        index = {j: a for a, j in enumerate(ids)}
+        d = np.full((n, n), np.nan)
+        dh = np.full((n, n), np.nan)
+        for a, i in enumerate(ids):
+            mem = self.memory.get(i)
+            if mem is None:
+                continue
+            for j, dj, hj in zip(*mem, strict=True):
+                b = index.get(j)
+                if b is not None:
+                    d[a, b] = dj
+                    dh[a, b] = hj
+        x = np.array(st["x"], dtype=float).reshape(n, self.dim)
+        v = np.array(st["vel"], dtype=float).reshape(n, self.dim)
+        pins = np.array([i in set(st["pins"]) for i in ids], dtype=bool)
+        params = [scenario.params_for(self.sc, self.config, i) for i in ids]
+        r = np.array([p.r for p in params])
+        s, dist = sense(x, r)
+        d_min = np.array([p.d_min for p in params])
+        d_max = np.array([p.d_max for p in params])
+        x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
+        met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, x_r).as_tuple()
+        self.series.append(met)
+        self.t.append(float(st["t"]))
+        if self.rec is not None:
+            self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met)
+
+    # -- main -----------------------------------------------------------------------------
+    def run(self) -> int:
+        session = open_session(config_from_args(self.args), "recorder")
+        try:
+            return self._run(session)
+        finally:
+            session.close()
+
+    def _open_recording(self) -> None:
+        self.rec = None
+        try:
+            from recorder.rrd import RunRecorder
+        except ImportError as e:  # the Rerun SDK is a dependency; say so if it is broken
+            self.log.error("no recording: %s", e)
+            return
+        self.rec = RunRecorder(
+            self.config,
+            self.path,
+            run_id=self.keys.run_id,
+            serve=self.args.serve,
+            grpc_port=self.args.grpc_port,
+        )
+        if self.args.serve:
+            self.log.info("live stream at %s", self.rec.url)
+
+    def _run(self, session: zenoh.Session) -> int:
+        keys = self.keys
+        self._open_recording()
+        live = session.liveliness()
+        root = keys.root
+        self._keep = [
+            session.declare_subscriber(keys.state, self.on_state),
+            session.declare_subscriber(keys.telemetry_all, self.on_telemetry),
+            session.declare_subscriber(keys.lifecycle_all, self.on_lifecycle),
+            session.declare_subscriber(f"{root}/beacon/*", self.on_beacon),
+            session.declare_subscriber(keys.command_all, self.on_command),
+            live.declare_subscriber(keys.world_presence, self.on_world, history=True),
+        ]
+        self._keep.append(live.declare_token(keys.recorder_presence))
+        self.log.info("recording run %s to %s", keys.run_id, self.path)
+        reason = "interrupted"
+        end_deadline: float | None = None
+        while not self.stop.is_set():
+            try:
+                kind, msg = self.inbox.get(timeout=0.2)
+                self.handle(kind, msg)
+                while True:
+                    kind, msg = self.inbox.get_nowait()
+                    self.handle(kind, msg)
+            except queue.Empty:
+                pass
+            self.write_ready()
+            if self.end is not None:
+                if end_deadline is None:
+                    end_deadline = time.monotonic() + 2.0
+                last = self.end["step"]
+                if self.next_k > last or time.monotonic() > end_deadline:
+                    reason = "done"
+                    break
+            gone = self.world_gone_at
+            if gone is not None and time.monotonic() - gone > self.args.world_timeout:
+                self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
+                reason = "world vanished"
+                break
+        self.write_ready(final=True)
+        summary = self.summary(reason)
+        if self.rec is not None:
+            self.rec.close()
+        session.put(keys.summary, m.summary(summary))
+        self.log.info("wrote %d steps to %s (%s)", len(self.series), self.path, reason)
+        return 0
+
+    def summary(self, reason: str) -> dict[str, Any]:
+        arr = np.array(self.series) if self.series else np.zeros((0, len(METRIC_NAMES)))
+
+        def col(name: str) -> np.ndarray:
+            return arr[:, METRIC_NAMES.index(name)]
+
+        out: dict[str, Any] = {
+            "reason": reason,
+            "steps": len(self.series) - 1,
+            "path": str(self.path) if self.rec is not None else None,
+            "rejected": self.rejects.count,
+            **self.counts,
+        }
+        if len(self.series):
+            out["settled"] = settled_time(np.array(self.t), col("max_speed"), col("components"))
+            for name in ("edges", "components", "violations", "edge_mean", "sep_error"):
+                val = float(col(name)[-1])
+                out[name] = None if np.isnan(val) else val
+            out["violations_max"] = float(col("violations").max())
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    log = setup_logging("recorder", args.log_level)
+    try:
+        proc = RecorderProcess(args, log)
+    except (ConfigError, ValueError) as e:
+        print(f"recorder: {e}", file=sys.stderr)
+        return 2
+    proc.stop.install()
+    return proc.run()
