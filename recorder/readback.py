@@ -1,0 +1,289 @@
+"""Read a recording written by :class:`recorder.rrd.RunRecorder` back through the Rerun SDK.
+
+:func:`load` returns a :class:`Recording`: the run's configuration (from the recording's
+properties), the exact float64 state of every recorded step (from ``/state``) and the metrics
+(from ``/metrics/*``).  It uses the SDK's chunk reader (``rerun.chunk.RrdReader``), the reading
+API of rerun-sdk 0.41 (the older ``rr.dataframe`` module is gone, and the catalog/DataFusion
+reader needs the extra ``datafusion`` package).
+
+A file cut short (a recorder killed with kill -9, a copy interrupted) makes the SDK refuse the
+whole file ("Message payload ... exceeds file size").  :func:`load` then reads the longest
+prefix made of complete frames (found by walking the RRD frame headers: a 12-byte stream
+header, then frames of ``kind: u64, length: u64, payload``), so the data up to the recorder's
+last flush still loads; :attr:`Recording.truncated` says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.config import ConfigError, RunConfig
+from world.metrics import METRIC_NAMES
+
+os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd)
+
+from rerun.chunk import RrdReader  # noqa: E402
+
+STREAM_HEADER = 12  # "RRF2", version, options
+FRAME_HEADER = 16  # kind: u64, payload length: u64 (little endian)
+
+
+class RecordingError(Exception):
+    """The file is not a readable recording of a run; the message names the problem."""
+
+
+@dataclass
+class Recording:
+    """A run as read back from its recording, steps in ascending k.
+
+    ``x``, ``v`` (K, N, dim), ``pins`` (K, N), ``d``, ``dhat`` (K, N, N) are indexed by agent id
+    (N = max(n, largest id + 1)); NaN (False for pins) where an agent was not live.
+    """
+
+    path: Path
+    run_id: str
+    config: RunConfig
+    properties: dict[str, Any]
+    k: np.ndarray
+    t: np.ndarray
+    ids: list[np.ndarray]
+    x: np.ndarray
+    v: np.ndarray
+    pins: np.ndarray
+    d: np.ndarray
+    dhat: np.ndarray
+    metrics: np.ndarray  # (K, len(METRIC_NAMES)), NaN where not recorded
+    truncated: bool = False
+    complete_bytes: int = 0
+    file_bytes: int = 0
+    agent_params: dict[str, list[Any]] = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        """Number of recorded steps (rows k = 0..K-1 when complete)."""
+        return len(self.k)
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def roles(self) -> list[str]:
+        """Per agent slot: ``honest``, an adversary kind, or ``unknown`` beyond the config."""
+        return [self.config.role(i) if i < self.config.n else "unknown" for i in range(self.n)]
+
+    def metric(self, name: str) -> np.ndarray:
+        return self.metrics[:, METRIC_NAMES.index(name)]
+
+
+def load(path: str | Path) -> Recording:
+    """Read the recording at ``path``; raises :class:`RecordingError` naming the problem."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"{path}: no such file")
+    if not path.is_file():
+        raise RecordingError(f"{path}: not a file")
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(4)
+    if size == 0:
+        raise RecordingError(f"{path}: empty file")
+    if head != b"RRF2":
+        raise RecordingError(f"{path}: not a Rerun recording (no RRF2 header)")
+    truncated = False
+    complete = size
+    try:
+        chunks = _read_chunks(path)
+    except RuntimeError as e:
+        complete = complete_prefix(path)
+        if complete >= size:
+            raise RecordingError(f"{path}: unreadable recording: {_short(e)}") from None
+        if complete <= STREAM_HEADER:
+            raise RecordingError(
+                f"{path}: truncated ({size} bytes) before its first complete frame"
+            ) from None
+        truncated = True
+        with tempfile.TemporaryDirectory() as tmp:
+            cut = Path(tmp) / "prefix.rrd"
+            with path.open("rb") as src, cut.open("wb") as dst:
+                dst.write(src.read(complete))
+            try:
+                chunks = _read_chunks(cut)
+            except RuntimeError as e2:
+                raise RecordingError(
+                    f"{path}: truncated at byte {size} and unreadable: {_short(e2)}"
+                ) from None
+    try:
+        rec = _assemble(path, chunks)
+    except RecordingError as e:
+        if truncated or not _has_footer(path):
+            raise RecordingError(
+                f"{e} (the file is truncated: cut before the first flush)"
+            ) from None
+        raise
+    rec.truncated = truncated
+    rec.complete_bytes = complete
+    rec.file_bytes = size
+    return rec
+
+
+def complete_prefix(path: str | Path) -> int:
+    """Length in bytes of the longest prefix of ``path`` made of complete RRD frames."""
+    data = Path(path).read_bytes()
+    if len(data) < STREAM_HEADER or data[:4] != b"RRF2":
+        return 0
+    off = STREAM_HEADER
+    while off + FRAME_HEADER <= len(data):
+        kind, length = struct.unpack_from("<QQ", data, off)
+        end = off + FRAME_HEADER + length
+        if end > len(data):
+            break
+        off = end
+        if kind == 0:  # end of stream (footer follows)
+            return len(data)
+    return off
+
+
+def _has_footer(path: Path) -> bool:
+    return complete_prefix(path) == path.stat().st_size and _ends_with_end_frame(path)
+
+
+def _ends_with_end_frame(path: Path) -> bool:
+    data = path.read_bytes()
+    off = STREAM_HEADER
+    while off + FRAME_HEADER <= len(data):
+        kind, length = struct.unpack_from("<QQ", data, off)
+        if kind == 0:
+            return True
+        off += FRAME_HEADER + length
+    return False
+
+
+def _short(e: Exception) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def _read_chunks(path: Path) -> list[tuple[str, Any]]:
+    """(entity path, record batch) of every chunk of the first recording store."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "RRD file has no footer" for a killed recorder
+        reader = RrdReader(path)
+        if not reader.recordings():
+            raise RecordingError(f"{path}: contains no recording")
+        return [(ch.entity_path, ch.to_record_batch()) for ch in reader.stream()]
+
+
+def _column_rows(batch: Any, name: str) -> list[tuple[int, Any]] | None:
+    """(step, values) for every row of ``batch`` where component ``name`` is set."""
+    if name not in batch.schema.names or "step" not in batch.schema.names:
+        return None
+    steps = batch.column("step").to_numpy(zero_copy_only=False)
+    col = batch.column(name)
+    offsets = col.offsets.to_numpy()
+    values = col.values
+    valid = col.is_valid().to_numpy(zero_copy_only=False)
+    flat = values.to_numpy(zero_copy_only=False)
+    return [
+        (int(steps[r]), flat[offsets[r] : offsets[r + 1]]) for r in range(len(steps)) if valid[r]
+    ]
+
+
+def _static_values(batches: list[Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for b in batches:
+        for name in b.schema.names:
+            if name.startswith("rerun."):
+                continue
+            val = b.column(name)[0].as_py()
+            if val is not None:
+                out[name] = val
+    return out
+
+
+def _assemble(path: Path, chunks: list[tuple[str, Any]]) -> Recording:
+    by_entity: dict[str, list[Any]] = {}
+    for ent, batch in chunks:
+        by_entity.setdefault(ent, []).append(batch)
+    props = _static_values(by_entity.get("/__properties/run", []))
+    if "config" not in props:
+        raise RecordingError(
+            f"{path}: not a recording of this project (no run configuration in its properties)"
+        )
+    scalar = {k: v[0] if isinstance(v, list) and len(v) == 1 else v for k, v in props.items()}
+    try:
+        config = RunConfig.from_dict(json.loads(scalar["config"]))
+    except (json.JSONDecodeError, ConfigError, TypeError) as e:
+        raise RecordingError(f"{path}: its run configuration does not parse: {e}") from None
+    agent_params = _static_values(by_entity.get("/__properties/agents", []))
+
+    state: dict[str, dict[int, np.ndarray]] = {}
+    t_by_k: dict[int, float] = {}
+    for batch in by_entity.get("/state", []):
+        if "time" in batch.schema.names:
+            ks = batch.column("step").to_numpy(zero_copy_only=False)
+            tt = batch.column("time").cast("int64").to_numpy(zero_copy_only=False)
+            for k, tn in zip(ks.tolist(), tt.tolist(), strict=True):
+                t_by_k[k] = tn * 1e-9
+        for name in ("ids", "pins", "x", "v", "d", "dhat"):
+            rows = _column_rows(batch, name)
+            if rows:
+                state.setdefault(name, {}).update(rows)
+    if not state.get("ids"):
+        raise RecordingError(f"{path}: the recording has no steps")
+    ks = sorted(k for k in state["ids"] if all(k in state.get(c, {}) for c in ("x", "v", "pins")))
+    if not ks:
+        raise RecordingError(f"{path}: the recording has no complete step")
+    dim = config.dim
+    ids = [np.asarray(state["ids"][k], dtype=np.int64) for k in ks]
+    nmax = max([config.n] + [int(i.max()) + 1 for i in ids if i.size])
+    K = len(ks)
+    x = np.full((K, nmax, dim), math.nan)
+    v = np.full((K, nmax, dim), math.nan)
+    pins = np.zeros((K, nmax), dtype=bool)
+    d = np.full((K, nmax, nmax), math.nan)
+    dhat = np.full((K, nmax, nmax), math.nan)
+    for a, (k, g) in enumerate(zip(ks, ids, strict=True)):
+        m = len(g)
+        x[a, g] = np.asarray(state["x"][k], dtype=float).reshape(m, dim)
+        v[a, g] = np.asarray(state["v"][k], dtype=float).reshape(m, dim)
+        pins[a, g] = np.asarray(state["pins"][k], dtype=bool)
+        if k in state.get("d", {}):
+            d[a][np.ix_(g, g)] = np.asarray(state["d"][k], dtype=float).reshape(m, m)
+        if k in state.get("dhat", {}):
+            dhat[a][np.ix_(g, g)] = np.asarray(state["dhat"][k], dtype=float).reshape(m, m)
+    k_arr = np.asarray(ks, dtype=np.int64)
+    ts = config.world.ts
+    t = np.array([t_by_k.get(k, k * ts) for k in ks])
+    metrics = np.full((K, len(METRIC_NAMES)), math.nan)
+    pos = {k: a for a, k in enumerate(ks)}
+    for c, name in enumerate(METRIC_NAMES):
+        for batch in by_entity.get(f"/metrics/{name}", []):
+            for k, vals in _column_rows(batch, "Scalars:scalars") or []:
+                if k in pos and len(vals):
+                    metrics[pos[k], c] = float(vals[0])
+    return Recording(
+        path=path,
+        run_id=str(scalar.get("run_id", "")),
+        config=config,
+        properties=scalar,
+        k=k_arr,
+        t=t,
+        ids=ids,
+        x=x,
+        v=v,
+        pins=pins,
+        d=d,
+        dhat=dhat,
+        metrics=metrics,
+        agent_params=agent_params,
+    )

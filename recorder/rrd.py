@@ -1,0 +1,687 @@
+"""Write one run as one self-contained Rerun recording (``runs/<run_id>.rrd``).
+
+:class:`RunRecorder` is transport-independent: the recorder process feeds it from Zenoh
+messages, the in-process runner through :meth:`RunRecorder.on_step`.  It computes the sensing
+graph with :func:`world.physics.sense` and the metrics with :func:`world.metrics.step_metrics`
+(the one definition of the metrics), and logs every quantity of a step as ONE entity for all
+agents together.
+
+Layout of a recording (timelines ``step`` = k, sequence, and ``time`` = k t_s, duration):
+
+==========================  ========================================================
+entity                      content
+==========================  ========================================================
+``/__properties/run``       run id, scenario, seed, n, dim, steps, t_s, roles, config
+                            (``RunConfig.to_dict()`` as JSON), software versions
+``/__properties/agents``    every agent's parameters, one list per parameter
+``/state``                  the raw state, float64, exact: ``ids``, ``x`` and ``v``
+                            (m * dim, row-major), ``pins`` (m), ``d`` and ``dhat``
+                            (m * m, row-major; NaN where never seen)
+``/metrics/<name>``         one ``Scalars`` per name of ``world.metrics.METRIC_NAMES``
+``/agents/d``               every agent's d_ij, one series per ordered pair of slots
+``/world/agents``           positions, coloured by role, labelled by id, larger when pinned
+``/world/pins``             a ring under every pinned agent
+``/world/edges``            the sensing graph (edges {i, j}: i senses j and j senses i)
+``/world/trails``           the last few seconds of every agent's path
+``/world/target``           x_r (static)
+``/separation/error``       heatmap of |e_ij| = |dhat_ji - d_ij| (pairs x time bins)
+==========================  ========================================================
+
+Flushing: the rows of a step are buffered in Python and sent with ``send_columns`` every
+``flush_steps`` steps or ``flush_seconds`` of wall time, whichever comes first, then the
+stream is flushed to the file.  Rerun writes its footer only on a clean :meth:`close`; after a
+kill -9 the file ends without a footer (possibly in the middle of a frame), and
+:func:`recorder.readback.load` still reads it up to the last complete frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from collections import deque
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from protocol.config import AgentParams, RunConfig, with_dim
+from world.metrics import METRIC_NAMES, step_metrics
+from world.physics import graph, sense
+
+# Rerun's viewer sends anonymous usage data unless `CI` is set (re_analytics); tools and tests
+# that use this module never want that.  Set before rerun is imported.
+os.environ.setdefault("CI", "1")
+
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+APPLICATION_ID = "disagree"
+RECORD_DIR = Path("runs")
+FORMAT_VERSION = 1  # layout of the entities above; readers check it
+
+ROLE_COLORS: dict[str, tuple[int, int, int]] = {
+    "honest": (31, 119, 180),  # blue
+    "close": (214, 39, 40),  # red
+    "far": (255, 127, 14),  # orange
+    "drift": (148, 103, 189),  # purple
+    "erratic": (44, 160, 44),  # green
+}
+OTHER_ROLE_COLOR = (127, 127, 127)
+METRIC_COLORS: dict[str, tuple[int, int, int]] = {
+    "edges": (31, 119, 180),
+    "components": (214, 39, 40),
+    "pins": (255, 127, 14),
+    "edge_mean": (44, 160, 44),
+    "edge_min": (152, 223, 138),
+    "edge_max": (152, 223, 138),
+    "pair_mean": (127, 127, 127),
+    "violations": (31, 119, 180),
+    "sep_error": (148, 103, 189),
+    "max_speed": (140, 86, 75),
+    "centroid_dist": (23, 190, 207),
+}
+AGENT_RADIUS = 0.35  # m, drawn size of an agent
+PIN_RADIUS = 0.7  # m, drawn size of the ring under a pinned agent
+HEATMAP_COLUMNS = 600  # time bins of the separation-error heatmap
+
+
+def role_color(role: str) -> tuple[int, int, int]:
+    """Colour of an agent's role in the viewer and in the review figures."""
+    return ROLE_COLORS.get(role, OTHER_ROLE_COLOR)
+
+
+def new_run_id(config: RunConfig) -> str:
+    """A run id that sorts by start time: ``<scenario>-s<seed>-<UTC timestamp>``."""
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+    return f"{config.name}-s{config.seed}-{stamp}"
+
+
+def default_path(run_id: str, record_dir: str | Path = RECORD_DIR) -> Path:
+    """Where the recording of ``run_id`` goes: ``<record_dir>/<run_id>.rrd``."""
+    return Path(record_dir) / f"{run_id}.rrd"
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of this project (and its git commit when known), Rerun and Python."""
+    try:
+        own = metadata.version("disagree")
+    except metadata.PackageNotFoundError:
+        own = "unknown"
+    out = {"disagree": own, "rerun": rr.__version__, "python": platform.python_version()}
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        ).stdout.strip()
+        if commit:
+            out["git"] = commit
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
+def blueprint(dim: int = 2) -> rrb.Blueprint:
+    """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap."""
+    flock_view = rrb.Spatial3DView if dim == 3 else rrb.Spatial2DView
+    series = rrb.TimeSeriesView
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                flock_view(name="flock", origin="/world", contents="/world/**"),
+                rrb.TensorView(
+                    name="separation error |e_ij| (pairs x time)",
+                    origin="/separation/error",
+                    scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
+                ),
+                row_shares=[3, 2],
+            ),
+            rrb.Vertical(
+                series(
+                    name="connectivity: edges, components, pins",
+                    contents=["/metrics/edges", "/metrics/components", "/metrics/pins"],
+                ),
+                series(
+                    name="edge length: mean, min, max; all-pairs mean (m)",
+                    contents=[
+                        "/metrics/edge_mean",
+                        "/metrics/edge_min",
+                        "/metrics/edge_max",
+                        "/metrics/pair_mean",
+                    ],
+                ),
+                rrb.Tabs(
+                    series(name="violations", contents=["/metrics/violations"]),
+                    series(name="max speed (m/s)", contents=["/metrics/max_speed"]),
+                    series(name="separation error (m)", contents=["/metrics/sep_error"]),
+                    series(name="centroid to x_r (m)", contents=["/metrics/centroid_dist"]),
+                ),
+                series(name="d_ij per agent (m)", contents=["/agents/d"]),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(state="expanded"),
+        collapse_panels=False,
+    )
+
+
+class RunRecorder:
+    """Writes one run to a Rerun recording; feed it one step at a time.
+
+    ``config`` is the resolved run (its scenario, seed, every agent's parameters and roles go
+    into the recording's properties); ``path`` defaults to ``runs/<run_id>.rrd``; ``serve``
+    also serves the stream over gRPC for a live viewer (``rerun --connect <url>``, see
+    :attr:`url`) while writing the file.  Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        config: RunConfig,
+        path: str | Path | None = None,
+        *,
+        run_id: str | None = None,
+        serve: bool = False,
+        grpc_port: int = 9876,
+        flush_steps: int = 1000,
+        flush_seconds: float = 1.0,
+        trail_seconds: float = 2.0,
+        trail_stride: int = 5,
+        heatmap_steps: int = 250,
+    ) -> None:
+        self.config = config
+        self.run_id = run_id or new_run_id(config)
+        self.path = Path(path) if path is not None else default_path(self.run_id)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.flush_steps = max(1, int(flush_steps))
+        self.flush_seconds = float(flush_seconds)
+        self.trail_stride = max(1, int(trail_stride))
+        self.heatmap_steps = max(1, int(heatmap_steps))
+        self.dim = config.dim
+        self.ts = config.world.ts
+        self.url: str | None = None
+        self.steps_logged = 0
+        self._closed = False
+        self._last_flush = time.monotonic()
+        self._buf: list[_Row] = []
+        self._prev_ids: tuple[int, ...] | None = None
+        self._prev_pins: np.ndarray | None = None
+        trail_len = max(2, int(round(trail_seconds / (self.ts * self.trail_stride))))
+        self._trail: deque[tuple[tuple[int, ...], np.ndarray]] = deque(maxlen=trail_len)
+        self._x_r = np.asarray(config.agents[0].x_r if config.n else (0.0,) * self.dim, float)
+        # pair slots for the per-agent d_ij series and the heatmap: ids 0..slots-1
+        self.slots = max(config.n, 1)
+        self._pair_mask = ~np.eye(self.slots, dtype=bool)
+        # heatmap of |e_ij| in time bins, accumulated as sums and counts
+        total = max(config.steps + 1, 1)
+        self._bin = max(1, math.ceil(total / HEATMAP_COLUMNS))
+        nbins = math.ceil(total / self._bin)
+        self._hsum = np.zeros((nbins, self.slots, self.slots), dtype=np.float64)
+        self._hcnt = np.zeros((nbins, self.slots, self.slots), dtype=np.int32)
+        self._heatmap_dirty = False
+        self._last_heatmap_k = -1
+
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
+        bp = blueprint(self.dim)
+        if serve:
+            self.rec.set_sinks(
+                rr.FileSink(str(self.path)),
+                rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port),
+                default_blueprint=bp,
+            )
+            self.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        else:
+            self.rec.save(self.path, default_blueprint=bp)
+        self._log_header()
+        self.flush()
+
+    # -- per-agent parameters ------------------------------------------------------------
+
+    def params(self, agent_id: int) -> AgentParams:
+        """Agent ``agent_id``'s parameters (defaults for an id beyond the configuration)."""
+        if 0 <= agent_id < self.config.n:
+            return self.config.agents[agent_id]
+        return with_dim(AgentParams(), self.dim)
+
+    def role(self, agent_id: int) -> str:
+        """Role of ``agent_id`` from the run's configuration (never from the agent)."""
+        return self.config.role(agent_id) if 0 <= agent_id < self.config.n else "unknown"
+
+    # -- header --------------------------------------------------------------------------
+
+    def _log_header(self) -> None:
+        cfg = self.config
+        rec = self.rec
+        rec.send_recording_name(self.run_id)
+        versions = software_versions()
+        rec.send_property(
+            "run",
+            rr.AnyValues(
+                format_version=FORMAT_VERSION,
+                run_id=self.run_id,
+                scenario=cfg.name,
+                seed=int(cfg.seed),
+                n=int(cfg.n),
+                dim=int(cfg.dim),
+                steps=int(cfg.steps),
+                ts=float(cfg.world.ts),
+                roles=[cfg.role(i) for i in range(cfg.n)] or [""],
+                config=json.dumps(cfg.to_dict(), allow_nan=True),
+                versions=json.dumps(versions),
+                disagree_version=versions["disagree"],
+                rerun_version=versions["rerun"],
+            ),
+        )
+        per_agent: dict[str, Any] = {}
+        for name, val in (cfg.agents[0].to_dict() if cfg.n else {}).items():
+            vals = [a.to_dict()[name] for a in cfg.agents]
+            if isinstance(val, list):
+                vals = [json.dumps(v) for v in vals]
+            per_agent[name] = vals
+        per_agent["role"] = [cfg.role(i) for i in range(cfg.n)]
+        per_agent["id"] = list(range(cfg.n))
+        rec.send_property("agents", rr.AnyValues(**per_agent))
+
+        static = {"static": True}
+        if self.dim == 3:
+            target: Any = rr.Points3D([self._x_r], radii=[0.5], labels=["x_r"], colors=[(0, 0, 0)])
+            agents: Any = rr.Points3D.from_fields(show_labels=True)
+        else:
+            target = rr.Points2D([self._x_r], radii=[0.5], labels=["x_r"], colors=[(0, 0, 0)])
+            agents = rr.Points2D.from_fields(show_labels=True)
+        rec.log("/world/target", target, **static)
+        rec.log("/world/agents", agents, **static)
+        for name in METRIC_NAMES:
+            rec.log(
+                f"/metrics/{name}",
+                rr.SeriesLines(names=[name], colors=[METRIC_COLORS[name]], widths=[1.5]),
+                **static,
+            )
+        pairs = [(i, j) for i in range(self.slots) for j in range(self.slots) if i != j]
+        rec.log(
+            "/agents/d",
+            rr.SeriesLines(
+                names=[f"d {i}->{j}" for i, j in pairs],
+                colors=[role_color(self.role(i)) for i, _ in pairs],
+                widths=[1.0] * len(pairs),
+            ),
+            **static,
+        )
+
+    # -- logging -------------------------------------------------------------------------
+
+    def log_step(
+        self,
+        k: int,
+        t: float,
+        ids: Sequence[int],
+        x: np.ndarray,
+        v: np.ndarray,
+        pins: np.ndarray,
+        d: np.ndarray,
+        dhat: np.ndarray,
+        *,
+        s: np.ndarray | None = None,
+        dist: np.ndarray | None = None,
+        metrics: Sequence[float] | None = None,
+    ) -> None:
+        """Record the state at the start of step k (before its commands), t = k t_s.
+
+        ``ids`` are the live agents in ascending order; ``x``, ``v`` (m, dim); ``pins`` (m,)
+        bool; ``d[a, b]`` is agent ids[a]'s d_ij to ids[b] and ``dhat[a, b]`` its dhat_ji,
+        NaN where never seen.  ``s``, ``dist`` (from :func:`world.physics.sense`) and
+        ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given.
+        """
+        if self._closed:
+            raise RuntimeError("RunRecorder is closed")
+        ids_t = tuple(int(i) for i in ids)
+        m = len(ids_t)
+        x = np.array(x, dtype=float, copy=True).reshape(m, self.dim)
+        v = np.array(v, dtype=float, copy=True).reshape(m, self.dim)
+        pins = np.array(pins, dtype=bool, copy=True).reshape(m)
+        d = np.array(d, dtype=float, copy=True).reshape(m, m)
+        dhat = np.array(dhat, dtype=float, copy=True).reshape(m, m)
+        if ids_t != self._prev_ids:
+            self._id_cache = (
+                np.array([self.params(i).r for i in ids_t], dtype=float),
+                np.array([self.params(i).d_min for i in ids_t], dtype=float),
+                np.array([self.params(i).d_max for i in ids_t], dtype=float),
+                np.array(ids_t, dtype=np.int64),
+            )
+            self._ids_are_slots = ids_t == tuple(range(len(ids_t)))
+        r, d_min, d_max, ids_arr = self._id_cache
+        if s is None or dist is None:
+            s, dist = sense(x, r)
+        if metrics is None:
+            metrics = step_metrics(x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r).as_tuple()
+        row = _Row(
+            int(k),
+            float(t),
+            ids_arr,
+            ids_t != self._prev_ids,
+            self._prev_pins is None or not np.array_equal(pins, self._prev_pins),
+            x,
+            v,
+            pins,
+            d,
+            dhat,
+            np.asarray(metrics, dtype=float),
+            s,
+        )
+        self._prev_ids = ids_t
+        self._prev_pins = pins
+        if k % self.trail_stride == 0:
+            self._trail.append((ids_t, x))
+            row.trail = self._trail_strips(ids_t)
+        self._buf.append(row)
+        self.steps_logged += 1
+        if (
+            len(self._buf) >= self.flush_steps
+            or time.monotonic() - self._last_flush >= self.flush_seconds
+        ):
+            self.flush()
+
+    def on_step(self, state: Any) -> None:
+        """Adapter for ``world.runner.run(config, on_step=recorder.on_step)``.
+
+        ``state`` is a :class:`world.runner.StepState` (ids 0..n-1); its ``s`` and ``dist``
+        are reused, and so are its metrics if the runner provides them (``state.metrics``).
+        """
+        n = state.x.shape[0]
+        self.log_step(
+            state.k,
+            state.t,
+            range(n),
+            state.x,
+            state.v,
+            state.pins,
+            state.d,
+            state.dhat,
+            s=state.s,
+            dist=state.dist,
+            metrics=getattr(state, "metrics", None),
+        )
+
+    def _trail_strips(self, ids_t: tuple[int, ...]) -> np.ndarray:
+        """(m, L, dim) positions of the current agents over the last trail samples."""
+        samples = list(self._trail)
+        if all(sid == ids_t for sid, _ in samples):
+            return np.ascontiguousarray(np.stack([sx for _, sx in samples], axis=1))
+        # ids changed within the window: each agent's trail starts where it was first seen
+        out = np.empty((len(ids_t), len(samples), self.dim))
+        for a, i in enumerate(ids_t):
+            last = None
+            for b in range(len(samples) - 1, -1, -1):
+                sid, sx = samples[b]
+                if i in sid:
+                    last = sx[sid.index(i)]
+                out[a, b] = last if last is not None else samples[-1][1][a]
+        return out
+
+    def _accumulate_heatmap(self, rows: list[_Row]) -> None:
+        """Add |e_ij| of every row to its time bin (sums and counts per ordered pair)."""
+        nb = self._hsum.shape[0]
+        full = tuple(range(self.slots))
+        if all(len(r.ids) == self.slots and tuple(r.ids) == full for r in rows):
+            # the common case, vectorised over the batch: agents 0..n-1 all live
+            d = np.stack([r.d for r in rows])
+            e = np.abs(np.stack([r.dhat for r in rows]) - d)
+            ok = np.stack([r.s for r in rows]) & ~np.isnan(e)
+            bins = np.minimum(np.array([max(r.k, 0) for r in rows]) // self._bin, nb - 1)
+            np.add.at(self._hsum, bins, np.where(ok, e, 0.0))
+            np.add.at(self._hcnt, bins, ok.astype(np.int32))
+            return
+        for r in rows:
+            b = min(max(r.k, 0) // self._bin, nb - 1)
+            e = np.abs(r.dhat - r.d)
+            inside = r.ids < self.slots
+            ok = r.s & ~np.isnan(e) & inside[:, None] & inside[None, :]
+            a, c = np.nonzero(ok)
+            self._hsum[b, r.ids[a], r.ids[c]] += e[a, c]
+            self._hcnt[b, r.ids[a], r.ids[c]] += 1
+
+    def heatmap(self) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """(rows x time bins) mean |e_ij| per bin, NaN where j not in N_i; and the pairs.
+
+        e_ij = dhat_ji - d_ij (paper Fig. 6).  Rows are the ordered pairs (i, j) that were ever
+        in N_i, ordered by the time bin they were first seen in, then by (i, j).
+        """
+        seen = self._hcnt > 0
+        ever = seen.any(axis=0)
+        ii, jj = np.nonzero(ever)
+        first = np.argmax(seen[:, ii, jj], axis=0)
+        order = np.lexsort((jj, ii, first))
+        ii, jj = ii[order], jj[order]
+        cnt = self._hcnt[:, ii, jj].T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            img = self._hsum[:, ii, jj].T / cnt
+        img[cnt == 0] = np.nan
+        return img, list(zip(ii.tolist(), jj.tolist(), strict=True))
+
+    def _log_heatmap(self, k: int) -> None:
+        img, _ = self.heatmap()
+        if img.size == 0:
+            return
+        self.rec.set_time("step", sequence=k)
+        self.rec.set_time("time", duration=k * self.ts)
+        self.rec.log(
+            "/separation/error",
+            rr.Tensor(img.astype(np.float32), dim_names=["pair", "time bin"]),
+        )
+        self._heatmap_dirty = False
+        self._last_heatmap_k = k
+
+    def flush(self) -> None:
+        """Send every buffered step to the file (and viewer) and wait until it is written."""
+        if self._buf:
+            self._send(self._buf)
+            self._accumulate_heatmap(self._buf)
+            self._heatmap_dirty = True
+            last = self._buf[-1].k
+            self._buf = []
+            if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
+                self._log_heatmap(last)
+        self.rec.flush()
+        self._last_flush = time.monotonic()
+
+    def _send(self, rows: list[_Row]) -> None:
+        rec = self.rec
+        dim = self.dim
+        ks = np.array([r.k for r in rows], dtype=np.int64)
+        ts = np.array([r.t for r in rows], dtype=float)
+
+        def index(sel: np.ndarray | None = None) -> list[rr.TimeColumn]:
+            kk, tt = (ks, ts) if sel is None else (ks[sel], ts[sel])
+            return [rr.TimeColumn("step", sequence=kk), rr.TimeColumn("time", duration=tt)]
+
+        lens = np.array([len(r.ids) for r in rows])
+
+        # raw state, float64
+        def raw(name: str, parts: list[np.ndarray], lengths: np.ndarray) -> Any:
+            # a pyarrow array skips the SDK's per-element conversion of a flat numpy array
+            return rr.AnyValues.columns(**{name: pa.array(np.concatenate(parts))}).partition(
+                lengths
+            )
+
+        cols = [
+            *raw("ids", [r.ids for r in rows], lens),
+            *raw("pins", [r.pins for r in rows], lens),
+            *raw("x", [r.x.ravel() for r in rows], lens * dim),
+            *raw("v", [r.v.ravel() for r in rows], lens * dim),
+            *raw("d", [r.d.ravel() for r in rows], lens * lens),
+            *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
+        ]
+        rec.send_columns("/state", indexes=index(), columns=cols)
+        # metrics
+        mets = np.stack([r.metrics for r in rows])
+        for c, name in enumerate(METRIC_NAMES):
+            rec.send_columns(
+                f"/metrics/{name}", indexes=index(), columns=rr.Scalars.columns(scalars=mets[:, c])
+            )
+        # per-agent d_ij over fixed pair slots
+        full = tuple(range(self.slots))
+        if all(len(r.ids) == self.slots and tuple(r.ids) == full for r in rows):
+            dd = np.stack([r.d for r in rows])
+        else:
+            dd = np.full((len(rows), self.slots, self.slots), np.nan)
+            for a, r in enumerate(rows):
+                inside = r.ids < self.slots
+                g = r.ids[inside]
+                dd[a][np.ix_(g, g)] = r.d[np.ix_(inside, inside)]
+        dd = dd[:, self._pair_mask]
+        rec.send_columns(
+            "/agents/d",
+            indexes=index(),
+            columns=rr.Scalars.columns(scalars=dd.ravel()).partition(
+                np.full(len(rows), dd.shape[1])
+            ),
+        )
+        # the flock
+        points = rr.Points3D if dim == 3 else rr.Points2D
+        strips_t = rr.LineStrips3D if dim == 3 else rr.LineStrips2D
+        pos = np.concatenate([r.x for r in rows]).astype(np.float32)
+        rec.send_columns(
+            "/world/agents", indexes=index(), columns=points.columns(positions=pos).partition(lens)
+        )
+        sel = np.array([r.new_ids for r in rows])
+        if sel.any():
+            chosen = [r for r in rows if r.new_ids]
+            ids_all = np.concatenate([r.ids for r in chosen])
+            colors = np.array([role_color(self.role(int(i))) for i in ids_all], dtype=np.uint8)
+            labels = [str(int(i)) for i in ids_all]
+            rec.send_columns(
+                "/world/agents",
+                indexes=index(sel),
+                columns=points.columns(colors=colors, labels=labels).partition(
+                    [len(r.ids) for r in chosen]
+                ),
+            )
+        sel = np.array([r.new_pins or r.new_ids for r in rows])
+        if sel.any():
+            chosen = [r for r in rows if r.new_pins or r.new_ids]
+            radii = np.concatenate(
+                [np.where(r.pins, 1.6 * AGENT_RADIUS, AGENT_RADIUS) for r in chosen]
+            ).astype(np.float32)
+            rec.send_columns(
+                "/world/agents",
+                indexes=index(sel),
+                columns=points.columns(radii=radii).partition([len(r.ids) for r in chosen]),
+            )
+        pin_pos = np.concatenate([r.x[r.pins] for r in rows]).astype(np.float32)
+        pin_lens = np.array([int(r.pins.sum()) for r in rows])
+        rec.send_columns(
+            "/world/pins",
+            indexes=index(),
+            columns=points.columns(
+                positions=pin_pos.reshape(-1, dim),
+                radii=np.full(len(pin_pos), PIN_RADIUS, dtype=np.float32),
+                colors=np.tile(np.array([[255, 215, 0, 160]], dtype=np.uint8), (len(pin_pos), 1)),
+            ).partition(pin_lens),
+        )
+        edge_pos, edge_lens = _edge_strips(rows)
+        rec.send_columns(
+            "/world/edges",
+            indexes=index(),
+            columns=strips_t.columns(
+                strips=edge_pos.astype(np.float32),
+                colors=np.tile(
+                    np.array([[160, 160, 160, 200]], dtype=np.uint8), (len(edge_pos), 1)
+                ),
+                radii=np.full(len(edge_pos), 0.05, dtype=np.float32),
+            ).partition(edge_lens),
+        )
+        sel = np.array([r.trail is not None for r in rows])
+        if sel.any():
+            chosen = [r for r in rows if r.trail is not None]
+            # strips of different lengths (the first seconds) are sent one batch per length
+            by_len: dict[int, list[int]] = {}
+            for a, r in enumerate(chosen):
+                by_len.setdefault(r.trail.shape[1], []).append(a)
+            ksel = np.flatnonzero(sel)
+            for group in by_len.values():
+                sub = ksel[group]
+                tr = np.concatenate([chosen[a].trail for a in group]).astype(np.float32)
+                ids_all = np.concatenate([chosen[a].ids for a in group])
+                colors = np.array(
+                    [(*role_color(self.role(int(i))), 110) for i in ids_all], dtype=np.uint8
+                )
+                rec.send_columns(
+                    "/world/trails",
+                    indexes=index(sub),
+                    columns=strips_t.columns(
+                        strips=tr, colors=colors, radii=np.full(len(tr), 0.04, dtype=np.float32)
+                    ).partition([len(chosen[a].ids) for a in group]),
+                )
+
+    def close(self) -> None:
+        """Flush everything, log the final heatmap and close the file cleanly (with footer)."""
+        if self._closed:
+            return
+        last = self._buf[-1].k if self._buf else self._last_heatmap_k
+        self.flush()
+        if self._heatmap_dirty and last >= 0:
+            self._log_heatmap(last)
+        self.rec.flush()
+        self.rec.disconnect()
+        self._closed = True
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Row:
+    """One buffered step."""
+
+    __slots__ = ("k", "t", "ids", "new_ids", "new_pins", "x", "v", "pins", "d", "dhat")
+    __slots__ += ("metrics", "s", "trail")
+
+    def __init__(self, *values: Any) -> None:
+        (
+            self.k,
+            self.t,
+            self.ids,
+            self.new_ids,
+            self.new_pins,
+            self.x,
+            self.v,
+            self.pins,
+            self.d,
+            self.dhat,
+            self.metrics,
+            self.s,
+        ) = values
+        self.trail: np.ndarray | None = None
+
+
+def _edge_strips(rows: list[_Row]) -> tuple[np.ndarray, np.ndarray]:
+    """(E, 2, dim) endpoints of every edge {i, j} of every row, and the edge count per row."""
+    m = len(rows[0].ids)
+    if all(len(r.ids) == m for r in rows):
+        adj = np.stack([r.s for r in rows])
+        adj = adj & adj.transpose(0, 2, 1) & np.triu(np.ones((m, m), dtype=bool), 1)
+        b, i, j = np.nonzero(adj)
+        x = np.stack([r.x for r in rows])
+        return np.stack([x[b, i], x[b, j]], axis=1), np.bincount(b, minlength=len(rows))
+    parts, lens = [], []
+    for r in rows:
+        i, j = np.nonzero(np.triu(graph(r.s), 1))
+        parts.append(np.stack([r.x[i], r.x[j]], axis=1))
+        lens.append(len(i))
+    return np.concatenate(parts), np.array(lens)

@@ -1,0 +1,329 @@
+#!/usr/bin/env python
+"""Review a run from its Rerun recording: summary table, the paper's figures, plain arrays.
+
+    python tools/review.py runs/<run_id>.rrd [--out DIR] [--export run.npz] [--no-figures]
+
+Reads the recording back with the Rerun SDK (``recorder.readback``), prints a summary (n,
+duration, settled time, final edges, components, violations, mean edge length, separation
+error), writes PNG figures in the paper's style (needs the ``plot`` extra: matplotlib), and
+with ``--export`` writes the arrays in the export format of ``world.export`` plus ``role``.
+A file that is not a readable recording gets a one-line error and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from recorder.readback import Recording, RecordingError, load  # noqa: E402
+from world.export import export_arrays, write_npz  # noqa: E402
+from world.metrics import settled_time  # noqa: E402
+from world.physics import sense  # noqa: E402
+
+FIGURES = ("flock", "connectivity", "violations", "sep_error_heatmap", "bump")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="review.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("recording", help="a .rrd file written by the recorder")
+    parser.add_argument(
+        "--out", metavar="DIR", help="directory for the figures (default: <recording>-review/)"
+    )
+    parser.add_argument("--export", metavar="NPZ", help="write the run's arrays to this .npz")
+    parser.add_argument("--no-figures", action="store_true", help="only the table (and export)")
+    parser.add_argument(
+        "--bounds",
+        nargs=2,
+        type=float,
+        metavar=("D_MIN", "D_MAX"),
+        default=(5.0, 15.0),
+        help="d_i,min and d_i,max of the bump figure (default: 5 15, the paper's Fig. 3)",
+    )
+    parser.add_argument("--p", type=float, default=4.0, help="p of the bump figure (default 4)")
+    args = parser.parse_args(argv)
+    if not args.bounds[0] < args.bounds[1]:
+        parser.error("--bounds: D_MIN must be < D_MAX")
+    if not args.p > 1:
+        parser.error("--p must be > 1")
+    try:
+        rec = load(args.recording)
+    except RecordingError as e:
+        print(f"review: {e}", file=sys.stderr)
+        return 2
+    print(summary_table(rec))
+    if args.export:
+        path = write_npz(args.export, export(rec))
+        print(f"export: {path}")
+    if not args.no_figures:
+        out = Path(args.out) if args.out else default_out(rec.path)
+        try:
+            written = write_figures(rec, out, bounds=tuple(args.bounds), p=args.p)
+        except ImportError:
+            print("review: matplotlib is not installed (pip install -e '.[plot]'): no figures")
+        else:
+            print(f"figures: {', '.join(str(w) for w in written)}")
+    return 0
+
+
+def default_out(path: Path) -> Path:
+    """``runs/<id>.rrd`` -> ``runs/<id>-review/``."""
+    return path.with_name(path.stem + "-review")
+
+
+def summary(rec: Recording) -> dict[str, object]:
+    """The summary values; metrics as recorded (``world.metrics``), settled time from them."""
+    last = -1
+    settled = settled_time(rec.t, rec.metric("max_speed"), rec.metric("components"))
+    return {
+        "run": rec.run_id,
+        "scenario": rec.config.name,
+        "seed": rec.config.seed,
+        "n": rec.n,
+        "steps": rec.steps,
+        "duration": float(rec.t[last]) if rec.steps else 0.0,
+        "settled": settled,
+        "edges": rec.metric("edges")[last],
+        "components": rec.metric("components")[last],
+        "violations": rec.metric("violations")[last],
+        "edge_mean": rec.metric("edge_mean")[last],
+        "sep_error": rec.metric("sep_error")[last],
+        "truncated": rec.truncated,
+    }
+
+
+def summary_table(rec: Recording) -> str:
+    s = summary(rec)
+
+    def num(x: object, fmt: str) -> str:
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+    roles = rec.roles
+    adv = {r: roles.count(r) for r in sorted(set(roles)) if r != "honest"}
+    rows = [
+        ("run", str(s["run"])),
+        ("scenario", f"{s['scenario']} (seed {s['seed']})"),
+        ("agents (n)", str(s["n"]) + "".join(f", {c} {r}" for r, c in adv.items())),
+        (
+            "steps",
+            str(s["steps"])
+            + ("  (truncated file: read up to its last flush)" if s["truncated"] else ""),
+        ),
+        ("duration", f"{s['duration']:.2f} s"),
+        ("settled time", "never" if s["settled"] is None else f"{s['settled']:.2f} s"),
+        ("final edges", num(s["edges"], ".0f")),
+        ("components", num(s["components"], ".0f")),
+        ("violations", num(s["violations"], ".0f")),
+        ("mean edge length", num(s["edge_mean"], ".3f") + " m"),
+        ("separation error", num(s["sep_error"], ".4f") + " m"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def export(rec: Recording) -> dict[str, np.ndarray]:
+    """The export arrays (``world.export``) of the recorded steps, plus ``role`` (n,)."""
+    return export_arrays(
+        rec.config,
+        rec.t,
+        rec.x,
+        rec.v,
+        rec.pins,
+        rec.d,
+        rec.dhat,
+        extra={"role": np.array(rec.roles, dtype=str), "k": rec.k},
+    )
+
+
+def separation_error(rec: Recording) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """(pairs x steps) e_ij = dhat_ji - d_ij for j in N_i (NaN otherwise), and the pairs.
+
+    Rows are the ordered pairs ever in N_i, ordered by the step they were first seen in
+    (the paper's Fig. 6 orders its connections the same way, without naming i and j).
+    """
+    r = np.array([rec.config.agents[i].r if i < rec.config.n else np.nan for i in range(rec.n)])
+    K, n = rec.steps, rec.n
+    e = np.full((K, n, n), np.nan)
+    for a in range(K):
+        live = ~np.isnan(rec.x[a, :, 0])
+        g = np.flatnonzero(live)
+        s, _ = sense(rec.x[a, g], r[g])
+        sub = rec.dhat[a][np.ix_(g, g)] - rec.d[a][np.ix_(g, g)]
+        e[a][np.ix_(g, g)] = np.where(s, sub, np.nan)
+    seen = ~np.isnan(e)
+    ii, jj = np.nonzero(seen.any(axis=0))
+    first = np.argmax(seen[:, ii, jj], axis=0)
+    order = np.lexsort((jj, ii, first))
+    ii, jj = ii[order], jj[order]
+    return e[:, ii, jj].T, list(zip(ii.tolist(), jj.tolist(), strict=True))
+
+
+def write_figures(
+    rec: Recording, out: Path, bounds: tuple[float, float] = (5.0, 15.0), p: float = 4.0
+) -> list[Path]:
+    """Write the review figures as PNGs into ``out``; raises ImportError without matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from agent.law import bump, bump_gradient
+    from recorder.rrd import role_color
+
+    out.mkdir(parents=True, exist_ok=True)
+    style = {
+        "font.family": "serif",
+        "font.size": 9,
+        "axes.grid": True,
+        "grid.alpha": 0.3,
+        "axes.titlesize": 9,
+        "legend.fontsize": 7,
+        "figure.dpi": 150,
+        "savefig.bbox": "tight",
+    }
+    written: list[Path] = []
+    t = rec.t
+    with plt.rc_context(style):
+        # initial and final flock (paper Figs. 1, 4)
+        fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4))
+        for ax, a, title in (
+            (axes[0], 0, "initial state"),
+            (axes[1], rec.steps - 1, "final state"),
+        ):
+            _draw_flock(ax, rec, a, role_color)
+            ax.set_title(f"{title} (t = {t[a]:.1f} s)")
+        written.append(_save(fig, out / "flock.png"))
+
+        # connectivity and edge length (paper Figs. 2, 5)
+        fig, ax = plt.subplots(figsize=(5.0, 3.0))
+        ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("edges", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.grid(False)
+        ax2.fill_between(
+            t,
+            rec.metric("edge_min"),
+            rec.metric("edge_max"),
+            color="tab:green",
+            alpha=0.25,
+            linewidth=0,
+            label="min-max edge length",
+        )
+        ax2.plot(t, rec.metric("edge_mean"), color="tab:green", label="mean edge length")
+        ax2.plot(t, rec.metric("pair_mean"), color="0.4", linestyle=":", label="all-pairs mean")
+        ax2.set_ylabel("distance (m)", color="tab:green")
+        lines = ax.get_legend_handles_labels()
+        lines2 = ax2.get_legend_handles_labels()
+        fig.legend(
+            lines[0] + lines2[0],
+            lines[1] + lines2[1],
+            loc="upper center",
+            ncol=4,
+            bbox_to_anchor=(0.5, 0.0),
+            frameon=False,
+        )
+        ax.set_title("connectivity and edge length")
+        written.append(_save(fig, out / "connectivity.png"))
+
+        # violations (paper Fig. 5, dashed)
+        fig, ax = plt.subplots(figsize=(5.0, 2.4))
+        ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
+        ax.plot(t, rec.metric("violations"), "--", color="tab:blue", label="potential violations")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("count")
+        ax.legend(loc="upper right")
+        ax.set_title("connections with d_ji outside [d_i,min, d_i,max]")
+        written.append(_save(fig, out / "violations.png"))
+
+        # separation-error heatmap (paper Fig. 6)
+        err, pairs = separation_error(rec)
+        fig, ax = plt.subplots(figsize=(5.0, 3.0))
+        cmap = plt.get_cmap("plasma").copy()
+        cmap.set_bad("white")
+        if err.size:
+            im = ax.imshow(
+                np.ma.masked_invalid(np.abs(err)),
+                aspect="auto",
+                interpolation="nearest",
+                cmap=cmap,
+                origin="lower",
+                extent=(t[0], t[-1], 0, len(pairs)),
+            )
+            fig.colorbar(im, ax=ax, label="|e_ij| (m)")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("connection ij")
+        ax.grid(False)
+        ax.set_title("separation error |dhat_ji - d_ij|")
+        written.append(_save(fig, out / "sep_error_heatmap.png"))
+
+        # bump function and its gradient (paper Figs. 3, 3b)
+        d_min, d_max = bounds
+        span = d_max - d_min
+        s = np.linspace(d_min - 0.1 * span, d_max + 0.1 * span, 1001)
+        fig, axes = plt.subplots(2, 1, figsize=(4.5, 4.0), sharex=True)
+        axes[0].plot(s, bump(s, d_min, d_max, p), color="tab:blue")
+        axes[0].set_ylabel("V_b(s)")
+        axes[0].set_title(f"bump function, d_min = {d_min:g}, d_max = {d_max:g}, p = {p:g}")
+        axes[1].plot(s, bump_gradient(s, d_min, d_max, p), color="tab:red")
+        axes[1].set_ylabel("dV_b/ds")
+        axes[1].set_xlabel("s (m)")
+        written.append(_save(fig, out / "bump.png"))
+    return written
+
+
+def _draw_flock(ax: object, rec: Recording, a: int, role_color: object) -> None:
+    """One step of the flock: edges, pinned rings, agents by role with ids, target x_r."""
+    x = rec.x[a]
+    live = np.flatnonzero(~np.isnan(x[:, 0]))
+    r = np.array([rec.config.agents[i].r if i < rec.config.n else np.nan for i in live])
+    s, _ = sense(x[live], r)
+    adj = s & s.T
+    for b, c in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
+        i, j = live[b], live[c]
+        ax.plot([x[i, 0], x[j, 0]], [x[i, 1], x[j, 1]], color="0.6", linewidth=0.7, zorder=1)
+    pinned = live[rec.pins[a, live]]
+    ax.scatter(
+        x[pinned, 0],
+        x[pinned, 1],
+        s=160,
+        facecolors="none",
+        edgecolors="goldenrod",
+        linewidths=1.5,
+        zorder=2,
+        label="pinned",
+    )
+    roles = rec.roles
+    for role in sorted({roles[i] for i in live}):
+        sel = [i for i in live if roles[i] == role]
+        color = np.array(role_color(role)) / 255.0
+        ax.scatter(x[sel, 0], x[sel, 1], s=40, color=color, zorder=3, label=role)
+    for i in live:
+        ax.annotate(
+            str(i), (x[i, 0], x[i, 1]), xytext=(4, 4), textcoords="offset points", fontsize=7
+        )
+    x_r = np.asarray(rec.config.agents[0].x_r if rec.config.n else (0.0, 0.0))
+    ax.scatter([x_r[0]], [x_r[1]], marker="x", color="k", s=40, zorder=4, label="target x_r")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4, frameon=False)
+
+
+def _save(fig: object, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+if __name__ == "__main__":
+    sys.exit(main())
