@@ -129,9 +129,9 @@ def test_bump_property_zero_outside_in_unit_interval_inside(
     b = float(bump(s, d_min, d_max, p))
     if d_min < s < d_max:
         assert 0.0 <= b <= 1.0
-        # strictly positive unless lam is so close to +-1 that the value underflows
+        # strictly positive, unless exp(-(lam^2 / (1 - lam^2))^p) underflows to 0
         lam = 2.0 * (s - 0.5 * (d_min + d_max)) / width
-        if abs(lam) < 0.9:
+        if (lam * lam / (1.0 - lam * lam)) ** p < 700.0:
             assert b > 0.0
     else:
         assert b == 0.0

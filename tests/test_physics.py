@@ -88,11 +88,24 @@ def test_pins_single_edge_and_lone_agents() -> None:
     assert pinned(np.zeros((1, 1), dtype=bool)) == {0}
 
 
-def make_world(points: dict[int, tuple[float, ...]], r: float = 13.0, **kw: float) -> World:
+def make_world(
+    points: dict[int, tuple[float, ...]],
+    r: float = 13.0,
+    vel: dict[int, tuple[float, ...]] | None = None,
+    **kw: float,
+) -> World:
+    """A world through its public API only (add); velocities 0 unless given."""
     w = World(WorldParams(**kw))
     for i, x in points.items():
-        w.add(i, x, (0.0,) * len(x), r)
+        w.add(i, x, (vel or {}).get(i, (0.0,) * len(x)), r)
     return w
+
+
+def state(w: World, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x_i, v_i) read through World.arrays()."""
+    ids, x, v, _ = w.arrays()
+    a = ids.index(i)
+    return x[a].copy(), v[a].copy()
 
 
 def test_world_pins_use_ids_so_ties_go_to_the_smallest_id() -> None:
@@ -105,11 +118,15 @@ def test_world_pins_use_ids_so_ties_go_to_the_smallest_id() -> None:
 
 def test_pins_kept_between_recomputations() -> None:
     # triangle 0-1-2 (all degree 2): pin {0}
-    w = make_world({0: (0.0, 0.0), 1: (10.0, 0.0), 2: (5.0, 8.0)}, pin_period=10)
+    # agent 0 flies off at 100 m/s (ts = 1 s): from k = 1 on, lone 0 and the edge 1-2,
+    # whose pins would be {0, 1, 2}
+    fly = {0: (-100.0, -100.0)}
+    w = make_world(
+        {0: (0.0, 0.0), 1: (10.0, 0.0), 2: (5.0, 8.0)}, vel=fly, ts=1.0, v_max=1e3, pin_period=10
+    )
     obs, _, _ = w.observe()
     assert {i for i, o in obs.items() if o.pinned} == {0}
     w.integrate({})
-    w.x[0] = np.array([100.0, 100.0])  # now: lone 0 and the edge 1-2 -> would be {0, 1, 2}
     for k in range(1, 10):
         obs, _, _ = w.observe()
         assert w.k == k
@@ -121,11 +138,13 @@ def test_pins_kept_between_recomputations() -> None:
 
 
 def test_pin_period_one_recomputes_every_step() -> None:
-    w = make_world({0: (0.0, 0.0), 1: (10.0, 0.0), 2: (5.0, 8.0)}, pin_period=1)
+    fly = {0: (-100.0, -100.0)}
+    w = make_world(
+        {0: (0.0, 0.0), 1: (10.0, 0.0), 2: (5.0, 8.0)}, vel=fly, ts=1.0, v_max=1e3, pin_period=1
+    )
     obs, _, _ = w.observe()
     assert w.pins == {0}
     w.integrate({})
-    w.x[0] = np.array([100.0, 100.0])
     w.observe()
     assert w.pins == {0, 1, 2}
 
@@ -189,41 +208,40 @@ def test_add_checks_the_dimension() -> None:
 
 
 def test_position_first_with_the_old_velocity() -> None:
-    w = make_world({0: (1.0, 2.0)}, ts=0.02)
-    w.v[0] = np.array([1.0, -1.0])
+    w = make_world({0: (1.0, 2.0)}, vel={0: (1.0, -1.0)}, ts=0.02, v_max=100.0)
     w.integrate({0: np.array([10.0, 20.0])})
-    np.testing.assert_allclose(w.x[0], [1.0 + 0.02 * 1.0, 2.0 - 0.02 * 1.0])
-    np.testing.assert_allclose(w.v[0], [1.0 + 0.02 * 10.0, -1.0 + 0.02 * 20.0])
+    x, v = state(w, 0)
+    np.testing.assert_allclose(x, [1.0 + 0.02 * 1.0, 2.0 - 0.02 * 1.0])
+    np.testing.assert_allclose(v, [1.0 + 0.02 * 10.0, -1.0 + 0.02 * 20.0])
     assert w.k == 1
 
 
 def test_speed_limit_after_integration() -> None:
-    w = make_world({0: (0.0, 0.0)}, ts=0.1, v_max=5.0)
-    w.v[0] = np.array([3.0, 3.9])
+    w = make_world({0: (0.0, 0.0)}, vel={0: (3.0, 3.9)}, ts=0.1, v_max=5.0)
     w.integrate({0: np.array([30.0, 40.0])})  # v + ts u = (6, 7.9), |.| > 5
-    np.testing.assert_allclose(w.x[0], [0.3, 0.39])  # old velocity, not clipped one
+    x, v = state(w, 0)
+    np.testing.assert_allclose(x, [0.3, 0.39])  # old velocity, not the clipped one
     v_new = np.array([6.0, 7.9])
-    np.testing.assert_allclose(w.v[0], v_new * 5.0 / np.linalg.norm(v_new))
-    assert np.linalg.norm(w.v[0]) == pytest.approx(5.0)
+    np.testing.assert_allclose(v, v_new * 5.0 / np.linalg.norm(v_new))
+    assert np.linalg.norm(v) == pytest.approx(5.0)
 
 
 def test_actuator_limit_clips_the_command() -> None:
     w = make_world({0: (0.0, 0.0)}, ts=0.1, u_max=1.0, v_max=100.0)
     w.integrate({0: np.array([3.0, 4.0])})
-    np.testing.assert_allclose(w.v[0], [0.1 * 0.6, 0.1 * 0.8])
+    np.testing.assert_allclose(state(w, 0)[1], [0.1 * 0.6, 0.1 * 0.8])
     w2 = make_world({0: (0.0, 0.0)}, ts=0.1, u_max=10.0, v_max=100.0)
     w2.integrate({0: np.array([3.0, 4.0])})  # below the limit: unchanged
-    np.testing.assert_allclose(w2.v[0], [0.3, 0.4])
+    np.testing.assert_allclose(state(w2, 0)[1], [0.3, 0.4])
 
 
 def test_unlimited_by_default_and_missing_command_is_zero() -> None:
     assert math.isinf(WorldParams().u_max) and WorldParams().v_max == 5.0
-    w = make_world({0: (0.0, 0.0), 1: (50.0, 0.0)}, ts=0.02)
-    w.v[1] = np.array([1.0, 0.0])
+    w = make_world({0: (0.0, 0.0), 1: (50.0, 0.0)}, vel={1: (1.0, 0.0)}, ts=0.02)
     w.integrate({0: np.array([1000.0, 0.0])})
-    np.testing.assert_allclose(w.v[0], [5.0, 0.0])  # only v_max limits it
-    np.testing.assert_allclose(w.v[1], [1.0, 0.0])
-    np.testing.assert_allclose(w.x[1], [50.02, 0.0])
+    np.testing.assert_allclose(state(w, 0)[1], [5.0, 0.0])  # only v_max limits it
+    np.testing.assert_allclose(state(w, 1)[1], [1.0, 0.0])
+    np.testing.assert_allclose(state(w, 1)[0], [50.02, 0.0])
 
 
 def test_limit() -> None:
