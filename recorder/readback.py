@@ -63,7 +63,7 @@ class Recording:
     d: np.ndarray
     dhat: np.ndarray
     metrics: np.ndarray  # (K, len(METRIC_NAMES)), NaN where not recorded
-    truncated: bool = False
+    truncated: bool = False  # the file does not end with Rerun's end-of-stream frame
     complete_bytes: int = 0
     file_bytes: int = 0
     agent_params: dict[str, list[Any]] = field(default_factory=dict)
@@ -100,19 +100,16 @@ def load(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: empty file")
     if head != b"RRF2":
         raise RecordingError(f"{path}: not a Rerun recording (no RRF2 header)")
-    truncated = False
-    complete = size
+    complete, clean = _scan(path)
     try:
         chunks = _read_chunks(path)
     except RuntimeError as e:
-        complete = complete_prefix(path)
         if complete >= size:
             raise RecordingError(f"{path}: unreadable recording: {_short(e)}") from None
         if complete <= STREAM_HEADER:
             raise RecordingError(
                 f"{path}: truncated ({size} bytes) before its first complete frame"
             ) from None
-        truncated = True
         with tempfile.TemporaryDirectory() as tmp:
             cut = Path(tmp) / "prefix.rrd"
             with path.open("rb") as src, cut.open("wb") as dst:
@@ -126,12 +123,12 @@ def load(path: str | Path) -> Recording:
     try:
         rec = _assemble(path, chunks)
     except RecordingError as e:
-        if truncated or not _has_footer(path):
+        if not clean:
             raise RecordingError(
                 f"{e} (the file is truncated: cut before the first flush)"
             ) from None
         raise
-    rec.truncated = truncated
+    rec.truncated = not clean
     rec.complete_bytes = complete
     rec.file_bytes = size
     return rec
@@ -139,9 +136,14 @@ def load(path: str | Path) -> Recording:
 
 def complete_prefix(path: str | Path) -> int:
     """Length in bytes of the longest prefix of ``path`` made of complete RRD frames."""
-    data = Path(path).read_bytes()
+    return _scan(Path(path))[0]
+
+
+def _scan(path: Path) -> tuple[int, bool]:
+    """(bytes of complete frames, whether the stream ends with its end-of-stream frame)."""
+    data = path.read_bytes()
     if len(data) < STREAM_HEADER or data[:4] != b"RRF2":
-        return 0
+        return 0, False
     off = STREAM_HEADER
     while off + FRAME_HEADER <= len(data):
         kind, length = struct.unpack_from("<QQ", data, off)
@@ -149,24 +151,9 @@ def complete_prefix(path: str | Path) -> int:
         if end > len(data):
             break
         off = end
-        if kind == 0:  # end of stream (footer follows)
-            return len(data)
-    return off
-
-
-def _has_footer(path: Path) -> bool:
-    return complete_prefix(path) == path.stat().st_size and _ends_with_end_frame(path)
-
-
-def _ends_with_end_frame(path: Path) -> bool:
-    data = path.read_bytes()
-    off = STREAM_HEADER
-    while off + FRAME_HEADER <= len(data):
-        kind, length = struct.unpack_from("<QQ", data, off)
-        if kind == 0:
-            return True
-        off += FRAME_HEADER + length
-    return False
+        if kind == 0:  # end of stream; the footer follows
+            return len(data), True
+    return off, False
 
 
 def _short(e: Exception) -> str:

@@ -454,8 +454,11 @@ class RunRecorder:
         """(rows x time bins) mean |e_ij| per bin, NaN where j not in N_i; and the pairs.
 
         e_ij = dhat_ji - d_ij (paper Fig. 6).  Rows are the ordered pairs (i, j) that were ever
-        in N_i, ordered by the time bin they were first seen in, then by (i, j).
+        in N_i, ordered by the time bin they were first seen in, then by (i, j).  Flushes the
+        buffered steps first.
         """
+        if self._buf and not self._closed:
+            self.flush()
         seen = self._hcnt > 0
         ever = seen.any(axis=0)
         ii, jj = np.nonzero(ever)
@@ -506,22 +509,6 @@ class RunRecorder:
 
         lens = np.array([len(r.ids) for r in rows])
 
-        # raw state, float64
-        def raw(name: str, parts: list[np.ndarray], lengths: np.ndarray) -> Any:
-            # a pyarrow array skips the SDK's per-element conversion of a flat numpy array
-            return rr.AnyValues.columns(**{name: pa.array(np.concatenate(parts))}).partition(
-                lengths
-            )
-
-        cols = [
-            *raw("ids", [r.ids for r in rows], lens),
-            *raw("pins", [r.pins for r in rows], lens),
-            *raw("x", [r.x.ravel() for r in rows], lens * dim),
-            *raw("v", [r.v.ravel() for r in rows], lens * dim),
-            *raw("d", [r.d.ravel() for r in rows], lens * lens),
-            *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
-        ]
-        rec.send_columns("/state", indexes=index(), columns=cols)
         # metrics
         mets = np.stack([r.metrics for r in rows])
         for c, name in enumerate(METRIC_NAMES):
@@ -622,6 +609,25 @@ class RunRecorder:
                         strips=tr, colors=colors, radii=np.full(len(tr), 0.04, dtype=np.float32)
                     ).partition([len(chosen[a].ids) for a in group]),
                 )
+
+        def raw(name: str, parts: list[np.ndarray], lengths: np.ndarray) -> Any:
+            # a pyarrow array skips the SDK's per-element conversion of a flat numpy array
+            return rr.AnyValues.columns(**{name: pa.array(np.concatenate(parts))}).partition(
+                lengths
+            )
+
+        # the raw state, float64, exact
+        cols = [
+            *raw("ids", [r.ids for r in rows], lens),
+            *raw("pins", [r.pins for r in rows], lens),
+            *raw("x", [r.x.ravel() for r in rows], lens * dim),
+            *raw("v", [r.v.ravel() for r in rows], lens * dim),
+            *raw("d", [r.d.ravel() for r in rows], lens * lens),
+            *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
+        ]
+        # the raw state last: a step whose state is in the file has all its other rows too,
+        # even when the file is cut in the middle of a flush
+        rec.send_columns("/state", indexes=index(), columns=cols)
 
     def close(self) -> None:
         """Flush everything, log the final heatmap and close the file cleanly (with footer)."""

@@ -246,8 +246,7 @@ def write_figures(
         # separation-error heatmap (paper Fig. 6)
         err, pairs = separation_error(rec)
         fig, ax = plt.subplots(figsize=(5.0, 3.0))
-        cmap = plt.get_cmap("plasma").copy()
-        cmap.set_bad("white")
+        cmap = plt.get_cmap("plasma").with_extremes(bad="white")
         if err.size:
             im = ax.imshow(
                 np.ma.masked_invalid(np.abs(err)),

@@ -1,0 +1,219 @@
+"""The recorder: a recording read back through the Rerun SDK matches the run that made it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
+
+from procs import Procs, wait_for  # noqa: E402
+
+from protocol.config import RunConfig  # noqa: E402
+from recorder.inprocess import record_run  # noqa: E402
+from recorder.readback import RecordingError, load  # noqa: E402
+from recorder.rrd import RunRecorder, default_path  # noqa: E402
+from world import scenario  # noqa: E402
+from world.metrics import METRIC_NAMES  # noqa: E402
+from world.runner import RunResult, run  # noqa: E402
+
+STEPS = 200
+
+
+def config(steps: int = STEPS, seed: int = 3, **over: object) -> RunConfig:
+    sc = scenario.override(scenario.load("heterogeneous"), {"steps": steps, "seed": seed, **over})
+    return scenario.resolve(sc)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunConfig, RunResult, Path]:
+    cfg = config()
+    path = tmp_path_factory.mktemp("rec") / "run.rrd"
+    res, out = record_run(cfg, path, "test-run")
+    assert out == path
+    return cfg, res, path
+
+
+def test_steps_positions_and_memory_are_exact(recorded: tuple) -> None:
+    cfg, res, path = recorded
+    rec = load(path)
+    assert rec.steps == STEPS + 1
+    assert rec.k.tolist() == list(range(STEPS + 1))
+    assert not rec.truncated
+    np.testing.assert_allclose(rec.t, res.t, rtol=0, atol=1e-9)
+    for k in (0, 1, 57, STEPS):
+        assert np.array_equal(rec.x[k], res.x[k]), k
+        assert np.array_equal(rec.v[k], res.v[k]), k
+        assert np.array_equal(rec.pins[k], res.pins[k]), k
+    assert np.array_equal(rec.x, res.x)
+    assert np.array_equal(rec.d, res.d, equal_nan=True)
+    assert np.array_equal(rec.dhat, res.dhat, equal_nan=True)
+
+
+def test_metrics_are_the_runners(recorded: tuple) -> None:
+    _, res, path = recorded
+    rec = load(path)
+    assert np.array_equal(rec.metrics, res.metrics, equal_nan=True)
+    assert rec.metrics.shape == (STEPS + 1, len(METRIC_NAMES))
+
+
+def test_on_step_computes_the_same_metrics(tmp_path: Path) -> None:
+    cfg = config(steps=100)
+    recorder = RunRecorder(cfg, tmp_path / "a.rrd", run_id="a")
+    res = run(cfg, on_step=recorder.on_step)  # metrics computed by the recorder itself
+    recorder.close()
+    assert np.array_equal(load(tmp_path / "a.rrd").metrics, res.metrics, equal_nan=True)
+
+
+def test_parameters_come_from_properties(recorded: tuple) -> None:
+    cfg, _, path = recorded
+    rec = load(path)
+    assert rec.run_id == "test-run"
+    assert rec.config.to_dict() == cfg.to_dict()
+    assert json.loads(rec.properties["config"]) == cfg.to_dict()
+    assert rec.properties["scenario"] == "heterogeneous"
+    assert rec.properties["seed"] == 3
+    assert rec.properties["n"] == cfg.n
+    assert rec.properties["rerun_version"].startswith("0.41")
+    assert "disagree" in json.loads(rec.properties["versions"])
+    for name in ("r", "d0", "d_min", "d_max", "k_d"):
+        assert rec.agent_params[name] == [getattr(a, name) for a in cfg.agents], name
+    assert rec.agent_params["role"] == ["honest"] * cfg.n
+
+
+def test_recording_carries_blueprint_and_one_entity_per_quantity(recorded: tuple) -> None:
+    from rerun.chunk import RrdReader
+
+    _, _, path = recorded
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1
+    assert len(reader.blueprints()) == 1
+    entities = {ch.entity_path for ch in reader.stream()}
+    expected = {
+        "/state",
+        "/world/agents",
+        "/world/edges",
+        "/world/pins",
+        "/world/trails",
+        "/world/target",
+        "/agents/d",
+        "/separation/error",
+        *(f"/metrics/{name}" for name in METRIC_NAMES),
+    }
+    assert expected <= entities
+    assert not any(re.search(r"/\d+$", e) for e in entities), "no per-agent entities"
+
+
+def test_roles_and_changing_agents(tmp_path: Path) -> None:
+    cfg = dataclasses.replace(config(steps=10), roles=("honest",) * 6 + ("close",))
+    path = tmp_path / "roles.rrd"
+    rng = np.random.default_rng(0)
+    with RunRecorder(cfg, path, run_id="roles") as recorder:
+        for k in range(6):
+            ids = [0, 1, 2, 6] if k < 3 else [0, 2, 6]  # agent 1 leaves at k = 3
+            m = len(ids)
+            x = rng.uniform(-5, 5, (m, 2))
+            d = np.where(np.eye(m, dtype=bool), np.nan, 10.0)
+            recorder.log_step(k, k * 0.02, ids, x, np.zeros((m, 2)), np.ones(m, bool), d, d)
+    rec = load(path)
+    assert rec.steps == 6
+    assert rec.roles[6] == "close"
+    assert rec.agent_params["role"][6] == "close"
+    assert np.isnan(rec.x[4, 1]).all() and not np.isnan(rec.x[1, 1]).any()
+    assert np.isnan(rec.x[:, 3]).all()
+    assert rec.d[0, 0, 6] == 10.0 and np.isnan(rec.d[0, 0, 3])
+
+
+def test_dim_3(tmp_path: Path) -> None:
+    cfg = config(steps=50, dim=3)
+    res, path = record_run(cfg, tmp_path / "d3.rrd", "d3")
+    rec = load(path)
+    assert rec.x.shape == (51, cfg.n, 3)
+    assert np.array_equal(rec.x, res.x)
+
+
+def test_default_path() -> None:
+    assert default_path("abc") == Path("runs/abc.rrd")
+    assert default_path("abc", "elsewhere") == Path("elsewhere/abc.rrd")
+
+
+def test_truncated_file_loads_up_to_last_flush(tmp_path: Path) -> None:
+    cfg = config(steps=150)
+    path = tmp_path / "t.rrd"
+    recorder = RunRecorder(cfg, path, run_id="t", flush_steps=50, flush_seconds=1e9)
+    sizes: dict[int, int] = {}
+
+    def on_step(state: object) -> None:
+        recorder.on_step(state)
+        if recorder.steps_logged % 50 == 0:  # log_step has just flushed
+            sizes[recorder.steps_logged] = path.stat().st_size
+
+    res = run(cfg, on_step=on_step)
+    recorder.close()
+    data = path.read_bytes()
+    assert sorted(sizes) == [50, 100, 150]
+    for steps, size in sizes.items():
+        for extra in (0, 7, 100, 2000):  # at the flush, inside the next header, mid-frame
+            cut = tmp_path / f"cut-{steps}-{extra}.rrd"
+            cut.write_bytes(data[: size + extra])
+            rec = load(cut)
+            assert rec.steps == steps, (steps, extra)
+            assert np.array_equal(rec.x, res.x[:steps])
+            assert np.array_equal(rec.metrics, res.metrics[:steps], equal_nan=True)
+            assert rec.truncated  # no end-of-stream frame
+
+
+def test_cut_before_first_flush_is_a_clear_error(recorded: tuple, tmp_path: Path) -> None:
+    _, _, path = recorded
+    cut = tmp_path / "head.rrd"
+    cut.write_bytes(path.read_bytes()[:30])
+    with pytest.raises(RecordingError, match="truncated"):
+        load(cut)
+
+
+KILL_SCRIPT = """
+import sys
+from recorder.rrd import RunRecorder
+from world import scenario
+from world.runner import run
+
+sc = scenario.override(scenario.load("heterogeneous"), {"steps": 200000, "seed": 5})
+cfg = scenario.resolve(sc)
+
+
+class Loud(RunRecorder):
+    def flush(self):
+        super().flush()
+        print("flushed", self.steps_logged, flush=True)
+
+
+rec = Loud(cfg, sys.argv[1], run_id="killed", flush_steps=40, flush_seconds=1e9)
+run(cfg, record=False, on_step=rec.on_step)
+"""
+
+
+def test_kill_9_keeps_data_up_to_last_flush(procs: Procs, tmp_path: Path) -> None:
+    path = tmp_path / "killed.rrd"
+    p = procs.start("recorder-kill", ["-c", KILL_SCRIPT, str(path)])
+
+    def flushed() -> int:
+        counts = [int(c) for c in re.findall(r"flushed (\d+)", p.text())]
+        assert p.running(), p.text()[-2000:]
+        return max(counts, default=0) >= 200 and max(counts)
+
+    reported = wait_for(flushed, 60, "the recorder to flush 200 steps")
+    os.kill(p.pid, signal.SIGKILL)
+    assert p.wait(10) == -signal.SIGKILL
+    rec = load(path)
+    assert rec.steps >= reported
+    assert rec.steps % 40 == 0 and rec.truncated
+    ref = run(config(steps=rec.steps - 1, seed=5))
+    assert np.array_equal(rec.x, ref.x)
+    assert np.array_equal(rec.metrics, ref.metrics, equal_nan=True)

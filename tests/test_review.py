@@ -1,0 +1,157 @@
+"""tools/review.py: the table, the figures and the export, from a recording alone."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
+
+from protocol.config import RunConfig  # noqa: E402
+from recorder.inprocess import record_run  # noqa: E402
+from world import scenario  # noqa: E402
+from world.export import export_arrays  # noqa: E402
+from world.metrics import settled_time  # noqa: E402
+from world.runner import RunResult  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tools"))
+import review  # noqa: E402
+
+HAVE_MPL = importlib.util.find_spec("matplotlib") is not None
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunConfig, RunResult, Path]:
+    sc = scenario.override(scenario.load("heterogeneous"), {"steps": 250, "seed": 2})
+    cfg = scenario.resolve(sc)
+    cfg = dataclasses.replace(cfg, roles=("honest",) * (cfg.n - 1) + ("close",))
+    path = tmp_path_factory.mktemp("review") / "run.rrd"
+    res, _ = record_run(cfg, path, "review-run")
+    return cfg, res, path
+
+
+def test_table_and_figures(recorded: tuple, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    cfg, res, path = recorded
+    out = tmp_path / "fig"
+    assert review.main([str(path), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for label in (
+        "agents (n)",
+        "duration",
+        "settled time",
+        "final edges",
+        "components",
+        "violations",
+        "mean edge length",
+        "separation error",
+    ):
+        assert label in text, label
+    assert "review-run" in text and "1 close" in text
+    assert f"{res.metric('edges')[-1]:.0f}" in text.split("final edges")[1].splitlines()[0]
+    settled = settled_time(res.t, res.metric("max_speed"), res.metric("components"))
+    line = text.split("settled time")[1].splitlines()[0]
+    assert ("never" in line) if settled is None else (f"{settled:.2f}" in line)
+    if HAVE_MPL:
+        for name in review.FIGURES:
+            png = out / f"{name}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    else:
+        assert "matplotlib is not installed" in text
+
+
+def test_export_round_trips(recorded: tuple, tmp_path: Path) -> None:
+    cfg, res, path = recorded
+    npz = tmp_path / "run.npz"
+    assert review.main([str(path), "--no-figures", "--export", str(npz)]) == 0
+    got = np.load(npz)
+    want = export_arrays(cfg, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+    for key in ("x", "v", "pins", "d", "dhat", "r", "d0", "d_min", "d_max", "k_d"):
+        assert np.array_equal(got[key], want[key], equal_nan=True), key
+    np.testing.assert_allclose(got["t"], want["t"], rtol=0, atol=1e-9)
+    assert json.loads(str(got["config"])) == cfg.to_dict()
+    assert got["role"].tolist() == ["honest"] * (cfg.n - 1) + ["close"]
+    assert got["x"].shape == (251, cfg.n, 2)
+
+
+def test_separation_error_matches_definition(recorded: tuple) -> None:
+    _, res, path = recorded
+    from recorder.readback import load
+
+    err, pairs = review.separation_error(load(path))
+    assert err.shape == (len(pairs), 251)
+    k = 200
+    for row, (i, j) in enumerate(pairs):
+        val = err[row, k]
+        if not np.isnan(val):
+            assert val == res.dhat[k, i, j] - res.d[k, i, j]
+    assert len(pairs) > 0
+
+
+def test_viewer_heatmap_has_the_same_pairs(tmp_path: Path) -> None:
+    from recorder.readback import load
+    from recorder.rrd import RunRecorder
+    from world.runner import run
+
+    sc = scenario.override(scenario.load("heterogeneous"), {"steps": 120, "seed": 4})
+    cfg = scenario.resolve(sc)
+    rec = RunRecorder(cfg, tmp_path / "h.rrd", run_id="h")
+    run(cfg, on_step=rec.on_step)
+    img, pairs = rec.heatmap()
+    rec.close()
+    err, want = review.separation_error(load(tmp_path / "h.rrd"))
+    assert sorted(pairs) == sorted(want)
+    assert img.shape == (len(pairs), 121)  # one bin per step for a short run
+    row = {p: r for r, p in enumerate(want)}
+    for r, p in enumerate(pairs):
+        np.testing.assert_allclose(img[r], np.abs(err[row[p]]), rtol=1e-12, equal_nan=True)
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "no such file"),
+        (b"not a recording at all", "not a Rerun recording"),
+        (b"", "empty file"),
+        ("head", "truncated"),
+    ],
+)
+def test_bad_files_get_one_line(
+    recorded: tuple,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    content: bytes | str | None,
+    message: str,
+) -> None:
+    _, _, path = recorded
+    bad = tmp_path / "bad.rrd"
+    if content == "head":
+        bad.write_bytes(path.read_bytes()[:40])
+    elif content is not None:
+        bad.write_bytes(content)
+    assert review.main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_cli_help_and_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as ex:
+        review.main(["--help"])
+    assert ex.value.code == 0 and "--export" in capsys.readouterr().out
+    tool = str(ROOT / "tools" / "review.py")
+    env = {**os.environ, "CI": "1"}
+    bad = tmp_path / "x.rrd"
+    bad.write_bytes(b"RRF2 but nothing else")
+    res = subprocess.run([sys.executable, tool, str(bad)], capture_output=True, text=True, env=env)
+    assert res.returncode == 2
+    assert res.stderr.startswith("review: ") and "Traceback" not in res.stderr
