@@ -32,7 +32,10 @@ class AgentParams:
     d_min: float = _param(5.0, "d_i,min", "m", "lower bound of the negotiated separation")
     d_max: float = _param(15.0, "d_i,max", "m", "upper bound of the negotiated separation")
     k_c: float = _param(
-        1e5, "k_c", "-", "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)"
+        1e5,
+        "k_c",
+        "m^8/s^2",
+        "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)",
     )
     k_a: float = _param(2.0, "k_a", "1/s", "alignment gain (eq:Va); the author's code's value")
     eps: float = _param(0.1, "epsilon", "-", "sigma-norm parameter of the alignment term")
@@ -58,6 +61,10 @@ class AgentParams:
         _check_finite(self, who)
         _positive(self, "r", who)
         _positive(self, "tau", who)
+        if ts / self.tau > 1:
+            raise ConfigError(
+                f"{who}: ts / tau = {ts / self.tau} > 1 makes the dhat filter overshoot (tau < ts)"
+            )
         if not self.d_min < self.d_max:
             raise ConfigError(f"{who}: d_min ({self.d_min}) must be < d_max ({self.d_max})")
         if self.d_min <= 0:
@@ -113,10 +120,16 @@ class WorldParams:
             raise ConfigError(f"world: pin_period must be an integer >= 1, got {self.pin_period}")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain map; an unlimited u_max or v_max is None, so the map is strict JSON."""
+        d = asdict(self)
+        for name in ("u_max", "v_max"):
+            if math.isinf(d[name]):
+                d[name] = None
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldParams:
+        d = {k: (math.inf if v is None and k in ("u_max", "v_max") else v) for k, v in d.items()}
         return from_dict(cls, d)
 
 
@@ -185,7 +198,7 @@ def coerce(cls: type, name: str, val: Any) -> Any:
         if isinstance(val, bool):
             raise ValueError(val)
         return float(val)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(f"{cls.__name__}: {name} has an invalid value {val!r}") from None
 
 
@@ -273,8 +286,19 @@ class RunConfig:
                 agents=tuple(AgentParams.from_dict(a) for a in d["agents"]),
                 x0=tuple(tuple(float(c) for c in r) for r in d["x0"]),
                 v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
-                roles=tuple(str(r) for r in d.get("roles", ())),
-                adversary=tuple(dict(a) for a in d.get("adversary", ())),
+                roles=_roles(d.get("roles", ())),
+                adversary=_adversary(d.get("adversary", ())),
             )
         except (KeyError, TypeError) as e:
             raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None
+
+
+def _roles(roles: Any) -> tuple[str, ...]:
+    """Roles as stored: empty when every agent is honest (so maps round-trip exactly)."""
+    out = tuple(str(r) for r in roles)
+    return () if all(r == "honest" for r in out) else out
+
+
+def _adversary(params: Any) -> tuple[dict[str, Any], ...]:
+    out = tuple(dict(a) for a in params)
+    return () if all(not a for a in out) else out

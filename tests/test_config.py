@@ -156,13 +156,6 @@ def test_resolve_with_overrides_refuses_with_the_name(values: dict[str, Any], na
         scenario.resolve(sc)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="known bug, protocol/config.py coerce(): int(float('inf')) raises OverflowError, "
-    "which is not caught, so `--pin-period inf` gives a traceback instead of a ConfigError "
-    "(remove this marker when fixed)",
-)
 def test_infinite_integer_parameter_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="pin_period"):
         WorldParams.from_dict({"pin_period": "inf"})
@@ -195,10 +188,9 @@ def test_with_dim_resizes_only_default_targets() -> None:
 
 def test_run_config_round_trips_through_json() -> None:
     run = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"seed": 3}))
-    text = json.dumps(run.to_dict(), allow_nan=True)
+    text = json.dumps(run.to_dict(), allow_nan=False)  # strict JSON: no Infinity for u_max
     back = RunConfig.from_dict(json.loads(text))
-    # compared as maps: from_dict makes the implicit all-honest roles explicit
-    assert back.to_dict() == run.to_dict()
+    assert back == run
     assert back.agents == run.agents and back.world == run.world and back.x0 == run.x0
     assert back.n == 7 and back.dim == 2 and back.duration == pytest.approx(60.0)
 

@@ -152,6 +152,9 @@ def test_cli_override_of_a_drawn_field() -> None:
     assert np.all((d_max >= 9.0) & (d_max <= 13.0))  # still drawn
     assert np.all((d0 >= 6.5) & (d0 <= d_max))  # clipped after the override
     assert len(set(d_max.tolist())) == 5
+    # the draw is still made, so the other draws are those of the run without the override
+    plain = scenario.resolve(cli.scenario_from_args(parse(["--seed", "2", "--n", "5"])))
+    assert np.array_equal(d_max, per_agent(plain, "d_max"))
 
 
 def test_cli_override_of_world_and_agent_parameters() -> None:

@@ -30,7 +30,7 @@ def export_arrays(
         "pins": np.asarray(pins, dtype=bool),
         "d": np.asarray(d, dtype=float),
         "dhat": np.asarray(dhat, dtype=float),
-        "config": np.array(json.dumps(config.to_dict(), allow_nan=True)),
+        "config": np.array(json.dumps(config.to_dict(), allow_nan=False)),
     }
     for name in PER_AGENT:
         out[name] = np.array([getattr(a, name) for a in config.agents], dtype=float)

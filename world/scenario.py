@@ -86,6 +86,9 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         bad = set(data.get(section, {})) - set(allowed)
         if bad:
             raise ConfigError(f"scenario [{section}]: unknown parameter(s) {sorted(bad)}")
+    both = set(data.get("agent", {})) & set(data.get("draw", {}))
+    if both:
+        raise ConfigError(f"scenario: {sorted(both)} both in [agent] and [draw]")
     for name, rule in data.get("draw", {}).items():
         if not isinstance(rule, dict) or set(rule) - {"uniform", "clip"} or "uniform" not in rule:
             raise ConfigError(f"scenario [draw] {name}: expected {{ uniform = [lo, hi] }}")
@@ -110,7 +113,8 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
 def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
     """Apply overrides: top-level fields, or any agent or world parameter by name.
 
-    An agent parameter given here is the same for every agent and replaces its draw.
+    An agent parameter given here is the same for every agent and replaces its draw (the
+    draw is still made, so every other draw is unchanged).
     """
     sc = replace(
         sc,
@@ -127,7 +131,7 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
                 iv = int(val)
                 if iv != float(val):
                     raise ValueError
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ConfigError(f"scenario: {key} must be an integer, got {val!r}") from None
             setattr(sc, key, iv)
         elif key in ("duration", "spread"):
@@ -136,8 +140,7 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
             except (TypeError, ValueError):
                 raise ConfigError(f"scenario: {key} must be a number, got {val!r}") from None
         elif key in AGENT_FIELDS:
-            sc.agent[key] = val
-            sc.draw.pop(key, None)
+            sc.agent[key] = val  # a drawn field is still drawn (same stream), then replaced
         elif key in WORLD_FIELDS:
             sc.world[key] = val
         elif key == "adversaries":
@@ -183,8 +186,13 @@ def joiner_rng(seed: int, agent_id: int) -> np.random.Generator:
 
 
 def draw_params(sc: Scenario, base: AgentParams, rng: np.random.Generator) -> AgentParams:
-    """One agent's parameters: base, then the [draw] rules in order, then their clips."""
+    """One agent's parameters: base, then the [draw] rules in order, then their clips.
+
+    A drawn field that is also set in ``sc.agent`` (an override) is drawn all the same, so the
+    other draws stay as they were, and then replaced by the override before clipping.
+    """
     vals = {name: float(rng.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
+    vals = {k: v for k, v in vals.items() if k not in sc.agent}
     a = base
     if vals:
         a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
