@@ -37,8 +37,11 @@ def rho(a: np.ndarray, h: float) -> np.ndarray:
     1 for a < h; (1 + cos(pi (a - h) / (1 - h))) / 2 for h <= a <= 1; 0 otherwise.
     """
     a = np.asarray(a, dtype=float)
-    mid = 0.5 * (1.0 + np.cos(np.pi * (a - h) / (1.0 - h)))
-    return np.where(a < h, 1.0, np.where(a <= 1.0, mid, 0.0))
+    a1 = a.reshape(-1)
+    out = 0.5 * (1.0 + np.cos(np.pi * (a1 - h) / (1.0 - h)))
+    out[a1 < h] = 1.0
+    out[a1 > 1.0] = 0.0
+    return out.reshape(a.shape)
 
 
 def bump(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
@@ -48,10 +51,14 @@ def bump(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
     lam = 2 (s - (d_min + d_max) / 2) / (d_max - d_min).
     """
     s = np.asarray(s, dtype=float)
-    inside = (s > d_min) & (s < d_max)
-    lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
-    lam2 = np.where(inside, lam * lam, 0.0)
-    return np.where(inside, np.exp(-((lam2 / (1.0 - lam2)) ** p)), 0.0)
+    s1 = s.reshape(-1)
+    outside = ~((s1 > d_min) & (s1 < d_max))
+    lam = 2.0 * (s1 - 0.5 * (d_min + d_max)) / (d_max - d_min)
+    lam2 = lam * lam
+    lam2[outside] = 0.0  # keeps the power finite where the bump is 0 anyway
+    out = np.exp(-((lam2 / (1.0 - lam2)) ** p))
+    out[outside] = 0.0
+    return out.reshape(s.shape)
 
 
 def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
