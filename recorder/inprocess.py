@@ -80,3 +80,28 @@ def _runner_metrics() -> Iterator[list[Any]]:
         yield latest
     finally:
         runner.step_metrics = original
+
+
+def measure_overhead(
+    config: RunConfig, repeats: int = 3, directory: str | Path | None = None
+) -> dict[str, float]:
+    """In-process steps per second without and with recording (best of ``repeats``, interleaved).
+
+    Returns ``plain``, ``recorded`` (steps/s) and ``overhead`` (fraction: recorded wall time /
+    plain wall time - 1).  For ``tools/bench.py``; recordings go to a temporary directory.
+    """
+    import tempfile
+    import time
+
+    steps = max(config.steps, 1)
+    plain, recorded = float("inf"), float("inf")
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        runner.run(config, record=False)  # warm up
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            runner.run(config)
+            plain = min(plain, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            record_run(config, Path(tmp) / f"bench-{i}.rrd", f"bench-{i}")
+            recorded = min(recorded, time.perf_counter() - t0)
+    return {"plain": steps / plain, "recorded": steps / recorded, "overhead": recorded / plain - 1}
