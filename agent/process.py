@@ -94,10 +94,9 @@ class AgentProcess:
     def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
         self.args = args
         self.log = log
-        self.sc = cli.scenario_from_args(args)
+        self.sc, self.config = cli.resolve_args(args)
         if args.adversary and args.adversaries:
             raise ConfigError("give either --adversary (this process) or --adversaries (the run)")
-        self.config = scenario.resolve(self.sc)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.stop = Stopper()

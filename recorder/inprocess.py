@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import world.runner as runner
 from protocol.config import RunConfig
 from recorder.rrd import RunRecorder
-from world.runner import RunResult, StepState
+from world.runner import RunResult
 
 
 def record_run(
@@ -30,56 +28,10 @@ def record_run(
     """
     recorder = RunRecorder(config, path, run_id=run_id, serve=serve, **recorder_options)
     try:
-        with _runner_metrics() as latest:
-
-            def on_step(state: StepState) -> None:
-                # the runner computed this step's metrics with step_metrics just before
-                # calling on_step: reuse them instead of computing them a second time
-                met = getattr(state, "metrics", None)
-                if met is None and latest:
-                    met = latest[-1].as_tuple()
-                recorder.log_step(
-                    state.k,
-                    state.t,
-                    range(state.x.shape[0]),
-                    state.x,
-                    state.v,
-                    state.pins,
-                    state.d,
-                    state.dhat,
-                    s=state.s,
-                    dist=state.dist,
-                    metrics=met,
-                )
-                latest.clear()
-
-            result = runner.run(config, record=record, on_step=on_step)
+        result = runner.run(config, record=record, on_step=recorder.on_step)
     finally:
         recorder.close()
     return result, recorder.path
-
-
-@contextmanager
-def _runner_metrics() -> Iterator[list[Any]]:
-    """Keep the StepMetrics the in-process runner computes, while the context is open.
-
-    ``world.runner.StepState`` does not carry the step's metrics (yet); the runner computes
-    them with ``world.metrics.step_metrics`` right before ``on_step``, so wrap that name in the
-    runner's module and hand the result over.  Restored on exit.
-    """
-    original = runner.step_metrics
-    latest: list[Any] = []
-
-    def keep(*args: Any, **kwargs: Any) -> Any:
-        met = original(*args, **kwargs)
-        latest.append(met)
-        return met
-
-    runner.step_metrics = keep
-    try:
-        yield latest
-    finally:
-        runner.step_metrics = original
 
 
 def measure_overhead(

@@ -61,8 +61,7 @@ class RecorderProcess:
     def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
         self.args = args
         self.log = log
-        self.sc = cli.scenario_from_args(args)
-        self.config = scenario.resolve(self.sc)
+        self.sc, self.config = cli.resolve_args(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.path = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"

@@ -409,7 +409,7 @@ class RunRecorder:
             state.dhat,
             s=state.s,
             dist=state.dist,
-            metrics=getattr(state, "metrics", None),
+            metrics=getattr(state, "metrics", None) or None,
         )
 
     def _trail_strips(self, ids_t: tuple[int, ...]) -> np.ndarray:

@@ -164,9 +164,33 @@ def test_record_keeps_an_export_with_roles(tmp_path: Path) -> None:
         assert z["x"].shape == (21, 7, 2)
 
 
-def test_processes_is_refused_clearly(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
-    assert trials.main(TINY + ["--steps", "5", "--processes", "--out", str(tmp_path)]) == 2
-    assert "not yet available" in capsys.readouterr().err
+def test_processes_give_the_in_process_numbers(tmp_path: Path) -> None:
+    """--processes runs real processes (spawn.py --config) and reads the recording back: a
+    lockstep run is the in-process run bit for bit, so every metric is the same."""
+    base = [
+        "--seeds",
+        "1",
+        "--adversaries",
+        "1",
+        "--kinds",
+        "close",
+        "--bump",
+        "on",
+        "--steps",
+        "150",
+    ]
+    assert trials.main(base + ["--out", str(tmp_path / "inproc")]) == 0
+    assert trials.main(base + ["--processes", "--record", "--out", str(tmp_path / "procs")]) == 0
+    a = rows(tmp_path / "inproc" / "results.csv")
+    b = rows(tmp_path / "procs" / "results.csv")
+    assert len(a) == len(b) == 1
+    skip = {"wall", "runner", "wall_s"}
+    assert {k: v for k, v in a[0].items() if k not in skip} == {
+        k: v for k, v in b[0].items() if k not in skip
+    }
+    (rec,) = (tmp_path / "procs" / "runs").glob("*.rrd")
+    with np.load(rec.with_suffix(".npz")) as z:
+        assert list(z["role"]) == ["honest"] * 6 + ["close"]
 
 
 def test_bad_flags_are_refused(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:

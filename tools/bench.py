@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmarks: in-process steps per second, with the issue's targets.
+"""Benchmarks: in-process and multi-process steps per second, with the issues' targets.
 
 Each benchmark is a function returning rows; add one to BENCHMARKS to get a new table section.
 ``--only NAME`` runs one benchmark, ``--quick`` runs fewer steps and repeats (a smoke test).
@@ -82,9 +82,88 @@ def bench_in_process(opts: Options) -> list[Row]:
     return rows
 
 
+def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) -> float:
+    """Lockstep steps/s of one multi-process run (``tools/spawn.py``), as the world measured it.
+
+    The world's own clock: from step 0 to the end, so process start-up is not counted.
+    """
+    import os
+    import subprocess
+    import tempfile
+
+    spawn = Path(__file__).resolve().parent / "spawn.py"
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [
+            sys.executable,
+            str(spawn),
+            "--scenario",
+            "heterogeneous",
+            "--n",
+            str(config.n),
+            "--steps",
+            str(config.steps),
+            "--spread",
+            repr(config.spread),
+            "--quiet",
+            "--record-dir",
+            tmp,
+            "--run-id",
+            f"bench-{config.n}-{os.getpid()}",
+        ]
+        if not record:
+            cmd.append("--no-record")
+        out = subprocess.run(cmd + (extra or []), capture_output=True, text=True, timeout=900)
+    if out.returncode != 0:
+        raise RuntimeError(f"spawn failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
+    for line in out.stdout.splitlines():
+        if line.startswith("steps/s"):
+            return float(line.split()[-1])
+    raise RuntimeError(f"no steps/s in spawn's table:\n{out.stdout}")
+
+
+def bench_lockstep(opts: Options) -> list[Row]:
+    """Lockstep steps/s with n agent processes over Zenoh (no recorder), n = 7, 30, 100."""
+    cases = [(7, 2000, 700.0), (30, 1000, 200.0), (100, 300, 50.0)]
+    rows = []
+    for n, steps, target in cases:
+        if opts.quick:
+            steps = max(50, steps // 10)
+        cfg = config_for("heterogeneous", n, steps)
+        best = max(spawn_rate(cfg, record=False) for _ in range(max(1, opts.repeats - 1)))
+        rows.append(Row("lockstep", f"n={n} agent processes", steps, best, target))
+    return rows
+
+
+def bench_recording(opts: Options) -> list[Row]:
+    """The recorder's cost: lockstep n = 7 with and without it, alternated in one run.
+
+    Target: recording never slows the run by more than 20 %, so the recorded rate must be at
+    least 0.8 times the unrecorded rate measured in the same benchmark.
+    """
+    steps = 300 if opts.quick else 2000
+    cfg = config_for("heterogeneous", 7, steps)
+    plain, recorded = [], []
+    for _ in range(max(1, opts.repeats - 1)):
+        plain.append(spawn_rate(cfg, record=False))
+        recorded.append(spawn_rate(cfg, record=True))
+    base = max(plain)
+    return [
+        Row("recording", "n=7, no recorder", steps, base, None),
+        Row(
+            "recording",
+            f"n=7, recorded ({max(recorded) / base:.0%})",
+            steps,
+            max(recorded),
+            0.8 * base,
+        ),
+    ]
+
+
 # name -> function(options) -> rows; the lead adds benchmarks here
 BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "in-process": bench_in_process,
+    "lockstep": bench_lockstep,
+    "recording": bench_recording,
 }
 
 

@@ -30,7 +30,7 @@ from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError, RunConfig  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import make_config  # noqa: E402
-from world import cli, scenario  # noqa: E402
+from world import cli  # noqa: E402
 
 STOP_GRACE = 1.5  # s: children get SIGTERM, then SIGKILL after this (all gone within 2 s)
 PR_SET_PDEATHSIG = 1
@@ -66,8 +66,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        sc = cli.scenario_from_args(args)
-        config = scenario.resolve(sc)
+        _, config = cli.resolve_args(args)
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
     except (ConfigError, ValueError) as e:
         print(f"spawn: {e}", file=sys.stderr)
@@ -205,8 +204,10 @@ class Spawner:
         self.record_dir = Path(args.record_dir)
         self.record_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = self.record_dir / f"{run_id}.log"
-        self.scen_flags = cli.flags(cli.overrides(args))
-        self.scen_flags = ["--scenario", args.scenario, *self.scen_flags]
+        if args.config:
+            self.scen_flags = ["--config", str(Path(args.config).resolve())]
+        else:
+            self.scen_flags = ["--scenario", args.scenario, *cli.flags(cli.overrides(args))]
 
     def _signal(self, signum: int, _frame: Any) -> None:
         self.stop.set()

@@ -342,26 +342,40 @@ def recorder_fn() -> Callable[..., Any] | None:
     return getattr(inprocess, "record_run", None)
 
 
-class NotAvailable(RuntimeError):
-    """A requested runner does not exist yet."""
-
-
 def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any]:
-    """One trial as real processes (world + one process per agent).  Not wired yet."""
-    raise NotAvailable(processes_unavailable())
+    """One trial as real processes: ``tools/spawn.py --config`` (router, world, recorder, one
+    process per agent), then the metrics from its recording, read back through the Rerun SDK.
 
+    ``record``: a path stem; keeps ``STEM.rrd`` and ``STEM.npz`` (the export, with ``role``).
+    """
+    import subprocess
+    import tempfile
 
-def processes_unavailable() -> str:
-    if importlib.util.find_spec("world.__main__") is None:
-        return (
-            "--processes: multi-process runs are not yet available (no module world.__main__); "
-            "run without --processes for in-process trials"
-        )
-    return (
-        "--processes: not yet available: world.__main__ exists but tools/trials.py has no "
-        "per-run function for it yet (set RUNNERS['processes'] to fn(config, record_stem) -> "
-        "metrics dict: run, export the recording, then metrics_from_arrays)"
-    )
+    from recorder.readback import load
+
+    spawn = Path(__file__).resolve().parent / "spawn.py"
+    with tempfile.TemporaryDirectory(prefix="trial-") as tmp:
+        cfg_path = Path(tmp) / "config.json"
+        cfg_path.write_text(json.dumps(config.to_dict(), allow_nan=False))
+        run_id = f"trial-{config_key(config)}-{os.getpid()}"
+        rec_dir = Path(record).parent if record else Path(tmp)
+        cmd = [sys.executable, str(spawn), "--config", str(cfg_path), "--run-id", run_id,
+               "--record-dir", str(rec_dir), "--quiet"]  # fmt: skip
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        if out.returncode != 0:
+            raise RuntimeError(f"spawn.py failed ({out.returncode}): {out.stderr[-2000:]}")
+        path = rec_dir / f"{run_id}.rrd"
+        rec = load(path)
+        if record:
+            path = path.rename(record + ".rrd")
+            (rec_dir / f"{run_id}.log").unlink(missing_ok=True)
+    n = config.n
+    x, v, pins = rec.x[:, :n], rec.v[:, :n], rec.pins[:, :n]
+    d, dhat = rec.d[:, :n, :n], rec.dhat[:, :n, :n]
+    if record is not None:
+        extra = {"role": adversary.role_array(config)}
+        write_npz(record + ".npz", export_arrays(config, rec.t, x, v, pins, d, dhat, extra))
+    return metrics_from_arrays(config, rec.t, x, v, pins, d, dhat)
 
 
 RUNNERS: dict[str, RunFn] = {"inprocess": run_inprocess, "processes": run_processes}
@@ -666,7 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         conflict_handler="resolve",  # --negotiate / --bump below are grid axes, not scalars
     )
-    cli.add_scenario_args(p)
+    cli.add_scenario_args(p, adversaries=False)
     g = p.add_argument_group("grid")
     g.add_argument(
         "--seeds", default="0-9", help="seeds, e.g. 0-9 or 0,3,5-7 (default: %(default)s)"
@@ -692,13 +706,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--jobs",
         type=int,
-        default=os.cpu_count() or 1,
-        help="runs in parallel (default: the machine's cores, %(default)s)",
+        default=None,
+        help=f"runs in parallel (default: the machine's cores, {os.cpu_count() or 1}; "
+        "1 with --processes)",
     )
     r.add_argument(
         "--processes",
         action="store_true",
-        help="run each trial as real processes (world and agents over Zenoh); not yet available",
+        help="run each trial as real processes (tools/spawn.py: world, recorder and one "
+        "process per agent over Zenoh); one trial at a time unless --jobs is given",
     )
     r.add_argument(
         "--record",
@@ -728,6 +744,8 @@ def main(argv: list[str] | None = None) -> int:
         if bad:
             raise ConfigError(f"{', '.join(bad)} apply to none of the kinds {', '.join(kinds)}")
         kparams = {k: adversary.params_from_args(k, args) for k in kinds}
+        if args.jobs is None:
+            args.jobs = 1 if args.processes else (os.cpu_count() or 1)
         if args.jobs < 1:
             raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
         out = Path(args.out)
@@ -742,9 +760,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trials: {e}", file=sys.stderr)
         return 2
     runner = "processes" if args.processes else "inprocess"
-    if args.processes:
-        print(f"trials: {processes_unavailable()}", file=sys.stderr)
-        return 2
     warned = [(t, w) for t in tasks for w in adversary.bounds_warnings(t.config)[:1]]
     if warned:
         t, w = warned[0]

@@ -7,9 +7,11 @@ from the one configuration in ``protocol.config`` so a new parameter gets its fl
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 from typing import Any
 
-from protocol.config import AgentParams, ConfigError, WorldParams, field_docs
+from protocol.config import AgentParams, ConfigError, RunConfig, WorldParams, field_docs
 from world import scenario
 
 
@@ -17,14 +19,24 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_scenario_args(parser: argparse.ArgumentParser) -> None:
-    """Add --scenario, the scenario's fields and one flag per agent and world parameter."""
+def add_scenario_args(parser: argparse.ArgumentParser, adversaries: bool = True) -> None:
+    """Add --scenario, the scenario's fields and one flag per agent and world parameter.
+
+    ``adversaries`` also adds ``--adversaries N --adversary-kind KIND`` (tools that make
+    adversary counts a grid axis add only the ``--adv-*`` parameter flags).
+    """
     g = parser.add_argument_group("scenario")
     g.add_argument(
         "--scenario",
         default="heterogeneous",
         help=f"bundled scenario ({', '.join(scenario.available())}) or a TOML file "
         "(default: %(default)s)",
+    )
+    g.add_argument(
+        "--config",
+        metavar="JSON",
+        help="a resolved run configuration (the 'config' of an export or recording) instead "
+        "of a scenario; no other scenario flag may be given with it",
     )
     g.add_argument("--seed", type=int, help="seed of every random draw")
     g.add_argument("--n", type=int, help="number of agents")
@@ -42,7 +54,8 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
         )
     from agent import adversary
 
-    adversary.add_cli_args(parser)
+    adversary.add_cli_args(parser, selection=adversaries)
+    parser.set_defaults(_adversary_flags=adversaries)
     w = parser.add_argument_group("world parameters")
     for name, symbol, unit, default, doc in field_docs(WorldParams):
         if name == "dim":
@@ -72,6 +85,8 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
             out[key[2:]] = val
     from agent import adversary
 
+    if not getattr(args, "_adversary_flags", False):
+        return out  # the tool handles adversaries itself
     kind = getattr(args, "adversary_kind", None) or "close"
     count = getattr(args, "adversaries", 0) or 0
     bad = adversary.unused_flags([kind] if count else [], args)
@@ -111,3 +126,34 @@ def flags(values: dict[str, Any]) -> list[str]:
 def scenario_from_args(args: argparse.Namespace) -> scenario.Scenario:
     """Load ``--scenario`` and apply every override flag."""
     return scenario.override(scenario.load(args.scenario), overrides(args))
+
+
+def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig]:
+    """(scenario, resolved run) from the command line: ``--config JSON`` or scenario flags.
+
+    With ``--config`` the run is taken as it is; the scenario returned carries its name, seed,
+    spread and dim, and the defaults that late joiners beyond n get.
+    """
+    path = getattr(args, "config", None)
+    if not path:
+        sc = scenario_from_args(args)
+        return sc, scenario.resolve(sc)
+    given = overrides(args)
+    if given:
+        raise ConfigError(f"--config takes the whole run: drop {', '.join(flag(k) for k in given)}")
+    try:
+        config = RunConfig.from_dict(json.loads(Path(path).read_text()))
+    except OSError as e:
+        raise ConfigError(f"--config {path}: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"--config {path}: not JSON: {e}") from None
+    config.validate()
+    sc = scenario.Scenario(
+        name=config.name,
+        n=config.n,
+        dim=config.dim,
+        spread=config.spread,
+        seed=config.seed,
+        steps=config.steps,
+    )
+    return sc, config

@@ -81,8 +81,7 @@ class WorldProcess:
     def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
         self.args = args
         self.log = log
-        self.sc = cli.scenario_from_args(args)
-        self.config = scenario.resolve(self.sc)
+        self.sc, self.config = cli.resolve_args(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.world = World(self.config.world)
@@ -159,7 +158,7 @@ class WorldProcess:
                 self.claimed.pop(i, None)
                 if not self.present:
                     self.gone.set()
-                if i in self.world.x or i in self.expect:
+                if i in self.world or i in self.expect:
                     self.to_remove.add(i)
                     self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
                 if i in self.expect:
@@ -183,7 +182,7 @@ class WorldProcess:
         i, k = msg["id"], msg["step"]
         with self.lock:
             if self.args.realtime:
-                if i in self.world.x:
+                if i in self.world:
                     prev = self.latest.get(i)
                     if prev is None or k > prev[0]:
                         self.latest[i] = (k, msg["u"], time.monotonic())
@@ -270,9 +269,9 @@ class WorldProcess:
         with self.lock:
             gone = set(self.to_remove)
             self.to_remove.clear()
-            new = sorted(self.ready() - set(w.x) - gone - self.dropped)
+            new = sorted(self.ready() - set(w.ids) - gone - self.dropped)
         for i in sorted(gone):
-            if i in w.x:
+            if i in w:
                 w.remove(i)
                 self.stats["left"].append([i, k])
             pub = self.beacon_pub.pop(i, None)
@@ -353,7 +352,7 @@ class WorldProcess:
             if i in cmds:
                 self.misses[i] = 0
                 continue
-            if i not in self.world.x:
+            if i not in self.world:
                 continue
             self.stats["missed"] += 1
             self.misses[i] = self.misses.get(i, 0) + 1

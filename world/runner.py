@@ -30,6 +30,7 @@ class StepState:
     dist: np.ndarray  # (n, n)
     d: np.ndarray  # (n, n), NaN where never seen
     dhat: np.ndarray  # (n, n)
+    metrics: tuple[float, ...] = ()  # step_metrics(...).as_tuple(), in METRIC_NAMES order
 
 
 @dataclass
@@ -105,7 +106,7 @@ def run(
         if record:
             xs[k], vs[k], pins[k], ds[k], dhs[k] = x, v, pin, d, dh
         if on_step is not None:
-            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh))
+            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh, tuple(mets[k])))
         if k == steps:
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
