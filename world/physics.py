@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -73,45 +74,57 @@ def limit(vec: np.ndarray, bound: float) -> np.ndarray:
 
 
 class World:
-    """True state of every live agent, with the sensor model and physics of the spec."""
+    """True state of every live agent, with the sensor model and physics of the spec.
+
+    State is held as arrays with rows in ascending id (``ids``, ``x``, ``v``, ``r``); agents
+    join and leave between steps with :meth:`add` and :meth:`remove`.
+    """
 
     def __init__(self, params: WorldParams) -> None:
         self.params = params
         self.k = 0
-        self.x: dict[int, np.ndarray] = {}
-        self.v: dict[int, np.ndarray] = {}
-        self.r: dict[int, float] = {}
+        dim = params.dim
+        self._ids: list[int] = []
+        self._x = np.zeros((0, dim))
+        self._v = np.zeros((0, dim))
+        self._r = np.zeros(0)
         self.pins: set[int] = set()
+
+    def __contains__(self, i: int) -> bool:
+        return i in self._ids
 
     def add(self, i: int, x: Iterable[float], v: Iterable[float], r: float) -> None:
         """Add agent i (it is sensed from the next observation on)."""
+        dim = self.params.dim
         xa = np.asarray(x, dtype=float)
         va = np.asarray(v, dtype=float)
-        if xa.shape != (self.params.dim,) or va.shape != (self.params.dim,):
-            raise ValueError(f"agent {i}: x and v must have {self.params.dim} components")
-        self.x[i], self.v[i], self.r[i] = xa, va, float(r)
+        if xa.shape != (dim,) or va.shape != (dim,):
+            raise ValueError(f"agent {i}: x and v must have {dim} components")
+        if i in self._ids:
+            raise ValueError(f"agent {i} is already in the world")
+        a = int(np.searchsorted(np.array(self._ids, dtype=int), i))
+        self._ids.insert(a, i)
+        self._x = np.insert(self._x, a, xa, axis=0)
+        self._v = np.insert(self._v, a, va, axis=0)
+        self._r = np.insert(self._r, a, float(r))
 
     def remove(self, i: int) -> None:
         """Remove agent i: nobody senses it from the next observation on."""
-        self.x.pop(i, None)
-        self.v.pop(i, None)
-        self.r.pop(i, None)
+        if i in self._ids:
+            a = self._ids.index(i)
+            del self._ids[a]
+            self._x = np.delete(self._x, a, axis=0)
+            self._v = np.delete(self._v, a, axis=0)
+            self._r = np.delete(self._r, a)
         self.pins.discard(i)
 
     @property
     def ids(self) -> list[int]:
-        return sorted(self.x)
+        return list(self._ids)
 
     def arrays(self) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
-        """(ids, x, v, r) of the live agents, rows in ascending id."""
-        ids = self.ids
-        dim = self.params.dim
-        if not ids:
-            return ids, np.zeros((0, dim)), np.zeros((0, dim)), np.zeros(0)
-        x = np.stack([self.x[i] for i in ids])
-        v = np.stack([self.v[i] for i in ids])
-        r = np.array([self.r[i] for i in ids])
-        return ids, x, v, r
+        """(ids, x, v, r) of the live agents, rows in ascending id (do not modify them)."""
+        return list(self._ids), self._x, self._v, self._r
 
     def observe(self) -> tuple[dict[int, Observation], np.ndarray, np.ndarray]:
         """Model steps 1-4 at the current step k: every live agent's observation.
@@ -119,8 +132,8 @@ class World:
         Returns (observations by id, sensing matrix S, distances D), rows in ascending id.
         Pins are recomputed when k % pin_period == 0, otherwise kept.
         """
-        ids, x, v, r = self.arrays()
-        s, dist = sense(x, r)
+        ids, x, v = self._ids, self._x, self._v
+        s, dist = sense(x, self._r)
         if self.k % self.params.pin_period == 0:
             pins = select_pins(graph(s))
             self.pins = {ids[a] for a in np.flatnonzero(pins).tolist()}
@@ -138,15 +151,31 @@ class World:
             )
         return obs, s, dist
 
-    def integrate(self, commands: Mapping[int, np.ndarray]) -> None:
-        """Model step 8 for every live agent, then k += 1; a missing command counts as zero."""
-        ts = self.params.ts
-        u_max, v_max = self.params.u_max, self.params.v_max
-        for i in self.ids:
-            u = commands.get(i)
-            u = np.zeros(self.params.dim) if u is None else np.asarray(u, dtype=float)
-            if not math.isinf(u_max):
-                u = limit(u, u_max)
-            self.x[i] = self.x[i] + ts * self.v[i]
-            self.v[i] = limit(self.v[i] + ts * u, v_max)
+    def integrate(self, commands: Mapping[int, Any]) -> None:
+        """Model step 8 for every live agent, then k += 1; a missing command counts as zero.
+
+        u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
+        v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
+        """
+        p = self.params
+        ts = p.ts
+        u = np.zeros_like(self._v)
+        for a, i in enumerate(self._ids):
+            c = commands.get(i)
+            if c is not None:
+                u[a] = c
+        if not math.isinf(p.u_max):
+            u = _limit_rows(u, p.u_max)
+        self._x = self._x + ts * self._v
+        self._v = _limit_rows(self._v + ts * u, p.v_max)
         self.k += 1
+
+
+def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
+    """:func:`limit` applied to every row."""
+    n = norm(vec)
+    over = n > bound
+    if over.any():
+        vec = vec.copy()
+        vec[over] = vec[over] * (bound / n[over])[:, None]
+    return vec

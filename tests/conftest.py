@@ -1,0 +1,31 @@
+"""Shared fixtures.  Process helpers live in tests/procs.py."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+os.environ.setdefault("RERUN_ANALYTICS", "false")
+
+from procs import Procs  # noqa: E402
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    """Start processes through this; whatever still runs at teardown is killed."""
+    p = Procs(tmp_path)
+    try:
+        yield p
+    finally:
+        p.cleanup()
+
+
+@pytest.fixture
+def router(procs: Procs) -> str:
+    """A Zenoh router of its own on a free loopback port; yields its endpoint."""
+    return procs.router()

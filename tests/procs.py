@@ -1,0 +1,164 @@
+"""Helpers for tests that start real processes: a router, worlds, agents, recorders.
+
+Every process is started through :class:`Procs`, which kills whatever is still running at
+teardown, so a failing test leaves nothing behind.  Waiting is always on a condition with a
+deadline (:func:`wait_for`), never a bare sleep.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, poll: float = 0.02) -> Any:
+    """Poll ``cond`` until it returns something truthy; fail with ``what`` after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        val = cond()
+        if val:
+            return val
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        threading.Event().wait(poll)
+
+
+def env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    e.setdefault("RERUN_ANALYTICS", "false")
+    e["PYTHONUNBUFFERED"] = "1"
+    return e
+
+
+class Proc:
+    def __init__(self, name: str, popen: subprocess.Popen, log: Path) -> None:
+        self.name, self.popen, self.log = name, popen, log
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"{self.name} did not exit within {timeout} s; log:\n{self.text()[-3000:]}"
+            ) from None
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+
+class Procs:
+    """Starts processes with their output in log files; :meth:`cleanup` kills the rest."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.all: list[Proc] = []
+
+    def start(self, name: str, args: list[str], **kw: Any) -> Proc:
+        log = self.tmp / f"{name.replace(' ', '_')}.log"
+        f = open(log, "ab")  # noqa: SIM115
+        popen = subprocess.Popen(
+            [sys.executable, *args],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env(),
+            cwd=str(self.tmp),
+            **kw,
+        )
+        f.close()
+        p = Proc(name, popen, log)
+        self.all.append(p)
+        return p
+
+    def router(self) -> str:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        p = self.start("router", ["-m", "protocol.router", "--listen", endpoint])
+        wait_for(lambda: "router ready" in p.text() or not p.running(), 15, "the router")
+        assert p.running(), p.text()
+        return endpoint
+
+    def cleanup(self) -> None:
+        for p in self.all:
+            if p.running():
+                with _quiet():
+                    os.killpg(p.pid, signal.SIGKILL) if _own_group(p) else p.popen.kill()
+        for p in self.all:
+            with _quiet():
+                p.popen.wait(5)
+
+
+def _own_group(p: Proc) -> bool:
+    try:
+        return os.getpgid(p.pid) == p.pid
+    except OSError:
+        return False
+
+
+class _quiet:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> bool:
+        return True
+
+
+class Watch:
+    """A Zenoh client in the test process that follows a run's world state and end."""
+
+    def __init__(self, endpoint: str, run_id: str, dim: int = 2) -> None:
+        import zenoh
+
+        from protocol import messages as m
+        from protocol.keys import Keys
+        from protocol.transport import make_config
+
+        self.m = m
+        self.dim = dim
+        self.step = -1
+        self.states: dict[int, dict[str, Any]] = {}
+        self.end: dict[str, Any] | None = None
+        keys = Keys(run_id)
+        self.keys = keys
+        self.session = zenoh.open(make_config("client", connect=[endpoint]))
+        self._subs = [
+            self.session.declare_subscriber(keys.state, self._state),
+            self.session.declare_subscriber(keys.end, self._end),
+        ]
+
+    def _state(self, sample: Any) -> None:
+        msg = self.m.decode_state(sample.payload.to_bytes(), self.dim)
+        self.states[msg["step"]] = msg
+        self.step = max(self.step, msg["step"])
+
+    def _end(self, sample: Any) -> None:
+        self.end = self.m.decode_lifecycle(sample.payload.to_bytes())
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def close(self) -> None:
+        self.session.close()

@@ -1,0 +1,261 @@
+"""Issue 3: real processes over Zenoh (router, world, agents), as a user runs them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from procs import ROOT, Procs, Watch, env, wait_for
+
+from protocol import messages as m
+from world import scenario
+from world.runner import run
+
+N = 7
+
+
+def world_args(run_id: str, endpoint: str, *extra: str) -> list[str]:
+    return ["-m", "world", "--run-id", run_id, "--connect", endpoint, *extra]
+
+
+def agent_args(run_id: str, endpoint: str, i: int | str, *extra: str) -> list[str]:
+    return ["-m", "agent", "--run-id", run_id, "--connect", endpoint, "--id", str(i), *extra]
+
+
+def start_flock(
+    procs: Procs,
+    endpoint: str,
+    run_id: str,
+    steps: int,
+    ids: range,
+    world_extra: tuple[str, ...] = (),
+    scen: tuple[str, ...] = (),
+):
+    trace = procs.tmp / f"{run_id}.npz"
+    w = procs.start(
+        "world",
+        world_args(
+            run_id, endpoint, "--steps", str(steps), "--trace", str(trace), *world_extra, *scen
+        ),
+    )
+    agents = {
+        i: procs.start(f"agent {i}", agent_args(run_id, endpoint, i, "--steps", str(steps), *scen))
+        for i in ids
+    }
+    return w, agents, trace
+
+
+def test_lockstep_equals_in_process_bit_for_bit(procs: Procs, router: str) -> None:
+    steps = 500
+    w, agents, trace = start_flock(procs, router, "bits", steps, range(N))
+    assert w.wait(120) == 0, w.text()[-3000:]
+    for a in agents.values():
+        assert a.wait(10) == 0, a.text()[-2000:]
+    got = np.load(trace)
+    cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": steps}))
+    ref = run(cfg)
+    assert got["x"].shape == ref.x.shape == (steps + 1, N, 2)
+    assert np.array_equal(got["x"], ref.x)
+    assert np.array_equal(got["v"], ref.v)
+    assert np.array_equal(got["pins"], ref.pins)
+
+
+def test_kill_9_of_one_agent_leaves_the_others_flocking(procs: Procs, router: str) -> None:
+    steps = 1500
+    watch = Watch(router, "kill9")
+    try:
+        w, agents, trace = start_flock(procs, router, "kill9", steps, range(N))
+        wait_for(lambda: watch.step >= 200, 60, "step 200")
+        os.kill(agents[3].pid, signal.SIGKILL)
+        assert w.wait(120) == 0, w.text()[-3000:]
+        assert watch.end is not None and watch.end["reason"] == "done"
+        left = watch.end["stats"]["left"]
+    finally:
+        watch.close()
+    assert [i for i, _ in left] == [3]
+    k_left = left[0][1]
+    assert 200 <= k_left <= 260  # removed within a few steps of the kill, not on a timeout
+    got = np.load(trace)
+    assert np.isnan(got["x"][k_left:, 3]).all()  # nobody senses it any more
+    others = [i for i in range(N) if i != 3]
+    assert np.isfinite(got["x"][:, others]).all()
+    final = watch.states[steps]
+    assert final["ids"] == others
+    assert final["stats"]["components"] == 1  # the six still flock together
+    assert "agent 3 vanished" in w.text()
+
+
+def test_late_agent_joins_with_auto_id(procs: Procs, router: str) -> None:
+    steps = 600
+    watch = Watch(router, "late")
+    try:
+        w, agents, trace = start_flock(
+            procs, router, "late", steps, range(N - 1), world_extra=("--expect", str(N - 1))
+        )
+        wait_for(lambda: watch.step >= 100, 60, "step 100")
+        late = procs.start("late agent", agent_args("late", router, "auto", "--steps", str(steps)))
+        assert w.wait(120) == 0, w.text()[-3000:]
+        joined = watch.end["stats"]["joined"]
+    finally:
+        watch.close()
+    assert late.wait(10) == 0, late.text()
+    assert "as agent 6" in late.text()
+    k_join = dict((i, k) for i, k in joined)[6]
+    assert k_join > 100
+    got = np.load(trace)
+    assert np.isnan(got["x"][:k_join, 6]).all()
+    assert np.isfinite(got["x"][k_join:, 6]).all()
+    # it is placed by the scenario's rule: at least 2 m from every agent present
+    others = got["x"][k_join, :6]
+    assert np.min(np.linalg.norm(others - got["x"][k_join, 6], axis=1)) >= 2.0
+    # and it is sensed by the flock from then on (its neighbours' beacons include it)
+    assert watch.end["stats"]["missed"] == 0
+
+
+def test_second_claim_of_an_id_is_refused(procs: Procs, router: str) -> None:
+    watch = Watch(router, "dup")
+    try:
+        w, agents, _ = start_flock(
+            procs, router, "dup", 100000, range(2), world_extra=("--expect", "2"), scen=("--n", "2")
+        )
+        wait_for(lambda: watch.step >= 10, 60, "step 10")
+        dup = procs.start("dup", agent_args("dup", router, 0, "--n", "2"))
+        assert dup.wait(30) != 0
+        assert "id 0 is already taken" in dup.text()
+        assert agents[0].running() and w.running()
+        step = watch.step
+        wait_for(lambda: watch.step > step + 20, 30, "the run to go on")
+    finally:
+        watch.close()
+
+
+def test_malformed_and_wrong_version_messages_are_refused(procs: Procs, router: str) -> None:
+    steps = 400
+    watch = Watch(router, "bad")
+    try:
+        w, agents, trace = start_flock(procs, router, "bad", steps, range(N))
+        wait_for(lambda: watch.step >= 20, 60, "step 20")
+        keys = watch.keys
+        good = m.unpack(m.command(watch.step, 3, [0.0, 0.0]), "command")
+        wrong_version = m.encode({**good, "v": 99})
+        watch.put(keys.command(3), b"\xc1garbage")  # not msgpack
+        watch.put(keys.command(6), wrong_version)  # one log line per sender: another key
+        watch.put(keys.command(4), m.command(watch.step, 3, [0.0, 0.0]))  # id mismatch
+        watch.put(keys.command(5), m.command(watch.step, 5, [float("nan"), 0.0]))
+        watch.put(keys.beacon(2), b"\x92\x01\x02")  # an array, not a map
+        watch.put(keys.beacon(1), m.encode({"v": 0, "type": "beacon"}))
+        assert w.wait(120) == 0, w.text()[-3000:]
+        assert watch.end["stats"]["rejected"] >= 4
+    finally:
+        watch.close()
+    text = w.text()
+    assert "not msgpack" in text
+    assert "schema version 99, expected 1" in text
+    assert "does not match the key's id" in text
+    assert "u is not finite" in text
+    assert agents[2].wait(10) == 0 and agents[1].wait(10) == 0
+    assert "expected a map" in agents[2].text()
+    assert "schema version 0" in agents[1].text()
+    # refused without harm: the run is still the in-process run bit for bit, because the
+    # junk never replaced a real command (commands are matched by key, id and step)
+    cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": steps}))
+    assert np.array_equal(np.load(trace)["x"], run(cfg).x)
+
+
+def descendants(pid: int) -> set[int]:
+    """All descendants of pid, from /proc."""
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = (task / "children").read_text().split()
+            except OSError:
+                continue
+            for c in map(int, kids):
+                if c not in out:
+                    out.add(c)
+                    todo.append(c)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "spawn.py"),
+        "--n",
+        str(N),
+        "--duration",
+        "600",
+        "--run-id",
+        f"stop{sig}",
+        "--record-dir",
+        str(tmp_path),
+        "--quiet",
+    ]
+    spawn = subprocess.Popen(
+        cmd,
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        log = tmp_path / f"stop{sig}.log"
+        wait_for(
+            lambda: log.exists() and log.read_text().count("joined run") >= N,
+            60,
+            "every agent to join",
+        )
+        kids = descendants(spawn.pid)
+        assert len(kids) >= N + 3  # router, world, recorder and the agents
+        if sig == signal.SIGINT:
+            os.killpg(spawn.pid, sig)  # as a terminal does: the whole foreground group
+        else:
+            spawn.send_signal(sig)
+        spawn.wait(5)
+        wait_for(lambda: not any(alive(p) for p in kids), 2.5, "every child to exit")
+    finally:
+        if spawn.poll() is None:
+            os.killpg(spawn.pid, signal.SIGKILL)
+        for p in descendants(spawn.pid) if spawn.poll() is None else ():
+            os.kill(p, signal.SIGKILL)
+        spawn.wait(5)
+    assert spawn.returncode != 0
+
+
+def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "spawn.py"),
+        "--n",
+        "7",
+        "--steps",
+        "300",
+        "--run-id",
+        "whole",
+        "--record-dir",
+        str(tmp_path),
+    ]
+    out = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    for label in ("settled time", "edges", "components", "violations", "wall time"):
+        assert label in out.stdout
+    assert f"recording: {tmp_path / 'whole.rrd'}" in out.stdout
+    assert (tmp_path / "whole.rrd").stat().st_size > 0
