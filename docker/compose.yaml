@@ -1,0 +1,133 @@
+# A whole run in containers: a Zenoh router (the official image), the world, the recorder and
+# 7 agents, each its own container, the heterogeneous scenario end to end:
+#
+#   mkdir -p runs && docker compose -f docker/compose.yaml up --build
+#   docker compose -f docker/compose.yaml up --scale agent=7      # the same, explicitly
+#
+# The world waits for AGENTS agents (--expect) and for the recorder (--wait-recorder), runs
+# the scenario in lockstep and exits; the agents and the recorder exit after it, the recording
+# is runs/${RUN_ID}.rrd on the host.  The router keeps running: `docker compose down` (or
+# Ctrl-C) stops it.  `down` while a run is going stops the world first (it depends on the
+# agents and the recorder, so it is stopped before them): on SIGTERM it ends the run and tells
+# the agents, and the recorder, stopped after it with a long grace period, closes a complete
+# file.
+#
+# Variables (environment or docker/.env): RUN_ID (compose), SEED (0), AGENTS (7: also pass
+# --scale agent=$AGENTS), FLOCK_UID/FLOCK_GID (10001: the recorder's user; set them to
+# `id -u`/`id -g` so it can write to a runs/ folder you own), ZENOH_VERSION (the router image
+# tag: keep it the Zenoh version of the eclipse-zenoh package the image installs).
+
+name: disagree
+
+x-process: &process
+  image: disagree:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  init: true # tini as PID 1 forwards SIGTERM to the process and reaps it
+  restart: "no"
+  stop_signal: SIGTERM
+  stop_grace_period: 15s
+  environment:
+    RERUN_ANALYTICS: "false"
+  healthcheck:
+    # The container runs exactly as long as its process, so "running" already means the
+    # process is alive; this adds that the router is reachable from it over the network.
+    test:
+      - CMD
+      - python
+      - -c
+      - import socket; socket.create_connection(('router', 7447), timeout=2).close()
+    interval: 10s
+    timeout: 5s
+    retries: 3
+    start_period: 5s
+
+services:
+  router:
+    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
+    command: ["-c", "/etc/zenoh/zenoh-router.json5"]
+    volumes:
+      - ./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
+    ports:
+      - "7447:7447" # agents on other hosts join with --connect tcp/THIS_HOST:7447
+    restart: "no"
+    stop_signal: SIGTERM
+    stop_grace_period: 5s
+    healthcheck:
+      test: ["CMD", "nc", "-z", "127.0.0.1", "7447"] # busybox nc in the Alpine image
+      interval: 5s
+      timeout: 3s
+      retries: 10
+      start_period: 2s
+
+  recorder:
+    <<: *process
+    command:
+      - python
+      - -m
+      - recorder
+      - --run-id
+      - ${RUN_ID:-compose}
+      - --connect
+      - tcp/router:7447
+      - --record-dir
+      - /runs
+      - --n
+      - ${AGENTS:-7}
+      - --seed
+      - ${SEED:-0}
+    user: "${FLOCK_UID:-10001}:${FLOCK_GID:-10001}"
+    volumes:
+      - ../runs:/runs
+    stop_grace_period: 60s # let it write the last steps and close the file
+    depends_on:
+      router:
+        condition: service_healthy
+
+  agent:
+    <<: *process
+    command:
+      - python
+      - -m
+      - agent
+      - --run-id
+      - ${RUN_ID:-compose}
+      - --id
+      - auto
+      - --connect
+      - tcp/router:7447
+      - --n
+      - ${AGENTS:-7}
+      - --seed
+      - ${SEED:-0}
+    deploy:
+      replicas: 7 # so a plain `up` runs the scenario's 7; --scale agent=N overrides
+    depends_on:
+      router:
+        condition: service_healthy
+
+  world:
+    <<: *process
+    command:
+      - python
+      - -m
+      - world
+      - --run-id
+      - ${RUN_ID:-compose}
+      - --connect
+      - tcp/router:7447
+      - --expect
+      - ${AGENTS:-7}
+      - --wait-recorder
+      - --n
+      - ${AGENTS:-7}
+      - --seed
+      - ${SEED:-0}
+    depends_on:
+      router:
+        condition: service_healthy
+      recorder:
+        condition: service_started
+      agent:
+        condition: service_started
