@@ -39,7 +39,10 @@ AGENTS_IN = {"b": range(0, 4), "c": range(4, N)}
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=check)
+    res = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    if check and res.returncode != 0:
+        raise AssertionError(f"`ip {' '.join(args)}` failed: {res.stderr.strip()}")
+    return res
 
 
 @dataclass
