@@ -220,31 +220,18 @@ class Adversary(Agent):
 
     def step(self, obs: Observation) -> np.ndarray:
         """Command u_i of model step 6 with d_ij = s(k ts); filter only, no negotiation."""
-        self._sep = self.separation(obs.step * self.ts)
-        u = super().step(obs)
-        if not self.params.negotiate and obs.ids:
-            # Agent.step runs the filter only when negotiating; an adversary always observes.
-            self.negotiate(obs.ids, self.desired(obs.ids), _dist(obs))
-        return u
-
-    def desired(self, ids: list[int]) -> np.ndarray:
-        """d_ij := s(t) for every current neighbour (dhat_ji starts at s(t) when first seen)."""
-        s = self._sep
-        for j in ids:
+        s = self._sep = self.separation(obs.step * self.ts)
+        for j in obs.ids:
             if j not in self.dhat:
-                self.dhat[j] = s
+                self.dhat[j] = s  # dhat_ji starts at s(t) when first seen
             self.d[j] = s
-        return np.full(len(ids), s, dtype=float)
+        return super().step(obs)
 
-    def negotiate(self, ids: list[int], d: np.ndarray, dist: np.ndarray) -> None:
+    def update_memory(self, ids: list[int], dists: list[float]) -> None:
         """The observation filter eq:filter only: dhat_ji += (ts / tau)(D - dhat_ji)."""
         a = self.ts / self.params.tau
-        for j, dj in zip(ids, dist.tolist(), strict=True):
+        for j, dj in zip(ids, dists, strict=True):
             self.dhat[j] += a * (dj - self.dhat[j])
-
-
-def _dist(obs: Observation) -> np.ndarray:
-    return np.sqrt(np.sum((obs.x - obs.xs) ** 2, axis=-1))
 
 
 def make_agent(i: int, config: RunConfig) -> Agent:

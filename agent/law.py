@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -19,46 +20,79 @@ from protocol.config import AgentParams
 
 
 def norm(v: np.ndarray) -> np.ndarray:
-    """Euclidean norm over the last axis, the one formula every module uses for distances."""
+    """Euclidean norm over the last axis, the one formula every module uses for distances.
+
+    sqrt of the squares summed in component order (so a Python loop gives the same bits).
+    """
     return np.sqrt(np.sum(v * v, axis=-1))
 
 
-def sigma(z: np.ndarray | float, eps: float) -> np.ndarray | float:
+# The law's formulas, one scalar function each: the agent evaluates them per neighbour with
+# Python floats (a few neighbours make numpy's per-call overhead dominate), and the array
+# versions below apply the very same functions element-wise, for analysis and figures.
+
+
+def sigma1(z: float, eps: float) -> float:
     """sigma-norm of a distance: sigma(z) = (sqrt(1 + eps z^2) - 1) / eps.
 
     The paper's ||.||_epsilon (below eq:Va) as the spec writes it; see docs/model.md.
     """
-    return (np.sqrt(1.0 + eps * np.square(z)) - 1.0) / eps
+    return (math.sqrt(1.0 + eps * (z * z)) - 1.0) / eps
 
 
-def rho(a: np.ndarray, h: float) -> np.ndarray:
+def rho1(a: float, h: float) -> float:
     """Alignment weight rho_h(a) (paper eq:align1, beta = h).
 
     1 for a < h; (1 + cos(pi (a - h) / (1 - h))) / 2 for h <= a <= 1; 0 otherwise.
     """
-    a = np.asarray(a, dtype=float)
-    a1 = a.reshape(-1)
-    out = 0.5 * (1.0 + np.cos(np.pi * (a1 - h) / (1.0 - h)))
-    out[a1 < h] = 1.0
-    out[a1 > 1.0] = 0.0
-    return out.reshape(a.shape)
+    if a < h:
+        return 1.0
+    if a <= 1.0:
+        return 0.5 * (1.0 + math.cos(math.pi * (a - h) / (1.0 - h)))
+    return 0.0
 
 
-def bump(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
+def bump1(s: float, d_min: float, d_max: float, p: float) -> float:
     """Bump function V_i^b(s) (paper eq:bump, with the sign inside the power as in the spec).
 
     exp(-(lam^2 / (1 - lam^2))^p) for d_min < s < d_max, else 0, with
     lam = 2 (s - (d_min + d_max) / 2) / (d_max - d_min).
     """
-    s = np.asarray(s, dtype=float)
-    s1 = s.reshape(-1)
-    outside = ~((s1 > d_min) & (s1 < d_max))
-    lam = 2.0 * (s1 - 0.5 * (d_min + d_max)) / (d_max - d_min)
+    if not d_min < s < d_max:
+        return 0.0
+    lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
     lam2 = lam * lam
-    lam2[outside] = 0.0  # keeps the power finite where the bump is 0 anyway
-    out = np.exp(-((lam2 / (1.0 - lam2)) ** p))
-    out[outside] = 0.0
-    return out.reshape(s.shape)
+    return math.exp(-((lam2 / (1.0 - lam2)) ** p))
+
+
+def cohesion1(d: float, dist: float, k_c: float) -> float:
+    """Cohesion magnitude over D (minus the gradient of paper eq:lj, divided by D).
+
+    6 k_c (d_ij^6 / D^13 - 1 / D^7) / D, to multiply by x_i - x_j: zero at D = d_ij, along
+    x_i - x_j (repulsive) below it, towards x_j (attractive) above it.
+    """
+    return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
+
+
+_sigma_v = np.vectorize(sigma1, otypes=[float])
+_rho_v = np.vectorize(rho1, otypes=[float])
+_bump_v = np.vectorize(bump1, otypes=[float])
+_cohesion_v = np.vectorize(cohesion1, otypes=[float])
+
+
+def sigma(z: np.ndarray | float, eps: float) -> np.ndarray:
+    """:func:`sigma1` element-wise."""
+    return _sigma_v(z, eps)
+
+
+def rho(a: np.ndarray | float, h: float) -> np.ndarray:
+    """:func:`rho1` element-wise."""
+    return _rho_v(a, h)
+
+
+def bump(s: np.ndarray | float, d_min: float, d_max: float, p: float) -> np.ndarray:
+    """:func:`bump1` element-wise: V_i^b."""
+    return _bump_v(s, d_min, d_max, p)
 
 
 def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
@@ -72,13 +106,8 @@ def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.nda
 
 
 def cohesion(d: np.ndarray, dist: np.ndarray, rel: np.ndarray, k_c: float) -> np.ndarray:
-    """Cohesion terms, one row per neighbour (minus the gradient of paper eq:lj).
-
-    6 k_c (d_ij^6 / D^13 - 1 / D^7) (x_i - x_j) / D: zero at D = d_ij, along x_i - x_j
-    (repulsive) below it, towards x_j (attractive) above it.
-    """
-    mag = 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7)
-    return (mag / dist)[:, None] * rel
+    """Cohesion terms, one row per neighbour: :func:`cohesion1` times x_i - x_j."""
+    return _cohesion_v(d, dist, k_c)[:, None] * rel
 
 
 @dataclass
@@ -86,12 +115,12 @@ class Observation:
     """What the world tells agent i at step k (model step 4), and nothing else."""
 
     step: int
-    x: np.ndarray  # (dim,)
-    v: np.ndarray  # (dim,)
+    x: Any  # (dim,): a numpy array, or a list of floats as decoded from the wire
+    v: Any  # (dim,)
     pinned: bool
     ids: list[int]  # neighbour ids, ascending
-    xs: np.ndarray  # (m, dim)
-    vs: np.ndarray  # (m, dim)
+    xs: Any  # (m, dim)
+    vs: Any  # (m, dim)
 
 
 class Agent:
@@ -104,55 +133,88 @@ class Agent:
         self.d: dict[int, float] = {}  # d_ij, by neighbour id
         self.dhat: dict[int, float] = {}  # dhat_ji, by neighbour id
         p = params
-        self._sigma_r = float(sigma(p.r, p.eps))
-        self._x_r = np.asarray(p.x_r, dtype=float)
-        self._v_r = np.asarray(p.v_r, dtype=float)
-
-    def desired(self, ids: list[int]) -> np.ndarray:
-        """d_ij for the given neighbours, remembering d0_i for any never seen (model step 5)."""
-        d0 = self.params.d0
-        for j in ids:
-            if j not in self.d:
-                self.d[j] = d0
-                self.dhat[j] = d0
-        return np.array([self.d[j] for j in ids], dtype=float)
+        self._sigma_r = sigma1(p.r, p.eps)
+        self._x_r = [float(c) for c in p.x_r]
+        self._v_r = [float(c) for c in p.v_r]
 
     def step(self, obs: Observation) -> np.ndarray:
-        """Command u_i for this observation (model step 6), then negotiation (model step 7)."""
+        """Command u_i for this observation (model step 6), then negotiation (model step 7).
+
+        u_i = sum_j [cohesion1(d_ij, D) (x_i - x_j) + k_a rho_h(sigma(D)/sigma(r_i)) (v_j - v_i)]
+              - pin_i (k_nx (x_i - x_r) + k_nv (v_i - v_r)),
+        summed over the neighbours in id order, component by component.
+        """
         p = self.params
-        u = np.zeros_like(obs.x)
+        x = [float(c) for c in obs.x]
+        v = [float(c) for c in obs.v]
+        dim = len(x)
+        u = [0.0] * dim
         if obs.ids:
-            d = self.desired(obs.ids)
-            rel = obs.x - obs.xs
-            dist = norm(rel)
-            u = u + self.interaction(d, dist, rel, obs.vs - obs.v).sum(axis=0)
-            if p.negotiate:
-                self.negotiate(obs.ids, d, dist)
+            dist = self.interaction(obs.ids, x, v, _rows(obs.xs), _rows(obs.vs), u)
+            self.update_memory(obs.ids, dist)
         if obs.pinned:
-            u = u - (p.k_nx * (obs.x - self._x_r) + p.k_nv * (obs.v - self._v_r))
-        return u
+            x_r, v_r = self._x_r, self._v_r
+            for c in range(dim):
+                u[c] = u[c] - (p.k_nx * (x[c] - x_r[c]) + p.k_nv * (v[c] - v_r[c]))
+        return np.array(u)
 
     def interaction(
-        self, d: np.ndarray, dist: np.ndarray, rel: np.ndarray, dv: np.ndarray
-    ) -> np.ndarray:
-        """Per-neighbour cohesion plus alignment k_a rho_h(sigma(D)/sigma(r_i)) (v_j - v_i)."""
-        p = self.params
-        w = p.k_a * rho(sigma(dist, p.eps) / self._sigma_r, p.h)
-        return cohesion(d, dist, rel, p.k_c) + w[:, None] * dv
+        self,
+        ids: list[int],
+        x: list[float],
+        v: list[float],
+        xs: list[list[float]],
+        vs: list[list[float]],
+        u: list[float],
+    ) -> list[float]:
+        """Add every neighbour's cohesion and alignment terms to ``u``; returns the D_ij.
 
-    def negotiate(self, ids: list[int], d: np.ndarray, dist: np.ndarray) -> None:
+        New neighbours get d_ij := d0_i, dhat_ji := d0_i first (model step 5).
+        """
+        p = self.params
+        d_of, dhat_of, d0 = self.d, self.dhat, p.d0
+        k_c, k_a, eps, h, sigma_r = p.k_c, p.k_a, p.eps, p.h, self._sigma_r
+        dim = len(x)
+        dists = []
+        for j, xj, vj in zip(ids, xs, vs, strict=True):
+            d = d_of.get(j)
+            if d is None:
+                d = d_of[j] = d0
+                dhat_of[j] = d0
+            rel = [x[c] - xj[c] for c in range(dim)]
+            q = 0.0
+            for r in rel:
+                q += r * r
+            dist = math.sqrt(q)
+            dists.append(dist)
+            f = cohesion1(d, dist, k_c)
+            w = k_a * rho1(sigma1(dist, eps) / sigma_r, h)
+            for c in range(dim):
+                u[c] += f * rel[c] + w * (vj[c] - v[c])
+        return dists
+
+    def update_memory(self, ids: list[int], dists: list[float]) -> None:
+        """After the command: the negotiation of model step 7, when enabled."""
+        if self.params.negotiate:
+            self.negotiate(ids, dists)
+
+    def negotiate(self, ids: list[int], dists: list[float]) -> None:
         """Filter (eq:filter), then bump-weighted descent of d_ij (eq:d_c, eq:dij_feedback).
 
         dhat_ji += (ts / tau)(D - dhat_ji);  d_ij -= ts k_d V_b(dhat_ji) (d_ij - dhat_ji).
         """
         p = self.params
-        dhat = np.array([self.dhat[j] for j in ids], dtype=float)
-        dhat = dhat + (self.ts / p.tau) * (dist - dhat)
-        vb = bump(dhat, p.d_min, p.d_max, p.p) if p.bump else np.ones_like(dhat)
-        d = d - self.ts * p.k_d * vb * (d - dhat)
-        for j, dj, hj in zip(ids, d.tolist(), dhat.tolist(), strict=True):
-            self.d[j] = dj
-            self.dhat[j] = hj
+        a = self.ts / p.tau
+        g = self.ts * p.k_d
+        d_min, d_max, pw, use_bump = p.d_min, p.d_max, p.p, p.bump
+        d_of, dhat_of = self.d, self.dhat
+        for j, dist in zip(ids, dists, strict=True):
+            dh = dhat_of[j]
+            dh = dh + a * (dist - dh)
+            vb = bump1(dh, d_min, d_max, pw) if use_bump else 1.0
+            d = d_of[j]
+            d_of[j] = d - g * vb * (d - dh)
+            dhat_of[j] = dh
 
     def memory_rows(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(d_i., dhat_.i) as rows of length n, NaN for never-seen neighbours (export format)."""
@@ -163,3 +225,8 @@ class Agent:
                 d[j] = val
                 dh[j] = self.dhat[j]
         return d, dh
+
+
+def _rows(a: Any) -> list[list[float]]:
+    """Rows as lists of Python floats (from a numpy array or nested lists)."""
+    return a.tolist() if isinstance(a, np.ndarray) else a

@@ -16,7 +16,6 @@ import time
 import uuid
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from agent import adversary
@@ -127,14 +126,14 @@ class AgentProcess:
                 return  # a duplicate, or a beacon before we are ready
             self.last_step = k
             nb = msg["nb"]
-            obs = Observation(
+            obs = Observation(  # plain lists: the law works on Python floats
                 step=k,
-                x=np.array(msg["x"]),
-                v=np.array(msg["vel"]),
+                x=msg["x"],
+                v=msg["vel"],
                 pinned=msg["pinned"],
                 ids=nb,
-                xs=np.array(msg["nx"], dtype=float).reshape(len(nb), self.dim),
-                vs=np.array(msg["nv"], dtype=float).reshape(len(nb), self.dim),
+                xs=msg["nx"],
+                vs=msg["nv"],
             )
             u = self.law.step(obs)
             self.cmd_pub.put(m.command(k, self.id, u.tolist()))

@@ -126,17 +126,24 @@ class World:
         """(ids, x, v, r) of the live agents, rows in ascending id (do not modify them)."""
         return list(self._ids), self._x, self._v, self._r
 
+    def sense_step(self) -> tuple[np.ndarray, np.ndarray]:
+        """Model steps 1-3 at the current step k: (S, D), and pins recomputed when due.
+
+        Pins are recomputed when k % pin_period == 0, otherwise kept.
+        """
+        s, dist = sense(self._x, self._r)
+        if self.k % self.params.pin_period == 0:
+            pins = select_pins(graph(s))
+            self.pins = {self._ids[a] for a in np.flatnonzero(pins).tolist()}
+        return s, dist
+
     def observe(self) -> tuple[dict[int, Observation], np.ndarray, np.ndarray]:
         """Model steps 1-4 at the current step k: every live agent's observation.
 
         Returns (observations by id, sensing matrix S, distances D), rows in ascending id.
-        Pins are recomputed when k % pin_period == 0, otherwise kept.
         """
         ids, x, v = self._ids, self._x, self._v
-        s, dist = sense(x, self._r)
-        if self.k % self.params.pin_period == 0:
-            pins = select_pins(graph(s))
-            self.pins = {ids[a] for a in np.flatnonzero(pins).tolist()}
+        s, dist = self.sense_step()
         obs: dict[int, Observation] = {}
         for a, i in enumerate(ids):
             nb = np.flatnonzero(s[a])

@@ -303,7 +303,7 @@ class WorldProcess:
             if self.stop.is_set():
                 return "interrupted"
             self.admit(k)
-            obs, s, _ = w.observe()
+            s, _ = w.sense_step()
             ids, x, v, _ = w.arrays()
             adj = graph(s)
             n_comp = len(components(adj)) if ids else 0
@@ -313,35 +313,45 @@ class WorldProcess:
             self.edges.append(int(adj.sum()) // 2)
             pins = sorted(w.pins)
             stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
-            self.state_pub.put(m.state(k, k * ts, ids, x.tolist(), v.tolist(), pins, stats))
+            xl, vl = x.tolist(), v.tolist()
+            self.state_pub.put(m.state(k, k * ts, ids, xl, vl, pins, stats))
             if args.trace:
                 self.trace.append((k, ids, x.copy(), v.copy(), pins))
             if k == cfg.steps:
                 break
             with self.lock:
                 self.k = k
-                self.expect = set(obs)
+                self.expect = set(ids)
                 self.cmds = {}
                 self.all_in.clear()
-            for i, o in obs.items():
-                self.beacon_pub[i].put(
-                    m.beacon(
-                        k,
-                        i,
-                        o.x.tolist(),
-                        o.v.tolist(),
-                        o.pinned,
-                        o.ids,
-                        o.xs.tolist(),
-                        o.vs.tolist(),
-                    )
-                )
+            self.send_beacons(k, ids, xl, vl, s)
             if args.realtime:
-                cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(obs))
+                cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(ids))
             else:
-                cmds = self.collect_lockstep(k, set(obs))
+                cmds = self.collect_lockstep(k, set(ids))
             w.integrate(cmds)
         return "done"
+
+    def send_beacons(
+        self, k: int, ids: list[int], xl: list[list[float]], vl: list[list[float]], s: np.ndarray
+    ) -> None:
+        """Model step 4: each agent's own state, pin flag and sensed neighbours, by id."""
+        pins = self.world.pins
+        for a, nb in enumerate(s.tolist()):
+            rows = [b for b, seen in enumerate(nb) if seen]
+            i = ids[a]
+            self.beacon_pub[i].put(
+                m.beacon(
+                    k,
+                    i,
+                    xl[a],
+                    vl[a],
+                    i in pins,
+                    [ids[b] for b in rows],
+                    [xl[b] for b in rows],
+                    [vl[b] for b in rows],
+                )
+            )
 
     def collect_lockstep(self, k: int, asked: set[int]) -> dict[int, Any]:
         if asked:
