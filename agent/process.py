@@ -101,6 +101,7 @@ class AgentProcess:
         self.stop = Stopper()
         self.rejects = m.RejectLog(log)
         self.law: Any = None
+        self.joined = False  # no command is sent before the world accepts our join
         self.id: int | None = None
         self.last_step = -1
         self.steps_done = 0
@@ -122,8 +123,8 @@ class AgentProcess:
                 self.stop.set()
                 return
             k = msg["step"]
-            if k <= self.last_step or self.law is None:
-                return  # a duplicate, or a beacon before we are ready
+            if k <= self.last_step or not self.joined:
+                return  # a duplicate, or a beacon before the world accepted us
             self.last_step = k
             nb = msg["nb"]
             obs = Observation(  # plain lists: the law works on Python floats
@@ -217,6 +218,8 @@ class AgentProcess:
         i = self.join(session)
         if want is None:
             self._declare(session, i)
+        with self.lock:
+            self.joined = True
         self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
         while not self.stop.wait(0.2):

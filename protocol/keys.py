@@ -2,16 +2,17 @@
 
 | key | publisher | subscribers |
 |---|---|---|
-| ``flock/<run>/beacon/<id>`` | world | agent ``id`` only |
+| ``flock/<run>/beacon/<id>`` | world | agent ``id`` (and the recorder, to count them) |
 | ``flock/<run>/command/<id>`` | agent ``id`` | world, recorder |
 | ``flock/<run>/telemetry/<id>`` | agent ``id`` | recorder (never an agent) |
 | ``flock/<run>/state`` | world | recorder, spawn |
-| ``flock/<run>/lifecycle/start`` and ``.../end`` | world | recorder, spawn |
+| ``flock/<run>/lifecycle/start`` | world | recorder |
+| ``flock/<run>/lifecycle/end`` | world | recorder, spawn |
 | ``flock/<run>/summary`` | recorder | spawn |
 | ``flock/<run>/join`` | world (queryable) | agents (get) |
-| ``flock/<run>/presence/agent/<id>`` | agent ``id`` (liveliness token) | world, recorder |
-| ``flock/<run>/presence/world`` | world (liveliness token) | agents, recorder, spawn |
-| ``flock/<run>/presence/recorder`` | recorder (liveliness token) | world, spawn |
+| ``flock/<run>/presence/agent/<id>`` | agent ``id`` (liveliness token) | world |
+| ``flock/<run>/presence/world`` | world (liveliness token) | agents, recorder |
+| ``flock/<run>/presence/recorder`` | recorder (liveliness token) | world |
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ class Keys:
 
     @staticmethod
     def last_id(key: str) -> int | None:
-        """The trailing agent id of a key such as ``.../command/3``, or None."""
+        """The trailing agent id of a key such as ``.../command/3``; None unless canonical."""
         tail = str(key).rsplit("/", 1)[-1]
-        return int(tail) if tail.isdigit() and len(tail) < 10 else None
+        if not (tail.isascii() and tail.isdigit()) or len(tail) > 9 or str(int(tail)) != tail:
+            return None
+        return int(tail)

@@ -186,10 +186,12 @@ def command(step: int, i: int, u: list[float]) -> bytes:
 
 
 def decode_command(payload: bytes, key_id: int | None, dim: int) -> dict[str, Any]:
-    """Validate a command; its id must match the key it came on."""
+    """Validate a command; its id must match the key it came on (``key_id``, None if none)."""
     msg = unpack(payload, "command")
     i = _int(msg, "id", 0, MAX_AGENTS)
-    if key_id is not None and i != key_id:
+    if key_id is None:
+        raise ProtocolError("the key does not end in a canonical agent id")
+    if i != key_id:
         raise ProtocolError(f"id {i} does not match the key's id {key_id}")
     _int(msg, "step", 0, MAX_STEP)
     msg["u"] = vector(msg.get("u"), "u", dim)
@@ -225,7 +227,9 @@ def telemetry(
 def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
     msg = unpack(payload, "telemetry")
     i = _int(msg, "id", 0, MAX_AGENTS)
-    if key_id is not None and i != key_id:
+    if key_id is None:
+        raise ProtocolError("the key does not end in a canonical agent id")
+    if i != key_id:
         raise ProtocolError(f"id {i} does not match the key's id {key_id}")
     _int(msg, "step", 0, MAX_STEP)
     nb = _ids(msg.get("nb"), "nb")
@@ -319,9 +323,19 @@ def decode_join(payload: bytes) -> dict[str, Any]:
         _int(msg, "id", 0, MAX_AGENTS)
     if msg.get("r") is not None and _num(msg.get("r"), "r") <= 0:
         raise ProtocolError("r must be > 0")
-    if type(msg.get("nonce")) is not str or len(msg["nonce"]) > 64:
-        raise ProtocolError("nonce must be a short string")
+    if type(msg.get("nonce")) is not str or not 0 < len(msg["nonce"]) <= 64:
+        raise ProtocolError("nonce must be a string of 1 to 64 characters")
     return msg
+
+
+def nonce_of(payload: bytes) -> str:
+    """The nonce of a join that failed validation, if one can be read (else "")."""
+    try:
+        msg = msgpack.unpackb(payload, raw=False) if len(payload) <= MAX_BYTES else None
+    except Exception:
+        return ""
+    nonce = msg.get("nonce") if isinstance(msg, dict) else None
+    return nonce if isinstance(nonce, str) and len(nonce) <= 64 else ""
 
 
 def join_reply(ok: bool, i: int | None, nonce: str, step: int, reason: str = "") -> bytes:

@@ -88,7 +88,7 @@ def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Co
     )
 
 
-def open_session(conf: zenoh.Config, what: str, timeout: float = 10.0) -> zenoh.Session:
+def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
     """Open a session, turning Zenoh's failure into a one-line error."""
     try:
         return zenoh.open(conf)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 import threading
 import time
@@ -31,6 +30,8 @@ from protocol.transport import (
 from world import cli, scenario
 from world.metrics import settled_time
 from world.physics import World, components, graph
+
+JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id after this
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -89,6 +90,7 @@ class WorldProcess:
         self.rejects = m.RejectLog(log)
         self.lock = threading.Lock()
         self.claimed: dict[int, str] = {}  # id -> nonce of the process that joined with it
+        self.claimed_at: dict[int, float] = {}  # when, to expire a join whose token never shows
         self.r_of: dict[int, float] = {}
         self.present: set[int] = set()  # ids whose liveliness token is up
         self.to_remove: set[int] = set()
@@ -118,7 +120,8 @@ class WorldProcess:
             msg = m.decode_join(payload)
         except m.ProtocolError as e:
             self.rejects.reject("join", str(e))
-            query.reply(self.keys.join, m.join_reply(False, None, "", 0, f"bad join: {e}"))
+            nonce = m.nonce_of(payload)  # echoed when readable, so the asker learns why
+            query.reply(self.keys.join, m.join_reply(False, None, nonce, 0, f"bad join: {e}"))
             return
         nonce, want = msg["nonce"], msg.get("id")
         with self.lock:
@@ -139,6 +142,8 @@ class WorldProcess:
                 ok, reason = True, ""
                 if i not in self.claimed:
                     self.claimed[i] = nonce
+                    self.claimed_at[i] = time.monotonic()
+                    self.r_of.pop(i, None)
                     if msg.get("r") is not None:
                         self.r_of[i] = float(msg["r"])
                     self.log.info("agent %d joined (step %d)", i, max(self.k, 0))
@@ -153,9 +158,12 @@ class WorldProcess:
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.present.add(i)
+                self.gone.clear()
             else:
                 self.present.discard(i)
                 self.claimed.pop(i, None)
+                self.r_of.pop(i, None)
+                self.latest.pop(i, None)
                 if not self.present:
                     self.gone.set()
                 if i in self.world or i in self.expect:
@@ -182,7 +190,7 @@ class WorldProcess:
         i, k = msg["id"], msg["step"]
         with self.lock:
             if self.args.realtime:
-                if i in self.world:
+                if i in self.world and k <= self.k:  # a command for a future step is bogus
                     prev = self.latest.get(i)
                     if prev is None or k > prev[0]:
                         self.latest[i] = (k, msg["u"], time.monotonic())
@@ -267,6 +275,11 @@ class WorldProcess:
         """Apply joins and departures between steps (the new flock holds from step k)."""
         w, cfg = self.world, self.config
         with self.lock:
+            now = time.monotonic()
+            for i in [c for c in self.claimed if c not in self.present]:
+                if now - self.claimed_at.get(i, now) > JOIN_GRACE:
+                    self.log.warning("agent %d joined but never showed its token: freed", i)
+                    self.claimed.pop(i)
             gone = set(self.to_remove)
             self.to_remove.clear()
             new = sorted(self.ready() - set(w.ids) - gone - self.dropped)
@@ -413,7 +426,7 @@ class WorldProcess:
             "edges": self.edges[-1] if self.edges else 0,
             "components": self.comps[-1] if self.comps else 0,
             "wall": wall,
-            "steps_per_s": (k_last / wall) if wall > 0 else math.nan,
+            "steps_per_s": (k_last / wall) if wall > 0 else 0.0,
             "missed": self.stats["missed"],
             "joined": self.stats["joined"],
             "left": self.stats["left"],
