@@ -3,6 +3,7 @@
 
 Each benchmark is a function returning rows; add one to BENCHMARKS to get a new table section.
 ``--only NAME`` runs one benchmark, ``--quick`` runs fewer steps and repeats (a smoke test).
+``soak`` (30 agents, 10 minutes of realtime) runs only with ``--only soak``.
 """
 
 from __future__ import annotations
@@ -159,23 +160,222 @@ def bench_recording(opts: Options) -> list[Row]:
     ]
 
 
+def rss_kib(pid: int) -> int | None:
+    """Resident set size of a process, KiB, from /proc (None when it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def run_processes(root_pid: int) -> dict[str, list[int]]:
+    """The processes of a spawn run by role, from /proc: router, world, recorder, agents."""
+    roles: dict[str, list[int]] = {"router": [], "world": [], "recorder": [], "agent": []}
+    todo, seen = [root_pid], set()
+    while todo:
+        pid = todo.pop()
+        for task in Path(f"/proc/{pid}/task").glob("*"):
+            try:
+                kids = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            for c in kids:
+                if c in seen:
+                    continue
+                seen.add(c)
+                todo.append(c)
+                try:
+                    cmd = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+                except OSError:
+                    continue
+                words = [w.decode(errors="replace") for w in cmd]
+                if "-m" in words and words.index("-m") + 1 < len(words):
+                    mod = words[words.index("-m") + 1]
+                    role = {"protocol.router": "router", "world": "world", "recorder": "recorder"}
+                    if mod in role:
+                        roles[role[mod]].append(c)
+                else:  # forked from spawn: an agent
+                    roles["agent"].append(c)
+    return roles
+
+
+@dataclass
+class SoakRow(Row):
+    """A soak figure: ``value`` in ``unit`` (no steps/s)."""
+
+    unit: str = ""
+
+
+def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
+    """``n`` agents in realtime for ``seconds`` of wall time via spawn.py; RSS at start and end.
+
+    The run has exactly seconds / ts steps, so the world ends it itself; RSS is sampled once
+    every process is up and the run has gone ``settle`` s (start), and just before the end.
+    """
+    import os
+    import subprocess
+    import tempfile
+
+    cfg = config_for("heterogeneous", n, 1)
+    ts = cfg.world.ts
+    steps = int(round(seconds / ts))
+    spawn = Path(__file__).resolve().parent / "spawn.py"
+    with tempfile.TemporaryDirectory() as tmp:
+        run_id = f"soak-{n}-{os.getpid()}"
+        cmd = [
+            sys.executable,
+            str(spawn),
+            "--scenario",
+            "heterogeneous",
+            "--n",
+            str(n),
+            "--steps",
+            str(steps),
+            "--spread",
+            repr(cfg.spread),
+            "--realtime",
+            "--quiet",
+            "--record-dir",
+            tmp,
+            "--run-id",
+            run_id,
+        ]
+        out_path = Path(tmp) / "spawn.out"
+        with out_path.open("w") as out:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+        log = Path(tmp) / f"{run_id}.log"
+        t0 = time.monotonic()
+        start: dict[str, list[int]] = {}
+        end: dict[str, list[int]] = {}
+        roles: dict[str, list[int]] = {}
+        t_start = None
+        try:
+            while proc.poll() is None:
+                time.sleep(1.0)
+                if t_start is None:
+                    text = log.read_text(errors="replace") if log.exists() else ""
+                    if "started (realtime)" in text:  # the recorder saw lifecycle/start
+                        t_start = time.monotonic()
+                    continue
+                now = time.monotonic() - t_start
+                cur = run_processes(proc.pid)
+                sample = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
+                if not start and now >= settle and len(cur["agent"]) >= n:
+                    start, roles = sample, cur
+                if now < seconds - 5.0 and all(cur[r] for r in ("router", "world", "recorder")):
+                    end = sample
+                if time.monotonic() - t0 > seconds + 300:
+                    proc.kill()
+                    raise RuntimeError("the soak run did not end")
+            proc.wait()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        text = out_path.read_text()
+    if proc.returncode != 0:
+        raise RuntimeError(f"spawn failed ({proc.returncode}):\n{text}")
+    table_vals = {}
+    for line in text.splitlines():
+        parts = line.rsplit("  ", 1)
+        if len(parts) == 2:
+            table_vals[parts[0].strip()] = parts[1].strip()
+
+    def figure(label: str) -> float:
+        val = table_vals.get(label, "nan").split()[0]
+        return float(val) if val not in ("n/a", "never") else math.nan
+
+    rows: list[Row] = []
+    case = f"n={n}, {seconds:.0f} s realtime"
+    for role in ("router", "world", "recorder", "agent"):
+        a, b = start.get(role, []), end.get(role, [])
+        if not a or not b:
+            continue
+        if role == "agent":  # the largest agent at each end, and the mean
+            a_v, b_v = max(a) / 1024, max(b) / 1024
+            label = f"RSS agent (max of {len(a)}; mean {sum(a) / len(a) / 1024:.0f}"
+            label += f" -> {sum(b) / len(b) / 1024:.0f} MiB)"
+        else:
+            a_v, b_v = sum(a) / 1024, sum(b) / 1024
+            label = f"RSS {role}"
+        rows.append(SoakRow("soak", f"{case}, {label}, start", steps, a_v, None, "MiB"))
+        rows.append(SoakRow("soak", f"{case}, {label}, end", steps, b_v, None, "MiB"))
+    n_steps = figure("steps")
+    rows.append(SoakRow("soak", f"{case}, steps run", steps, n_steps, None, ""))
+    rows.append(
+        SoakRow(
+            "soak", f"{case}, steps/s (target {1 / ts:.0f})", steps, figure("steps/s"), None, ""
+        )
+    )
+    missed = figure("missed steps") if "missed steps" in table_vals else 0.0
+    rows.append(SoakRow("soak", f"{case}, missed agent-steps", steps, missed, None, ""))
+    rows.append(
+        SoakRow(
+            "soak",
+            f"{case}, missed per agent-step",
+            steps,
+            missed / max(1.0, n * n_steps),
+            None,
+            "",
+        )
+    )
+    rows.append(
+        SoakRow(
+            "soak",
+            f"{case}, command age median",
+            steps,
+            figure("command age median"),
+            None,
+            "steps",
+        )
+    )
+    rows.append(
+        SoakRow("soak", f"{case}, command age p99", steps, figure("command age p99"), None, "steps")
+    )
+    del roles
+    return rows
+
+
+def bench_soak(opts: Options) -> list[Row]:
+    """30 agents for 10 minutes in realtime (a minute with --quick): memory, misses, ages.
+
+    Not run by default (``--only soak``): it takes the whole ten minutes.
+    """
+    return soak(30, 60.0 if opts.quick else 600.0, settle=10.0 if opts.quick else 20.0)
+
+
 # name -> function(options) -> rows; the lead adds benchmarks here
 BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "in-process": bench_in_process,
     "lockstep": bench_lockstep,
     "recording": bench_recording,
+    "soak": bench_soak,
 }
+OPT_IN = {"soak"}  # long benchmarks run only when named with --only
+
+
+def _value(r: Row) -> str:
+    """steps/s for speed rows; a soak row carries its own unit."""
+    if isinstance(r, SoakRow):
+        if math.isnan(r.value):
+            return "n/a"
+        text = f"{r.value:.4g}" if abs(r.value) < 10 else f"{r.value:.0f}"
+        return f"{text} {r.unit}".strip()
+    return f"{r.value:.0f}"
 
 
 def table(rows: list[Row]) -> str:
     """Aligned markdown table of the rows."""
-    head = ("benchmark", "case", "steps", "steps/s", "target", "")
+    head = ("benchmark", "case", "steps", "value", "target", "")
     body = [
         (
             r.bench,
             r.case,
             str(r.steps),
-            f"{r.value:.0f}",
+            _value(r),
             "-" if r.target is None else f">= {r.target:.0f}",
             r.mark,
         )
@@ -204,7 +404,9 @@ def table(rows: list[Row]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
-        "--only", choices=sorted(BENCHMARKS), help="run only this benchmark (default: all)"
+        "--only",
+        choices=sorted(BENCHMARKS),
+        help="run only this benchmark (default: all but " + ", ".join(sorted(OPT_IN)) + ")",
     )
     parser.add_argument(
         "--quick", action="store_true", help="a tenth of the steps and one repeat (smoke test)"
@@ -212,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
     args = parser.parse_args(argv)
     opts = Options(quick=args.quick, repeats=1 if args.quick else args.repeats)
-    names = [args.only] if args.only else list(BENCHMARKS)
+    names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
     rows: list[Row] = []
     for name in names:
         rows.extend(BENCHMARKS[name](opts))

@@ -110,8 +110,9 @@ class WorldProcess:
             "joined": [],
             "left": [],
             "dropped": [],
-            "ages": [],
         }
+        # realtime: command age (steps) -> how many times; bounded, unlike a list of ages
+        self.ages: dict[int, int] = {}
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
     def on_join(self, query: zenoh.Query) -> None:
@@ -397,7 +398,7 @@ class WorldProcess:
                 self.stats["missed"] += 1
                 continue
             step, u, _ = got
-            self.stats["ages"].append(k - step)
+            self.ages[k - step] = self.ages.get(k - step, 0) + 1
             if step < k:
                 self.stats["missed"] += 1
             cmds[i] = u
@@ -418,7 +419,9 @@ class WorldProcess:
         ts = cfg.world.ts
         t = np.arange(len(self.speeds)) * ts
         settled = settled_time(t, np.array(self.speeds), np.array(self.comps))
-        ages = np.array(self.stats["ages"], dtype=float)
+        ages = np.repeat(
+            np.array(list(self.ages), dtype=float), np.array(list(self.ages.values()), dtype=int)
+        )
         k_last = len(self.speeds) - 1
         summary = {
             "steps": k_last,
