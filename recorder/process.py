@@ -9,9 +9,12 @@ publishes a summary (for ``tools/spawn.py``) and closes the file cleanly; SIGTER
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import queue
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -34,13 +37,35 @@ from world.metrics import METRIC_NAMES, settled_time, step_metrics
 from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not
+INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
+
+
+def free_path(path: Path) -> Path:
+    """``path``, or ``<stem>-2<suffix>``, ``-3``... : the first that does not exist yet."""
+    if not path.exists():
+        return path
+    n = 2
+    while (alt := path.with_name(f"{path.stem}-{n}{path.suffix}")).exists():
+        n += 1
+    return alt
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m recorder", description=__doc__)
     p.add_argument("--run-id", required=True, help="run to record (keys flock/<run-id>/...)")
     p.add_argument("--record-dir", default="runs", help="directory of recordings (default runs)")
-    p.add_argument("--out", help="recording path (default <record-dir>/<run-id>.rrd)")
+    p.add_argument(
+        "--out",
+        help="recording path (default <record-dir>/<run-id>.rrd); never overwritten: when it "
+        "exists, <stem>-2.rrd, -3, ... is used (a restarted recorder writes a second file)",
+    )
+    p.add_argument(
+        "--inbox",
+        type=int,
+        default=INBOX,
+        help="messages queued at most while the recorder is busy; more are dropped, newest "
+        "first, and counted (default %(default)s)",
+    )
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
     p.add_argument("--grpc-port", type=int, default=9876, help="port of the live stream")
     p.add_argument(
@@ -48,6 +73,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=float,
         default=10.0,
         help="seconds to wait for a vanished world before closing (default %(default)s)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="lower this process's CPU priority by this much (default %(default)s; 0: off)",
     )
     p.add_argument("--log-level", default="INFO")
     add_transport_args(p)
@@ -64,38 +95,75 @@ class RecorderProcess:
         self.sc, self.config = cli.resolve_args(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
-        self.path = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
+        want = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
+        self.path = free_path(want)
+        if self.path != want:
+            log.warning("%s exists: recording to %s instead", want, self.path)
         self.stop = Stopper()
         self.rejects = m.RejectLog(log)
-        self.inbox: queue.Queue[tuple[str, Any]] = queue.Queue()
+        # bounded: a recorder slower than the run drops the newest messages (counted in the
+        # summary's `dropped`) rather than growing without limit; lost states are skipped
+        self.inbox: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(1, args.inbox))
+        self.dropped = 0
+        self._drop_lock = threading.Lock()
+        self.first_k: int | None = None  # the first step this recorder saw (it may join late)
+        self.top: tuple[int, float] | None = None  # newest state step seen and when
         self.states: dict[int, dict[str, Any]] = {}
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
         self.next_k = 0
         self.series: list[tuple[float, ...]] = []
         self.t: list[float] = []
-        self.counts = {"beacons": 0, "commands": 0, "telemetry_missing": 0}
+        self.counts = {"beacons": 0, "commands": 0, "telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
 
     # -- callbacks: decode and queue; the main thread does the work ----------------------
+    def _queue(self, kind: str, msg: dict[str, Any]) -> None:
+        try:
+            self.inbox.put_nowait((kind, msg))
+        except queue.Full:
+            with self._drop_lock:
+                self.dropped += 1
+                first = self.dropped == 1
+            if first:
+                self.log.warning(
+                    "inbox full (%d): dropping the newest messages", self.inbox.maxsize
+                )
+
+    def _check_step(self, k: int) -> None:
+        """Refuse a step further ahead of the newest state than any world can run."""
+        if self.top is None:
+            return  # nothing to compare with yet (telemetry before a state is ignored anyway)
+        top_k, top_t = self.top
+        if k > top_k + (time.monotonic() - top_t + 1.0) * m.MAX_STEP_RATE:
+            raise m.ProtocolError(f"step {k} is too far ahead of step {top_k}")
+
     def on_state(self, sample: zenoh.Sample) -> None:
         try:
-            self.inbox.put(("state", m.decode_state(sample.payload.to_bytes(), self.dim)))
+            msg = m.decode_state(sample.payload.to_bytes(), self.dim)
+            self._check_step(msg["step"])
+            if self.top is None or msg["step"] >= self.top[0]:
+                self.top = (msg["step"], time.monotonic())
+            self._queue("state", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
 
     def on_telemetry(self, sample: zenoh.Sample) -> None:
         try:
             msg = m.decode_telemetry(sample.payload.to_bytes(), Keys.last_id(sample.key_expr))
-            self.inbox.put(("telemetry", msg))
+            self._check_step(msg["step"])
+            self._queue("telemetry", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
 
     def on_lifecycle(self, sample: zenoh.Sample) -> None:
         try:
-            self.inbox.put(("lifecycle", m.decode_lifecycle(sample.payload.to_bytes())))
+            msg = m.decode_lifecycle(sample.payload.to_bytes())
+            if msg["type"] == "end":
+                self._check_step(msg["step"])
+            self._queue("lifecycle", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
 
@@ -111,8 +179,16 @@ class RecorderProcess:
     # -- assembling steps -----------------------------------------------------------------
     def handle(self, kind: str, msg: dict[str, Any]) -> None:
         if kind == "state":
-            self.states[msg["step"]] = msg
+            k = msg["step"]
+            if self.first_k is None:  # from the first state seen: step 0, or where we joined
+                self.first_k = self.next_k = k
+                if k > 0:
+                    self.log.info("joined run %s at step %d", self.keys.run_id, k)
+            if k >= self.next_k:  # an older one was written already (or skipped)
+                self.states[k] = msg
         elif kind == "telemetry":
+            if self.first_k is None or msg["step"] < self.next_k:
+                return  # before our first state, or for a step already written
             self.tel.setdefault(msg["step"], {})[msg["id"]] = msg
             if "params" in msg:
                 self.telemetry_params[msg["id"]] = msg["params"]
@@ -127,17 +203,29 @@ class RecorderProcess:
         st = self.states.get(k)
         if st is None:
             return False
-        if final or (k + LAG) in self.states:
+        if final or self._later(k) >= LAG:
             return True
         prev = self.states.get(k - 1)
         want = set(st["ids"]) & set(prev["ids"]) if prev is not None else set()
         return want <= set(self.tel.get(k, {}))
 
     def write_ready(self, final: bool = False) -> None:
-        while self.ready(self.next_k, final):
-            self.write(self.next_k)
-            self.states.pop(self.next_k - LAG - 1, None)
-            self.next_k += 1
+        while True:
+            k = self.next_k
+            if self.ready(k, final):
+                self.write(k)
+            elif k not in self.states and self._later(k) > (0 if final else LAG):
+                # its state will not come (lost on the way, or dropped by a full inbox): skip
+                self.counts["steps_missing"] += 1
+                self.tel.pop(k, None)
+            else:
+                return
+            self.states.pop(k - LAG - 1, None)
+            self.next_k = k + 1
+
+    def _later(self, k: int) -> int:
+        """How many states after step k are here."""
+        return sum(1 for j in self.states if j > k)
 
     def write(self, k: int) -> None:
         st = self.states[k]
@@ -260,6 +348,8 @@ class RecorderProcess:
             "steps": len(self.series) - 1,
             "path": str(self.path) if self.rec is not None else None,
             "rejected": self.rejects.count,
+            "dropped": self.dropped,
+            "first_step": self.first_k,
             **self.counts,
         }
         if len(self.series):
@@ -280,4 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder: {e}", file=sys.stderr)
         return 2
     proc.stop.install()
+    if args.nice:
+        # the recorder is not on the lockstep's critical path: let world and agents go first
+        with contextlib.suppress(OSError):
+            os.nice(args.nice)
     return proc.run()

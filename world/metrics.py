@@ -7,6 +7,7 @@ centroid distance to x_r.  Over a run: settled time.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -74,27 +75,35 @@ def step_metrics(
     """
     n = x.shape[0]
     adj = graph(s)
-    iu = np.triu_indices(n, k=1)
-    edge_d = dist[iu][adj[iu]]
+    iu = _upper(n)
+    pair_d = dist[iu]
+    edge_d = pair_d[adj[iu]]
     d_ji = d.T  # d_ji[i, j] = d[j, i], agent j's desired separation to i
     with np.errstate(invalid="ignore"):
-        outside = (d_ji < d_min[:, None]) | (d_ji > d_max[:, None])
-    viol = int(np.sum(s & outside & ~np.isnan(d_ji)))
+        outside = (d_ji < d_min[:, None]) | (d_ji > d_max[:, None])  # False where NaN
+    viol = int(np.count_nonzero(s & outside))
     err = (dhat - d)[s]
-    err = err[~np.isnan(err)]
+    err = np.abs(err[~np.isnan(err)])
+    ne = edge_d.size
     return StepMetrics(
-        edges=int(edge_d.size),
+        edges=int(ne),
         components=len(components(adj)) if n else 0,
-        pins=int(np.sum(pins)),
-        edge_mean=float(edge_d.mean()) if edge_d.size else math.nan,
-        edge_min=float(edge_d.min()) if edge_d.size else math.nan,
-        edge_max=float(edge_d.max()) if edge_d.size else math.nan,
-        pair_mean=float(dist[iu].mean()) if n > 1 else math.nan,
+        pins=int(np.count_nonzero(pins)),
+        edge_mean=float(edge_d.sum() / ne) if ne else math.nan,
+        edge_min=float(edge_d.min()) if ne else math.nan,
+        edge_max=float(edge_d.max()) if ne else math.nan,
+        pair_mean=float(pair_d.sum() / pair_d.size) if n > 1 else math.nan,
         violations=viol,
-        sep_error=float(np.abs(err).mean()) if err.size else math.nan,
+        sep_error=float(err.sum() / err.size) if err.size else math.nan,
         max_speed=float(norm(v).max()) if n else 0.0,
-        centroid_dist=float(norm(x.mean(axis=0) - x_r)) if n else math.nan,
+        centroid_dist=float(norm(x.sum(axis=0) / n - x_r)) if n else math.nan,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _upper(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the pairs i < j (cached: the same n every step)."""
+    return np.triu_indices(n, k=1)
 
 
 def settled_time(t: np.ndarray, max_speed: np.ndarray, comps: np.ndarray) -> float | None:

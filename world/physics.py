@@ -32,8 +32,9 @@ def graph(s: np.ndarray) -> np.ndarray:
 
 def components(adj: np.ndarray) -> list[list[int]]:
     """Connected components of ``adj`` as sorted index lists, ordered by their smallest index."""
-    n = adj.shape[0]
-    seen = np.zeros(n, dtype=bool)
+    rows = adj.tolist()
+    n = len(rows)
+    seen = [False] * n
     out: list[list[int]] = []
     for start in range(n):
         if seen[start]:
@@ -42,11 +43,12 @@ def components(adj: np.ndarray) -> list[list[int]]:
         seen[start] = True
         stack = [start]
         while stack:
-            i = stack.pop()
-            for j in np.flatnonzero(adj[i] & ~seen).tolist():
-                seen[j] = True
-                comp.append(j)
-                stack.append(j)
+            row = rows[stack.pop()]
+            for j in range(n):
+                if row[j] and not seen[j]:
+                    seen[j] = True
+                    comp.append(j)
+                    stack.append(j)
         out.append(sorted(comp))
     return out
 
