@@ -20,6 +20,10 @@ VERSION = 1
 MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
 MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
 MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
+# no world steps faster than this many steps per second: a receiver refuses a step further
+# ahead of the last real one it saw than this rate allows (plus a second), so a single forged
+# far-future step cannot make it wait for, or ignore, everything after
+MAX_STEP_RATE = 20_000.0
 
 _isfinite = math.isfinite
 
