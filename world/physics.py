@@ -30,22 +30,33 @@ def graph(s: np.ndarray) -> np.ndarray:
     return s & s.T
 
 
+def neighbours(s: np.ndarray) -> list[list[int]]:
+    """Row indices of the True entries of each row of ``s``, ascending (adjacency lists)."""
+    n = s.shape[0]
+    rows, cols = np.nonzero(s)
+    counts = np.bincount(rows, minlength=n).tolist()
+    flat = cols.tolist()
+    out, at = [], 0
+    for c in counts:
+        out.append(flat[at : at + c])
+        at += c
+    return out
+
+
 def components(adj: np.ndarray) -> list[list[int]]:
     """Connected components of ``adj`` as sorted index lists, ordered by their smallest index."""
-    rows = adj.tolist()
-    n = len(rows)
-    seen = [False] * n
+    nbrs = neighbours(adj)
+    seen = [False] * len(nbrs)
     out: list[list[int]] = []
-    for start in range(n):
+    for start in range(len(nbrs)):
         if seen[start]:
             continue
         comp = [start]
         seen[start] = True
         stack = [start]
         while stack:
-            row = rows[stack.pop()]
-            for j in range(n):
-                if row[j] and not seen[j]:
+            for j in nbrs[stack.pop()]:
+                if not seen[j]:
                     seen[j] = True
                     comp.append(j)
                     stack.append(j)

@@ -29,9 +29,12 @@ from protocol.transport import (
 )
 from world import cli, scenario
 from world.metrics import settled_time
-from world.physics import World, components, graph
+from world.physics import World, components, graph, neighbours
 
 JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id after this
+MAX_PENDING = 1000  # joins waiting for their token at once; more are refused (a join flood)
+LINK_GRACE = 3.0  # s: after the router is back, how long tokens lost with it have to return
+LINK_SETTLE = 0.2  # s: then a pause for every client's declarations to reach the router
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -66,6 +69,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--wait-recorder", action="store_true", help="do not start before a recorder is present"
     )
+    p.add_argument(
+        "--router-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait, paused, for a lost router to come back (default %(default)s)",
+    )
     p.add_argument("--trace", metavar="NPZ", help="write t, ids, x, v, pins of every step here")
     p.add_argument("--log-level", default="INFO")
     add_transport_args(p)
@@ -93,6 +102,11 @@ class WorldProcess:
         self.claimed_at: dict[int, float] = {}  # when, to expire a join whose token never shows
         self.r_of: dict[int, float] = {}
         self.present: set[int] = set()  # ids whose liveliness token is up
+        self.pending: set[int] = set()  # claimed ids whose token has not shown yet
+        # tokens that vanished because the router did (not the agent): kept until it is back
+        self.suspended: set[int] = set()
+        self.link_epoch = 0  # +1 whenever the router is seen gone
+        self.session: zenoh.Session | None = None
         self.to_remove: set[int] = set()
         self.dropped: set[int] = set()
         self.recorder_present = threading.Event()
@@ -141,9 +155,15 @@ class WorldProcess:
                     while i in self.claimed or i in self.dropped:
                         i += 1
                 ok, reason = True, ""
-                if i not in self.claimed:
+                if i not in self.claimed and i >= m.MAX_AGENTS:
+                    ok, i, reason = False, want, "no free id"
+                elif i not in self.claimed and len(self.pending) >= MAX_PENDING:
+                    ok, i, reason = False, want, "too many joins waiting for their token"
+                elif i not in self.claimed:
                     self.claimed[i] = nonce
                     self.claimed_at[i] = time.monotonic()
+                    if i not in self.present:
+                        self.pending.add(i)
                     self.r_of.pop(i, None)
                     if msg.get("r") is not None:
                         self.r_of[i] = float(msg["r"])
@@ -159,21 +179,69 @@ class WorldProcess:
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.present.add(i)
+                self.pending.discard(i)
+                self.suspended.discard(i)
                 self.gone.clear()
+            elif not self.connected():
+                # the router is gone, not (necessarily) the agent: every token vanishes with
+                # it; keep the agent until the router is back (see await_link)
+                if not self.suspended:
+                    self.log.warning("lost the router (step %d)", max(self.k, 0))
+                self.suspended.add(i)
+                self.link_epoch += 1
             else:
-                self.present.discard(i)
-                self.claimed.pop(i, None)
-                self.r_of.pop(i, None)
-                self.latest.pop(i, None)
-                if not self.present:
-                    self.gone.set()
-                if i in self.world or i in self.expect:
-                    self.to_remove.add(i)
-                    self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
-                if i in self.expect:
-                    self.expect.discard(i)
-                    if len(self.cmds.keys() & self.expect) >= len(self.expect):
-                        self.all_in.set()
+                self._vanish(i)
+
+    def _vanish(self, i: int) -> None:
+        """Agent i's token is gone for good: free its id, stop waiting for it (lock held)."""
+        self.present.discard(i)
+        self.pending.discard(i)
+        self.claimed.pop(i, None)
+        self.r_of.pop(i, None)
+        self.latest.pop(i, None)
+        if not self.present:
+            self.gone.set()
+        if i in self.world or i in self.expect:
+            self.to_remove.add(i)
+            self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
+        if i in self.expect:
+            self.expect.discard(i)
+            if len(self.cmds.keys() & self.expect) >= len(self.expect):
+                self.all_in.set()
+
+    def connected(self) -> bool:
+        """The session has its router (Zenoh clients reconnect by themselves)."""
+        return self.session is None or bool(self.session.info.routers_zid())
+
+    def await_link(self, k: int) -> bool:
+        """Pause while the router is gone; True once it is back and the agents with it.
+
+        Agents whose token does not come back within LINK_GRACE of the router are gone for
+        real.  False when stopped, or when the router stays away for --router-timeout.
+        """
+        t_lost = time.monotonic()
+        if not self.connected():
+            self.log.warning("no router at step %d: paused", k)
+        while not self.connected():
+            if self.stop.wait(0.02):
+                return False
+            if time.monotonic() - t_lost > self.args.router_timeout:
+                self.log.error("the router is gone for %.0f s: giving up", self.args.router_timeout)
+                return False
+        back = time.monotonic()
+        while time.monotonic() - back < LINK_GRACE:
+            with self.lock:
+                if not self.suspended:
+                    break
+            if self.stop.wait(0.02):
+                return False
+        with self.lock:
+            for i in sorted(self.suspended):
+                self._vanish(i)
+            self.suspended.clear()
+        self.stop.wait(LINK_SETTLE)
+        self.log.info("router back after %.1f s: resuming at step %d", time.monotonic() - t_lost, k)
+        return not self.stop.is_set()
 
     def on_recorder(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -217,6 +285,7 @@ class WorldProcess:
         self.end_pub = session.declare_publisher(keys.end)
         self.beacon_pub: dict[int, zenoh.Publisher] = {}
         live = session.liveliness()
+        self.session = session
         self._keep = [  # declarations live as long as these references
             session.declare_subscriber(keys.command_all, self.on_command),
             session.declare_queryable(keys.join, self.on_join),
@@ -224,7 +293,6 @@ class WorldProcess:
             live.declare_subscriber(keys.recorder_presence, self.on_recorder, history=True),
             live.declare_token(keys.world_presence),
         ]
-        self.session = session
         expect = args.expect if args.expect is not None else self.config.n
         mode = "realtime" if args.realtime else "lockstep"
         self.log.info(
@@ -244,7 +312,7 @@ class WorldProcess:
         reason = self.loop()
         wall = time.perf_counter() - t0
         self.finish(reason, wall)
-        return 0 if reason == "done" else 130
+        return {"done": 0, "router lost": 3}.get(reason, 130)
 
     def ready(self) -> set[int]:
         """Ids that joined and whose presence token is up."""
@@ -277,10 +345,11 @@ class WorldProcess:
         w, cfg = self.world, self.config
         with self.lock:
             now = time.monotonic()
-            for i in [c for c in self.claimed if c not in self.present]:
+            for i in sorted(self.pending):
                 if now - self.claimed_at.get(i, now) > JOIN_GRACE:
                     self.log.warning("agent %d joined but never showed its token: freed", i)
-                    self.claimed.pop(i)
+                    self.claimed.pop(i, None)
+                    self.pending.discard(i)
             gone = set(self.to_remove)
             self.to_remove.clear()
             new = sorted(self.ready() - set(w.ids) - gone - self.dropped)
@@ -328,7 +397,14 @@ class WorldProcess:
             pins = sorted(w.pins)
             stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
             xl, vl = x.tolist(), v.tolist()
-            self.state_pub.put(m.state(k, k * ts, ids, xl, vl, pins, stats))
+            if args.realtime and (self.suspended or not self.connected()):
+                paused = time.monotonic()  # no router: simulated time stops until it is back
+                if not self.await_link(k):
+                    return "interrupted" if self.stop.is_set() else "router lost"
+                t_start += time.monotonic() - paused
+            epoch = self.link_epoch
+            state_msg = m.state(k, k * ts, ids, xl, vl, pins, stats)
+            self.state_pub.put(state_msg)
             if args.trace:
                 self.trace.append((k, ids, x.copy(), v.copy(), pins))
             if k == cfg.steps:
@@ -342,7 +418,10 @@ class WorldProcess:
             if args.realtime:
                 cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(ids))
             else:
-                cmds = self.collect_lockstep(k, set(ids))
+                got = self.collect_lockstep(k, set(ids), epoch, state_msg, (ids, xl, vl, s))
+                if got is None:
+                    return "interrupted" if self.stop.is_set() else "router lost"
+                cmds = got
             w.integrate(cmds)
         return "done"
 
@@ -351,8 +430,7 @@ class WorldProcess:
     ) -> None:
         """Model step 4: each agent's own state, pin flag and sensed neighbours, by id."""
         pins = self.world.pins
-        for a, nb in enumerate(s.tolist()):
-            rows = [b for b, seen in enumerate(nb) if seen]
+        for a, rows in enumerate(neighbours(s)):
             i = ids[a]
             self.beacon_pub[i].put(
                 m.beacon(
@@ -367,16 +445,41 @@ class WorldProcess:
                 )
             )
 
-    def collect_lockstep(self, k: int, asked: set[int]) -> dict[int, Any]:
-        if asked:
-            self.all_in.wait(self.args.deadline)
+    def collect_lockstep(
+        self, k: int, asked: set[int], epoch: int, state_msg: bytes, beacons: tuple
+    ) -> dict[int, Any] | None:
+        """Step k's commands; if the router went away meanwhile, pause and send step k again.
+
+        A step cut by a router outage is not anybody's miss: once the router and the agents
+        are back, the world publishes step k's state and beacons again (an agent answers a
+        repeated beacon with the same command), so the run goes on as if nothing happened.
+        None when the router did not come back (or on stop).
+        """
+        while True:
+            if asked:
+                self.all_in.wait(self.args.deadline)
+            with self.lock:
+                cmds = dict(self.cmds)
+                missing = self.expect - cmds.keys()
+            if not missing or (epoch == self.link_epoch and self.connected()):
+                break
+            if not self.await_link(k):
+                return None
+            epoch = self.link_epoch
+            with self.lock:
+                if self.expect - self.cmds.keys():
+                    self.all_in.clear()
+                else:
+                    continue
+            self.state_pub.put(state_msg)
+            self.send_beacons(k, *beacons)
         with self.lock:
-            cmds = dict(self.cmds)
+            leaving = set(self.to_remove)
         for i in sorted(asked):
             if i in cmds:
                 self.misses[i] = 0
                 continue
-            if i not in self.world:
+            if i not in self.world or i in leaving:
                 continue
             self.stats["missed"] += 1
             self.misses[i] = self.misses.get(i, 0) + 1
