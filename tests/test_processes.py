@@ -259,3 +259,33 @@ def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
         assert label in out.stdout
     assert f"recording: {tmp_path / 'whole.rrd'}" in out.stdout
     assert (tmp_path / "whole.rrd").stat().st_size > 0
+
+
+def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path) -> None:
+    steps = 150  # 3 s of simulated time at ts = 0.02 s
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "spawn.py"),
+        "--n",
+        "7",
+        "--steps",
+        str(steps),
+        "--realtime",
+        "--no-record",
+        "--run-id",
+        "rt",
+        "--record-dir",
+        str(tmp_path),
+    ]
+    out = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    rows = dict(
+        line.split(None, 1) if " " not in line[:20] else line.rsplit("  ", 1)
+        for line in out.stdout.splitlines()
+        if line.strip()
+    )
+    table = {k.strip(): v.strip() for k, v in rows.items()}
+    wall = float(table["wall time"].split()[0])
+    assert wall >= 0.9 * steps * 0.02  # it waited for the clock, not for the agents
+    assert "command age median" in table and "command age p99" in table
+    assert float(table["command age median"].split()[0]) <= 1.0  # steps
