@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -279,12 +280,9 @@ def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path
     ]
     out = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
-    rows = dict(
-        line.split(None, 1) if " " not in line[:20] else line.rsplit("  ", 1)
-        for line in out.stdout.splitlines()
-        if line.strip()
-    )
-    table = {k.strip(): v.strip() for k, v in rows.items()}
+    # the table is "label  value" lines: label and value two or more spaces apart
+    pairs = [re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in out.stdout.splitlines()]
+    table = {p[0]: p[1] for p in pairs if len(p) == 2}
     wall = float(table["wall time"].split()[0])
     assert wall >= 0.9 * steps * 0.02  # it waited for the clock, not for the agents
     assert "command age median" in table and "command age p99" in table
