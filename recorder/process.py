@@ -36,7 +36,8 @@ from world import cli, scenario
 from world.metrics import METRIC_NAMES, settled_time, step_metrics
 from world.physics import sense
 
-LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not
+LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
+GRACE = 1.0  # ... and this many seconds have passed since its own state came (agents lag)
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 
 
@@ -109,6 +110,7 @@ class RecorderProcess:
         self.first_k: int | None = None  # the first step this recorder saw (it may join late)
         self.top: tuple[int, float] | None = None  # newest state step seen and when
         self.states: dict[int, dict[str, Any]] = {}
+        self.came: dict[int, float] = {}  # when each state came
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
         self.next_k = 0
@@ -186,6 +188,7 @@ class RecorderProcess:
                     self.log.info("joined run %s at step %d", self.keys.run_id, k)
             if k >= self.next_k:  # an older one was written already (or skipped)
                 self.states[k] = msg
+                self.came[k] = time.monotonic()
         elif kind == "telemetry":
             if self.first_k is None or msg["step"] < self.next_k:
                 return  # before our first state, or for a step already written
@@ -199,29 +202,44 @@ class RecorderProcess:
                 self.end = msg
 
     def ready(self, k: int, final: bool) -> bool:
-        """Step k can be written: its telemetry is complete, LAG later steps exist, or final."""
+        """Step k can be written: its telemetry is complete, or it is overdue, or final.
+
+        Overdue: LAG later states are here and GRACE s have passed since state k came (under
+        load an agent's telemetry lags the world's states by many lockstep steps).
+        """
         st = self.states.get(k)
         if st is None:
             return False
-        if final or self._later(k) >= LAG:
+        if final:
             return True
         prev = self.states.get(k - 1)
         want = set(st["ids"]) & set(prev["ids"]) if prev is not None else set()
-        return want <= set(self.tel.get(k, {}))
+        if want <= set(self.tel.get(k, {})):
+            return True
+        return self._later(k) >= LAG and time.monotonic() - self.came[k] >= GRACE
 
     def write_ready(self, final: bool = False) -> None:
         while True:
             k = self.next_k
             if self.ready(k, final):
                 self.write(k)
-            elif k not in self.states and self._later(k) > (0 if final else LAG):
+            elif k not in self.states and self._lost(k, final):
                 # its state will not come (lost on the way, or dropped by a full inbox): skip
                 self.counts["steps_missing"] += 1
                 self.tel.pop(k, None)
             else:
                 return
             self.states.pop(k - LAG - 1, None)
+            self.came.pop(k - LAG - 1, None)
             self.next_k = k + 1
+
+    def _lost(self, k: int, final: bool) -> bool:
+        """State k will not come: any later state is here (final), or more than LAG later
+        states are, the first of them GRACE s ago."""
+        later = [j for j in self.states if j > k]
+        if final or len(later) <= LAG:
+            return final and bool(later)
+        return time.monotonic() - self.came[min(later)] >= GRACE
 
     def _later(self, k: int) -> int:
         """How many states after step k are here."""
