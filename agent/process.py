@@ -109,6 +109,9 @@ class AgentProcess:
         self.world_alive = threading.Event()
         self.world_gone_at: float | None = None
         self.lock = threading.Lock()
+        self.base = (0, time.monotonic())  # (a step known real, when): bounds a beacon's step
+        self.last_out: tuple[bytes, bytes] | None = None  # the last command and telemetry sent
+        self.session: zenoh.Session | None = None
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
     def on_beacon(self, sample: zenoh.Sample) -> None:
@@ -123,9 +126,19 @@ class AgentProcess:
                 self.stop.set()
                 return
             k = msg["step"]
-            if k <= self.last_step or not self.joined:
-                return  # a duplicate, or a beacon before the world accepted us
-            self.last_step = k
+            if not self.joined or k < self.last_step:
+                return  # a beacon before the world accepted us, or an old one
+            if k == self.last_step:
+                # the same step again: the world repeats a step after losing its router, as
+                # our answer may have been lost with it; answer the same (it keeps the first)
+                if self.last_out is not None:
+                    self.cmd_pub.put(self.last_out[0])
+                    self.tel_pub.put(self.last_out[1])
+                return
+            base_k, base_t = self.base
+            if k > base_k + (time.monotonic() - base_t + 1.0) * m.MAX_STEP_RATE:
+                self.rejects.reject(str(sample.key_expr), f"step {k} is too far ahead")
+                return
             nb = msg["nb"]
             obs = Observation(  # plain lists: the law works on Python floats
                 step=k,
@@ -136,22 +149,29 @@ class AgentProcess:
                 xs=msg["nx"],
                 vs=msg["nv"],
             )
-            u = self.law.step(obs)
-            self.cmd_pub.put(m.command(k, self.id, u.tolist()))
+            try:
+                u = self.law.step(obs)
+            except (ArithmeticError, ValueError) as e:  # nonsense input (e.g. a neighbour at 0 m)
+                self.rejects.reject(str(sample.key_expr), f"the law failed on it: {e!r}")
+                return
+            self.last_step = k
+            self.base = (k, time.monotonic())
+            cmd = m.command(k, self.id, u.tolist())
+            self.cmd_pub.put(cmd)
             ids = sorted(self.law.d)
             params = None
             if self.steps_done % PARAMS_EVERY == 0:
                 params = self.law.params.to_dict()
-            self.tel_pub.put(
-                m.telemetry(
-                    k + 1,
-                    self.id,
-                    ids,
-                    [self.law.d[j] for j in ids],
-                    [self.law.dhat[j] for j in ids],
-                    params,
-                )
+            tel = m.telemetry(
+                k + 1,
+                self.id,
+                ids,
+                [self.law.d[j] for j in ids],
+                [self.law.dhat[j] for j in ids],
+                params,
             )
+            self.tel_pub.put(tel)
+            self.last_out = (cmd, tel)
             self.steps_done += 1
 
     def on_world_presence(self, sample: zenoh.Sample) -> None:
@@ -161,7 +181,12 @@ class AgentProcess:
         else:
             self.world_alive.clear()
             self.world_gone_at = time.monotonic()
-            self.log.warning("the world vanished; waiting %.1f s for it", self.args.world_timeout)
+            lost = self.session is not None and not self.session.info.routers_zid()
+            self.log.warning(
+                "%s; waiting %.1f s for it",
+                "lost the router (and so the world)" if lost else "the world vanished",
+                self.args.world_timeout,
+            )
 
     # -- main -----------------------------------------------------------------------------
     def join(self, session: zenoh.Session) -> int:
@@ -192,6 +217,9 @@ class AgentProcess:
                     continue
                 if not msg["ok"]:
                     raise SystemExit(f"agent: the world refused to let us join: {msg['reason']}")
+                step = msg.get("step")
+                if type(step) is int and 0 <= step < m.MAX_STEP:
+                    self.base = (step, time.monotonic())
                 return int(msg["id"])
             self.stop.wait(0.2)  # back off between unanswered attempts
         raise SystemExit(0)
@@ -207,6 +235,7 @@ class AgentProcess:
 
     def _run(self, session: zenoh.Session) -> int:
         args, keys = self.args, self.keys
+        self.session = session
         self._keep = [
             session.liveliness().declare_subscriber(
                 keys.world_presence, self.on_world_presence, history=True
@@ -222,16 +251,18 @@ class AgentProcess:
             self.joined = True
         self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
-        while not self.stop.wait(0.2):
+        code = 0
+        while not self.stop.wait(0.1):
             gone = self.world_gone_at
             if gone is not None and time.monotonic() - gone > args.world_timeout:
                 self.log.error("the world is gone for %.1f s: exiting", args.world_timeout)
-                return 4
+                code = 4
+                break
         if self.end_reason:
             self.log.info("run ended (%s) after %d steps", self.end_reason, self.steps_done)
         if self.rejects.count:
             self.log.warning("rejected %d message(s)", self.rejects.count)
-        return 0
+        return code
 
     def _declare(self, session: zenoh.Session, i: int) -> None:
         """Publishers and our one subscription, before joining so no beacon is missed."""
