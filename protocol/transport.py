@@ -3,7 +3,8 @@
 Every process is a Zenoh *client* of a router (``python -m protocol.router``), with multicast
 and gossip scouting off and shared memory off (first messages over shared memory were seen
 to vanish).  ``--connect``, ``--listen`` and ``--zenoh-config FILE`` are the same on every
-process.
+process, and so are ``--user NAME --password-file FILE`` (authenticate to a secure router, see
+:mod:`protocol.security`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,13 @@ def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) ->
         metavar="FILE",
         help="Zenoh JSON5 config file, applied first (TLS, ACL, ...); flags override it",
     )
+    if not router:
+        g.add_argument("--user", help="authenticate to the router as this user (secure mode)")
+        g.add_argument(
+            "--password-file",
+            metavar="FILE",
+            help="the --user's password: the first line of this file",
+        )
 
 
 def make_config(
@@ -80,11 +88,22 @@ def make_config(
 
 
 def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
+    extra = {}
+    user, pw_file = getattr(args, "user", None), getattr(args, "password_file", None)
+    if user or pw_file:
+        if not (user and pw_file):
+            raise SystemExit("--user and --password-file go together")
+        try:
+            password = open(pw_file).readline().rstrip("\r\n")
+        except OSError as e:
+            raise SystemExit(f"cannot read --password-file: {e}") from None
+        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
     return make_config(
         mode=mode,
         connect=getattr(args, "connect", None),
         listen=getattr(args, "listen", None),
         config_file=getattr(args, "zenoh_config", None),
+        extra=extra,
     )
 
 
