@@ -47,6 +47,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="join this Zenoh router instead of starting one (tcp/HOST:PORT)",
     )
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file for every process")
+    # -- secure mode (protocol/security.py) --
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="router authenticates every process (its own user) and enforces the run's ACL;"
+        " credentials in <record-dir>/<run-id>-secure/",
+    )
+    p.add_argument("--tls", action="store_true", help="--secure over mutual TLS (throwaway CA)")
+    # -- end of secure mode --
     p.add_argument("--record-dir", default="runs", help="where recordings go (default runs)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
@@ -73,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.in_process:
         return run_in_process(args, config, run_id)
+    if args.tls:
+        args.secure = True
+    if args.secure and (args.connect or args.zenoh_config):
+        print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
+        return 2
     return Spawner(args, config, run_id).run()
 
 
@@ -245,7 +259,7 @@ class Spawner:
                     signal.signal(sig, signal.SIG_DFL)
                 os.dup2(self.log.fileno(), 1)
                 os.dup2(self.log.fileno(), 2)
-                code = agent_process.main(["--id", str(i), *common])
+                code = agent_process.main(["--id", str(i), *common, *self.creds(f"agent-{i}")])
             except SystemExit as e:
                 code = e.code if isinstance(e.code, int) else 1
                 if not isinstance(e.code, int) and e.code is not None:
@@ -258,6 +272,22 @@ class Spawner:
                 os._exit(code)
         self.children[f"agent {i}"] = pid
 
+    # -- secure mode: each process its own credentials (protocol/security.py) --
+    secure: Any = None
+
+    def creds(self, user: str) -> list[str]:
+        """The flags that make a child authenticate as ``user`` (none unless --secure)."""
+        return ["--zenoh-config", str(self.secure.config(user))] if self.secure else []
+
+    def _init_secure(self) -> list[str]:
+        from protocol import security
+
+        out = self.record_dir / f"{self.run_id}-secure"
+        self.secure = security.init(out, self.run_id, self.config.n, tls=self.args.tls)
+        return ["--secure", str(self.secure.dir)]
+
+    # -- end of secure mode --
+
     def _run(self) -> int:
         args, cfg = self.args, self.config
         transport: list[str] = []
@@ -266,8 +296,10 @@ class Spawner:
         if args.connect:
             endpoint = args.connect
         else:
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            self._python("router", "protocol.router", ["--listen", endpoint, *transport])
+            router_flags = self._init_secure() if args.secure else transport
+            scheme = self.secure.scheme if self.secure else "tcp"
+            endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+            self._python("router", "protocol.router", ["--listen", endpoint, *router_flags])
             if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
                 print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
                 tail(self.log_path)
@@ -281,20 +313,21 @@ class Spawner:
         rec_path = self.record_dir / f"{self.run_id}.rrd"
         if not args.no_record:
             extra = ["--out", str(rec_path)] + (["--serve"] if args.serve else [])
-            self._python("recorder", "recorder", [*common, *extra])
+            self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
         wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
         if args.realtime:
             wflags.append("--realtime")
         if not args.no_record:
             wflags.append("--wait-recorder")
-        self._python("world", "world", [*common, *wflags])
+        self._python("world", "world", [*common, *wflags, *self.creds("world")])
         print(
             f"run {self.run_id}: {cfg.n} agent processes, router {endpoint}, log {self.log_path}",
             file=sys.stderr,
         )
         import zenoh
 
-        conf = make_config("client", connect=[endpoint], config_file=args.zenoh_config)
+        own = str(self.secure.config("spawn")) if self.secure else args.zenoh_config
+        conf = make_config("client", connect=[endpoint], config_file=own)
         with zenoh.open(conf) as session:
             subs = [  # noqa: F841  (declarations live while referenced)
                 session.declare_subscriber(self.keys.state, self.on_state),
