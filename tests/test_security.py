@@ -1,0 +1,279 @@
+"""Issue 7, first part: secure mode, enforced by Zenoh (authentication and access control).
+
+A hostile process (tests/hostile.py: only zenoh and msgpack) with its own valid credentials
+tries to forge beacons and commands for agent 3, to eavesdrop on beacons, telemetry and the
+world's state, and to claim agent 3's id, while a 7-agent run goes on; others try to connect
+without credentials or with a wrong password.  Everything is refused by the router: the run
+is the in-process run bit for bit, the world rejects nothing (nothing forged reaches it), the
+hostile receives nothing, and the router logs every refusal.  A control run shows the same
+attack does change a run without --secure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from procs import ROOT, Procs, env, free_port, wait_for
+
+from protocol import security
+from protocol.keys import Keys
+from world import scenario
+from world.runner import run
+
+N = 7
+STEPS = 1000
+HOSTILE = "agent-7"  # a valid user of the run (id 7 would be a late joiner), not agent 3
+
+
+class SecureWatch:
+    """A Zenoh client in the test process, authenticated as ``spawn``: state and end."""
+
+    def __init__(self, endpoint: str, run_id: str, config_file: Path | None) -> None:
+        import zenoh
+
+        from protocol import messages as m
+        from protocol.transport import make_config
+
+        self.m = m
+        self.step = -1
+        self.end: dict[str, Any] | None = None
+        keys = Keys(run_id)
+        conf = make_config(
+            "client", connect=[endpoint], config_file=config_file and str(config_file)
+        )
+        self.session = zenoh.open(conf)
+        self._subs = [
+            self.session.declare_subscriber(keys.state, self._state),
+            self.session.declare_subscriber(keys.end, self._end),
+        ]
+
+    def _state(self, sample: Any) -> None:
+        self.step = max(self.step, self.m.decode_state(sample.payload.to_bytes(), 2)["step"])
+
+    def _end(self, sample: Any) -> None:
+        self.end = self.m.decode_lifecycle(sample.payload.to_bytes())
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def start_router(procs: Procs, *flags: str, scheme: str = "tcp") -> tuple[str, Any]:
+    endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+    p = procs.start("router", ["-m", "protocol.router", "--listen", endpoint, *flags])
+    wait_for(lambda: "router ready" in p.text() or not p.running(), 15, "the router")
+    assert p.running(), p.text()
+    return endpoint, p
+
+
+def flock(procs: Procs, endpoint: str, run_id: str, sec: security.Secure | None):
+    """World (with --trace) and N agents, each with its own credentials when ``sec``."""
+
+    def creds(user: str) -> list[str]:
+        return ["--zenoh-config", str(sec.config(user))] if sec else []
+
+    common = ["--run-id", run_id, "--connect", endpoint, "--steps", str(STEPS)]
+    trace = procs.tmp / f"{run_id}.npz"
+    w = procs.start("world", ["-m", "world", *common, "--trace", str(trace), *creds("world")])
+    agents = {
+        i: procs.start(f"agent {i}", ["-m", "agent", *common, "--id", str(i), *creds(f"agent-{i}")])
+        for i in range(N)
+    }
+    return w, agents, trace
+
+
+def hostile(procs: Procs, name: str, endpoint: str, run_id: str, config: Path | None, *extra: str):
+    out = procs.tmp / f"{name}.json"
+    args = [str(ROOT / "tests" / "hostile.py"), "--connect", endpoint, "--run-id", run_id, *extra]
+    args += ["--steps", str(STEPS), "--victim", "3", "--claim", "3", "--out", str(out)]
+    if config is not None:
+        args += ["--zenoh-config", str(config)]
+    return procs.start(name, args), out
+
+
+def reference() -> np.ndarray:
+    cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": STEPS}))
+    return run(cfg).x
+
+
+def wrong_password(sec: security.Secure, path: Path) -> Path:
+    conf = json.loads(sec.config("agent-3").read_text())
+    conf["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+    path.write_text(json.dumps(conf))
+    return path
+
+
+def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
+    run_id = "sec"
+    # credentials for ids 0..7: the run has agents 0..6, the hostile holds agent-7's
+    sec = security.init(procs.tmp / "secure", run_id, N + 1)
+    endpoint, router = start_router(procs, "--secure", str(sec.dir))
+    watch = SecureWatch(endpoint, run_id, sec.config(security.SPAWN))
+    try:
+        w, agents, trace = flock(procs, endpoint, run_id, sec)
+        wait_for(lambda: watch.step >= 50, 60, "step 50")
+        bad, bad_out = hostile(procs, "hostile", endpoint, run_id, sec.config(HOSTILE))
+        anon, anon_out = hostile(procs, "anonymous", endpoint, run_id, None)
+        wrong, wrong_out = hostile(
+            procs, "wrong-password", endpoint, run_id, wrong_password(sec, procs.tmp / "w.json5")
+        )
+        assert anon.wait(30) == 3, anon.text()
+        assert wrong.wait(30) == 3, wrong.text()
+        assert w.wait(180) == 0, w.text()[-3000:]
+        assert bad.wait(30) == 0, bad.text()[-3000:]
+        for a in agents.values():
+            assert a.wait(10) == 0, a.text()[-2000:]
+        end = watch.end
+    finally:
+        watch.close()
+    got = json.loads(bad_out.read_text())
+    assert got["opened"] and got["world_seen"] and got["rounds"] >= 1, got
+    # the run went on as if nobody had tried anything: nothing forged reached the world or
+    # agent 3 (a forged beacon answered or a forged command taken would change the run)
+    assert end is not None and end["reason"] == "done"
+    assert end["stats"]["rejected"] == 0 and end["stats"]["missed"] == 0
+    assert np.array_equal(np.load(trace)["x"], reference())
+    assert "rejected" not in agents[3].text()
+    # nothing it asked for arrived: no beacon, telemetry, state or command of anyone
+    assert got["received"] == {}, got["received"]
+    # its claim of id 3 was refused by the world (which cannot tell who asks) ...
+    assert [r["ok"] for r in got["join_replies"]] == [False]
+    assert "id 3 is already taken" in got["join_replies"][0]["reason"]
+    assert "refused a join: id 3 is already taken" in w.text()
+    # ... and its presence token for id 3 was refused by the router (log below): the world
+    # saw each agent join once, at step 0, and nobody leave before the end
+    assert end["stats"]["joined"] == [[i, 0] for i in range(N)]
+    assert end["stats"]["left"] == [] and end["stats"]["dropped"] == []
+    # no credentials, or a wrong password: no session at all
+    for out in (anon_out, wrong_out):
+        assert json.loads(out.read_text())["opened"] is False
+    # every attempt is in the router's log, by user, message and key
+    log = router.text()
+    root = f"flock/{run_id}"
+    for line in (
+        f"denied: {HOSTILE} may not put on {root}/beacon/3",
+        f"denied: {HOSTILE} may not put on {root}/command/3",
+        f"denied: {HOSTILE} may not declare subscriber on {root}/beacon/*",
+        f"denied: {HOSTILE} may not declare subscriber on {root}/telemetry/*",
+        f"denied: {HOSTILE} may not declare subscriber on {root}/state",
+        f"denied: {HOSTILE} may not declare liveliness token on {root}/presence/agent/3",
+        "refused a connection: authentication failed (Expected extension",
+        "refused a connection: authentication failed (Invalid password",
+    ):
+        assert line in log, f"{line!r} not in the router's log:\n{log[-3000:]}"
+    # and nothing the honest processes did was refused
+    assert "denied: agent-3" not in log and "denied: world" not in log
+
+
+def test_the_same_attack_changes_a_run_without_secure_mode(procs: Procs) -> None:
+    """Control: the hostile process is not harmless by itself, the router is what stops it."""
+    run_id = "open"
+    endpoint, _ = start_router(procs)
+    watch = SecureWatch(endpoint, run_id, None)
+    try:
+        w, agents, trace = flock(procs, endpoint, run_id, None)
+        wait_for(lambda: watch.step >= 50, 60, "step 50")
+        # one round: every forged message once (a flood would only slow the run down)
+        bad, bad_out = hostile(procs, "hostile", endpoint, run_id, None, "--rounds", "1")
+        assert w.wait(180) == 0, w.text()[-3000:]
+        assert bad.wait(30) == 0, bad.text()[-3000:]
+    finally:
+        watch.close()
+    got = json.loads(bad_out.read_text())
+    assert got["received"].get("beacons", 0) > 0 and got["received"].get("telemetry", 0) > 0
+    assert not np.array_equal(np.load(trace)["x"], reference(), equal_nan=True)
+
+
+def test_spawn_secure_runs_end_to_end_with_the_recorder(tmp_path: Path) -> None:
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--secure", "--quiet"]
+    cmd += ["--steps", "300", "--run-id", "sp", "--record-dir", str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env(), cwd=tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "recording:" in p.stdout and "violations" in p.stdout
+    assert "n/a" not in p.stdout.split("violations")[1].splitlines()[0]  # the recorder's
+    log = (tmp_path / "sp.log").read_text()
+    assert "authentication on, access control on" in log
+    assert "denied:" not in log and "refused a connection" not in log
+    sec = tmp_path / "sp-secure"
+    assert stat.S_IMODE(os.stat(sec).st_mode) == 0o700
+    for f in ("users.txt", "router.json5", "world.json5", "agent-0.json5"):
+        assert stat.S_IMODE(os.stat(sec / f).st_mode) == 0o600
+
+
+@pytest.mark.skipif(not security.have_cryptography(), reason="needs cryptography")
+def test_spawn_tls_runs_end_to_end_and_a_client_without_certificate_is_refused(
+    tmp_path: Path, procs: Procs
+) -> None:
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--tls", "--quiet", "--no-record"]
+    cmd += ["--steps", "200", "--run-id", "tl", "--record-dir", str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env(), cwd=tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "router tls/127.0.0.1:" in p.stderr
+    # a client with a valid user and password but no certificate of the run's CA
+    sec = security.init(tmp_path / "t2", "t2", 2, tls=True)
+    endpoint, router = start_router(procs, "--secure", str(sec.dir), scheme="tls")
+    conf = json.loads(sec.config("agent-0").read_text())
+    del conf["transport"]["link"]["tls"]["connect_certificate"]
+    del conf["transport"]["link"]["tls"]["connect_private_key"]
+    (tmp_path / "nocert.json5").write_text(json.dumps(conf))
+    h, out = hostile(procs, "nocert", endpoint, "t2", tmp_path / "nocert.json5")
+    assert h.wait(30) == 3 and json.loads(out.read_text())["opened"] is False
+    # and with its certificate, the same client gets in
+    h, out = hostile(procs, "withcert", endpoint, "t2", sec.config("agent-0"), "--duration", "1")
+    assert h.wait(30) == 0 and json.loads(out.read_text())["opened"] is True
+
+
+def test_acl_and_configs_load_in_zenoh(tmp_path: Path) -> None:
+    import zenoh
+
+    sec = security.init(tmp_path, "r", 3, auto_agents=True)
+    users = [line.split(":")[0] for line in (tmp_path / "users.txt").read_text().splitlines()]
+    assert users == ["world", "recorder", "spawn", "agent-0", "agent-1", "agent-2", "agent"]
+    conf = zenoh.Config.from_file(str(sec.router))
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert {p["subjects"][0] for p in acl["policies"]} == set(users)
+    rules = {r["id"]: r for r in acl["rules"]}
+    a1 = [r for rid, r in rules.items() if rid.startswith("agent-1/")]
+    ingress_puts = [
+        r["key_exprs"] for r in a1 if r["flows"] == ["ingress"] and "put" in r["messages"]
+    ]
+    assert ingress_puts == [["flock/r/command/1", "flock/r/telemetry/1"]]
+    for user in users:
+        c = zenoh.Config.from_file(str(sec.config(user)))
+        assert json.loads(c.get_json("transport/auth/usrpwd/user")) == user
+
+
+def test_denial_log_reports_attempts_not_cache_evaluations() -> None:
+    records: list[str] = []
+
+    class Log:
+        def warning(self, fmt: str, *a: Any) -> None:
+            records.append(fmt % a)
+
+    d = security.DenialLog(Log())
+    d.out = open(os.devnull, "w")  # noqa: SIM115
+    zid = "82a73fc96139de6482efc834ed0c0278"
+    subj = f"Interface(lo)+Username(agent-5)+Transport(Tcp)+{zid}"
+    pre = "2026-01-01T00:00:00Z \x1b[35mTRACE\x1b[0m rx-1 ThreadId(09) "
+    pre += "zenoh::net::routing::interceptor::access_control: "
+    lines = [
+        pre + "ACL (ingress): caching permissions for `flock/r/command/3` ...",
+        pre + f"{zid} on {subj} is unauthorized to Put (ingress) on flock/r/command/3",
+        pre + f"{zid} on {subj} is unauthorized to Query (ingress) on flock/r/command/3",
+        pre + f"Using cached result: {zid} is unauthorized to Put (ingress) on flock/r/command/3",
+        pre + f"Using cached result: {zid} is unauthorized to Put (ingress) on flock/r/command/3",
+        pre + f"{zid} on {subj} is unauthorized to Put (egress) on flock/r/beacon/5",
+        pre + f"{zid} on {subj} is authorized to Put (ingress) on flock/r/command/5",
+    ]
+    for line in lines:
+        d.feed(line + "\n")
+    assert records == ["denied: agent-5 may not put on flock/r/command/3 (1 time(s))"]
+    assert d.summary().startswith("2 refused message(s) of 1 kind(s)")
