@@ -35,6 +35,9 @@ JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id a
 MAX_PENDING = 1000  # joins waiting for their token at once; more are refused (a join flood)
 LINK_GRACE = 3.0  # s: after the router is back, how long tokens lost with it have to return
 LINK_SETTLE = 0.2  # s: then a pause for every client's declarations to reach the router
+# s: a token's DELETE is acted on this much later, once it is clear whether the agent or the
+# router went (the first DELETEs of a dying router can come before the session knows)
+CONFIRM = 0.1
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -106,6 +109,7 @@ class WorldProcess:
         # tokens that vanished because the router did (not the agent): kept until it is back
         self.suspended: set[int] = set()
         self.link_epoch = 0  # +1 whenever the router is seen gone
+        self.token_gen: dict[int, int] = {}  # +1 on every PUT of an agent's token
         self.session: zenoh.Session | None = None
         self.to_remove: set[int] = set()
         self.dropped: set[int] = set()
@@ -178,17 +182,33 @@ class WorldProcess:
             return
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
+                self.token_gen[i] = self.token_gen.get(i, 0) + 1
                 self.present.add(i)
                 self.pending.discard(i)
                 self.suspended.discard(i)
                 self.gone.clear()
             elif not self.connected():
-                # the router is gone, not (necessarily) the agent: every token vanishes with
-                # it; keep the agent until the router is back (see await_link)
-                if not self.suspended:
-                    self.log.warning("lost the router (step %d)", max(self.k, 0))
-                self.suspended.add(i)
-                self.link_epoch += 1
+                self._suspend(i)
+            else:
+                args = (i, self.token_gen.get(i, 0), self.link_epoch)
+                timer = threading.Timer(CONFIRM, self._confirm_vanish, args)
+                timer.daemon = True
+                timer.start()
+
+    def _suspend(self, i: int) -> None:
+        """The router is gone, not (necessarily) agent i: every token vanishes with it; keep
+        the agent until the router is back (see await_link).  Lock held."""
+        if not self.suspended:
+            self.log.warning("lost the router (step %d)", max(self.k, 0))
+        self.suspended.add(i)
+        self.link_epoch += 1
+
+    def _confirm_vanish(self, i: int, gen: int, epoch: int) -> None:
+        with self.lock:
+            if self.token_gen.get(i, 0) != gen or i in self.suspended:
+                return  # the token is back already, or was taken for the router's
+            if self.link_epoch != epoch or not self.connected():
+                self._suspend(i)
             else:
                 self._vanish(i)
 
