@@ -180,13 +180,7 @@ class AgentProcess:
             self.world_gone_at = None
         else:
             self.world_alive.clear()
-            self.world_gone_at = time.monotonic()
-            lost = self.session is not None and not self.session.info.routers_zid()
-            self.log.warning(
-                "%s; waiting %.1f s for it",
-                "lost the router (and so the world)" if lost else "the world vanished",
-                self.args.world_timeout,
-            )
+            self.world_gone_at = time.monotonic()  # the main loop says why, and gives up
 
     # -- main -----------------------------------------------------------------------------
     def join(self, session: zenoh.Session) -> int:
@@ -252,8 +246,20 @@ class AgentProcess:
         self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
         code = 0
+        said = None  # the world_gone_at we have logged about
         while not self.stop.wait(0.1):
             gone = self.world_gone_at
+            if gone is not None and said != gone and time.monotonic() - gone >= 0.1:
+                said = gone  # by now the session knows whether it lost its router too
+                lost = not session.info.routers_zid()
+                self.log.warning(
+                    "%s; waiting %.1f s for it",
+                    "lost the router (and so the world)" if lost else "the world vanished",
+                    args.world_timeout,
+                )
+            elif gone is None and said is not None:
+                said = None
+                self.log.info("the world is back")
             if gone is not None and time.monotonic() - gone > args.world_timeout:
                 self.log.error("the world is gone for %.1f s: exiting", args.world_timeout)
                 code = 4
