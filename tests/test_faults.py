@@ -1,0 +1,381 @@
+"""Issue 7, faults: kill -9 of any one process at a random step, and stalled peers.
+
+Each kill happens at a step drawn from a seeded generator (the seed is in the test, so a
+failure replays).  The agent's kill -9 with the flock going on is also
+``tests/test_processes.py::test_kill_9_of_one_agent_leaves_the_others_flocking`` (n = 7, a
+fixed step); here it is a random agent at a random step, with the recorder running.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from procs import Procs, Watch, wait_for
+
+from recorder.process import RecorderProcess, free_path
+from recorder.process import parse_args as recorder_args
+from recorder.readback import load
+from world import scenario
+from world.runner import run
+
+TS = 0.02  # the heterogeneous scenario's step
+
+
+def world_args(run_id: str, endpoint: str, *extra: str) -> list[str]:
+    return ["-m", "world", "--run-id", run_id, "--connect", endpoint, *extra]
+
+
+def agent_args(run_id: str, endpoint: str, i: int, *extra: str) -> list[str]:
+    return ["-m", "agent", "--run-id", run_id, "--connect", endpoint, "--id", str(i), *extra]
+
+
+def recorder_cmd(run_id: str, endpoint: str, out: Path, *extra: str) -> list[str]:
+    return ["-m", "recorder", "--run-id", run_id, "--connect", endpoint, "--out", str(out)] + [
+        "--nice",
+        "0",
+        *extra,
+    ]
+
+
+def reference(n: int, steps: int):
+    sc = scenario.override(scenario.load("heterogeneous"), {"n": n, "steps": steps})
+    return run(scenario.resolve(sc))
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def no_traceback(*texts: str) -> None:
+    for text in texts:
+        assert "Traceback" not in text, text[-3000:]
+
+
+# -- an agent ------------------------------------------------------------------------------
+
+
+def test_kill_9_of_a_random_agent_at_a_random_step(procs: Procs, router: str) -> None:
+    rng = np.random.default_rng(71)
+    n, steps = 4, 600
+    victim, k_kill = int(rng.integers(n)), int(rng.integers(50, 300))
+    scen = ("--n", str(n), "--steps", str(steps))
+    trace = procs.tmp / "trace.npz"
+    watch = Watch(router, "fa")
+    try:
+        w = procs.start("world", world_args("fa", router, "--trace", str(trace), *scen))
+        agents = [procs.start(f"agent {i}", agent_args("fa", router, i, *scen)) for i in range(n)]
+        wait_for(lambda: watch.step >= k_kill or not w.running(), 60, f"step {k_kill}")
+        os.kill(agents[victim].pid, signal.SIGKILL)
+        assert w.wait(60) == 0, w.text()[-3000:]
+        wait_for(lambda: watch.end is not None, 10, "the lifecycle end")
+        stats = watch.end["stats"]
+    finally:
+        watch.close()
+    assert [i for i, _ in stats["left"]] == [victim]
+    k_left = stats["left"][0][1]
+    assert k_kill <= k_left <= k_kill + 60  # by its token, within a few steps, not a timeout
+    x = np.load(trace)["x"]
+    assert np.isnan(x[k_left:, victim]).all()
+    others = [i for i in range(n) if i != victim]
+    assert np.isfinite(x[:, others]).all() and watch.states[steps]["ids"] == others
+    # until it died the run is the in-process one; the others go on to the end
+    assert np.array_equal(x[: k_kill - 1], reference(n, steps).x[: k_kill - 1])
+    for i in others:
+        assert agents[i].wait(10) == 0, agents[i].text()[-2000:]
+
+
+# -- the recorder --------------------------------------------------------------------------
+
+
+def test_recording_path_never_clobbers(tmp_path: Path) -> None:
+    log = logging.getLogger("t")
+    rec = tmp_path / "runs"
+    args = recorder_args(["--run-id", "R", "--record-dir", str(rec)])
+    assert RecorderProcess(args, log).path == rec / "R.rrd"
+    rec.mkdir()
+    (rec / "R.rrd").write_bytes(b"x")
+    assert RecorderProcess(args, log).path == rec / "R-2.rrd"
+    (rec / "R-2.rrd").write_bytes(b"x")
+    assert RecorderProcess(args, log).path == rec / "R-3.rrd"
+    out = tmp_path / "given.rrd"
+    out.write_bytes(b"x")
+    assert free_path(out) == tmp_path / "given-2.rrd"  # --out is not overwritten either
+
+
+def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(
+    procs: Procs, router: str
+) -> None:
+    rng = np.random.default_rng(72)
+    n, steps = 3, 600  # realtime: 12 s
+    k_kill = int(rng.integers(100, 250))
+    scen = ("--n", str(n), "--steps", str(steps))
+    out = procs.tmp / "run.rrd"
+    trace = procs.tmp / "trace.npz"
+    watch = Watch(router, "fr")
+    try:
+        rec1 = procs.start("recorder 1", recorder_cmd("fr", router, out, *scen))
+        w = procs.start(
+            "world",
+            world_args("fr", router, "--realtime", "--wait-recorder", "--trace", str(trace), *scen),
+        )
+        for i in range(n):
+            procs.start(f"agent {i}", agent_args("fr", router, i, *scen))
+        wait_for(lambda: watch.step >= k_kill or not w.running(), 60, f"step {k_kill}")
+        os.kill(rec1.pid, signal.SIGKILL)
+        rec2 = procs.start("recorder 2", recorder_cmd("fr", router, out, *scen))
+        assert w.wait(60) == 0, w.text()[-3000:]
+        assert rec2.wait(30) == 0, rec2.text()[-3000:]
+    finally:
+        watch.close()
+    x = np.load(trace)["x"]
+    # the killed recorder's file loads up to its last flush (every second: 50 steps)
+    first = load(out)
+    assert first.truncated and first.run_id == "fr"
+    assert first.k[0] == 0 and np.array_equal(first.k, np.arange(len(first.k)))
+    assert k_kill - 50 - 10 <= first.k[-1] <= k_kill + 5
+    assert np.array_equal(first.x, x[: len(first.k)])
+    # the restarted one did not overwrite it: a second file of the same run, from where it
+    # joined to the end, complete
+    second_path = procs.tmp / "run-2.rrd"
+    assert f"{out} exists: recording to {second_path} instead" in rec2.text()
+    second = load(second_path)
+    assert not second.truncated and second.run_id == "fr"
+    k0 = int(second.k[0])
+    assert k0 > k_kill and "joined run fr at step" in rec2.text()
+    assert np.array_equal(second.k, np.arange(k0, steps + 1))
+    assert np.array_equal(second.x[:, :n], x[k0:])
+    no_traceback(rec2.text(), w.text())
+
+
+# -- the world -----------------------------------------------------------------------------
+
+
+def test_kill_9_of_the_world_agents_leave_cleanly_after_world_timeout(
+    procs: Procs, router: str
+) -> None:
+    rng = np.random.default_rng(73)
+    n, timeout = 3, 2.0
+    k_kill = int(rng.integers(50, 400))
+    scen = ("--n", str(n), "--steps", "1000000")
+    out = procs.tmp / "run.rrd"
+    watch = Watch(router, "fw")
+    try:
+        rec = procs.start(
+            "recorder", recorder_cmd("fw", router, out, "--world-timeout", "1", *scen)
+        )
+        w = procs.start("world", world_args("fw", router, "--wait-recorder", *scen))
+        agents = [
+            procs.start(
+                f"agent {i}", agent_args("fw", router, i, "--world-timeout", str(timeout), *scen)
+            )
+            for i in range(n)
+        ]
+        wait_for(lambda: watch.step >= k_kill or not w.running(), 60, f"step {k_kill}")
+        os.kill(w.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        # every agent notices within a second (the world's liveliness token) ...
+        wait_for(
+            lambda: all("the world vanished" in a.text() for a in agents),
+            1.0,
+            "the agents to notice",
+        )
+        # ... waits --world-timeout, and exits with a message, no traceback, within ~1 s more
+        took = []
+        for a in agents:
+            assert a.wait(timeout + 1.5) == 4
+            took.append(time.monotonic() - t_kill)
+    finally:
+        watch.close()
+    assert timeout <= min(took) and max(took) <= timeout + 1.5, took
+    for a in agents:
+        assert f"the world is gone for {timeout:.1f} s: exiting" in a.text()
+    no_traceback(*(a.text() for a in agents))
+    # the recorder closes its file too, complete up to where the world died
+    assert rec.wait(10) == 0, rec.text()[-3000:]
+    assert "(world vanished)" in rec.text()
+    got = load(out)
+    assert not got.truncated and k_kill <= got.k[-1]
+
+
+# -- the router ----------------------------------------------------------------------------
+
+
+def test_kill_9_of_the_router_and_restart_resumes_the_run_bit_for_bit(
+    procs: Procs, router: str
+) -> None:
+    """Lockstep: the world pauses while the router is away and repeats the cut step.
+
+    Zenoh 1.10 clients reconnect by themselves (``connect/retry``) and re-declare their
+    subscribers, queryables and liveliness tokens; the world keeps the agents whose tokens
+    vanished with the router, so the run ends as the in-process run, bit for bit.
+    """
+    rng = np.random.default_rng(74)
+    n, steps = 3, 2000
+    k_kill = int(rng.integers(200, 600))
+    scen = ("--n", str(n), "--steps", str(steps))
+    trace = procs.tmp / "trace.npz"
+    out = procs.tmp / "run.rrd"
+    watch = Watch(router, "fo")  # its session reconnects too
+    rec = procs.start("recorder", recorder_cmd("fo", router, out, *scen))
+    w = procs.start(
+        "world", world_args("fo", router, "--wait-recorder", "--trace", str(trace), *scen)
+    )
+    agents = [procs.start(f"agent {i}", agent_args("fo", router, i, *scen)) for i in range(n)]
+    old = procs.all[0]
+    assert old.name == "router"
+    try:
+        wait_for(lambda: watch.step >= k_kill or not w.running(), 60, f"step {k_kill}")
+        os.kill(old.pid, signal.SIGKILL)
+        old.wait(5)
+        wait_for(lambda: "lost the router" in w.text(), 5, "the world to notice")
+        again = procs.start("router again", ["-m", "protocol.router", "--listen", router])
+        wait_for(lambda: "router ready" in again.text() or not again.running(), 15, "a router")
+        assert w.wait(120) == 0, w.text()[-3000:]
+        wait_for(lambda: watch.end is not None, 10, "the lifecycle end")
+        stats = watch.end["stats"]
+    finally:
+        watch.close()
+    text = w.text()
+    assert "router back after" in text, text[-3000:]
+    # nobody left, nobody missed a step: the cut step was repeated
+    assert stats["left"] == [] and stats["missed"] == 0, text[-3000:]
+    for a in agents:
+        assert a.wait(10) == 0, a.text()[-2000:]
+        assert "lost the router" in a.text()
+    assert np.array_equal(np.load(trace)["x"], reference(n, steps).x)
+    # the recorder rode it out too: every step written, from the states the world repeated
+    assert rec.wait(30) == 0, rec.text()[-3000:]
+    got = load(out)
+    assert np.array_equal(got.k, np.arange(steps + 1))
+    no_traceback(text, rec.text(), *(a.text() for a in agents))
+
+
+# -- backpressure --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("who", ["agent", "recorder"])
+def test_a_stalled_peer_never_blocks_the_realtime_world_and_memory_stays_bounded(
+    procs: Procs, router: str, who: str
+) -> None:
+    """SIGSTOP an agent, or the recorder, for 4 s while 64 MiB of junk is sent its way.
+
+    The world keeps its step rate; nobody's memory grows with what the stalled peer does
+    not read (Zenoh's queues drop under congestion; the recorder's inbox is bounded).
+    """
+    import zenoh
+
+    from protocol.keys import Keys
+    from protocol.transport import make_config
+
+    n, steps, stall = 3, 500, 4.0  # 10 s of realtime
+    scen = ("--n", str(n), "--steps", str(steps))
+    run_id = f"bp-{who}"
+    keys = Keys(run_id)
+    out = procs.tmp / "run.rrd"
+    watch = Watch(router, run_id)
+    rec = procs.start("recorder", recorder_cmd(run_id, router, out, "--inbox", "2000", *scen))
+    w = procs.start("world", world_args(run_id, router, "--realtime", "--wait-recorder", *scen))
+    agents = [procs.start(f"agent {i}", agent_args(run_id, router, i, *scen)) for i in range(n)]
+    router_proc = procs.all[0]
+    victim = agents[1] if who == "agent" else rec
+    junk_key = keys.beacon(1) if who == "agent" else keys.telemetry(1)
+    junk = b"\xc1" * (256 << 10)  # not msgpack: refused if it is ever read
+    flood = zenoh.open(make_config("client", connect=[router]))
+    try:
+        wait_for(lambda: watch.step >= 50 or not w.running(), 60, "step 50")
+        pids = {"world": w.pid, "router": router_proc.pid, "recorder": rec.pid}
+        before = {name: rss_kib(pid) for name, pid in pids.items()}
+        k0, t0 = watch.step, time.monotonic()
+        os.kill(victim.pid, signal.SIGSTOP)
+        try:
+            pub = flood.declare_publisher(junk_key)
+            for _ in range(256):  # 64 MiB toward the stalled process
+                pub.put(junk)
+            wait_for(lambda: time.monotonic() - t0 >= stall, stall + 1, "the stall")
+            during = {name: rss_kib(pid) for name, pid in pids.items()}
+            k1, t1 = watch.step, time.monotonic()
+        finally:
+            os.kill(victim.pid, signal.SIGCONT)
+        t2 = time.monotonic()  # and once it has read what was waiting for it
+        wait_for(lambda: time.monotonic() - t2 > 1.5, 3, "the stalled one to catch up")
+        after = {name: rss_kib(pid) for name, pid in pids.items() if name != "router"}
+        assert w.wait(60) == 0, w.text()[-3000:]
+        wait_for(lambda: watch.end is not None, 10, "the lifecycle end")
+        stats = watch.end["stats"]
+    finally:
+        flood.close()
+        watch.close()
+    # the world kept stepping on the wall clock while the peer was stopped
+    assert (k1 - k0) >= 0.8 * (t1 - t0) / TS, (k0, k1, t1 - t0)
+    assert stats["steps_per_s"] >= 0.9 / TS
+    # no process grew with the 64 MiB the stalled one did not read (MiB of growth)
+    growth = {name: (during[name] - before[name]) / 1024 for name in pids}
+    print(f"RSS growth while the {who} was stopped (MiB): {growth}")
+    assert growth["world"] < 8 and growth["router"] < 24, growth
+    if who == "agent":
+        assert growth["recorder"] < 24, growth
+    assert (after["recorder"] - before["recorder"]) / 1024 < 32, (before, after)
+    assert rec.wait(30) == 0, rec.text()[-3000:]
+    for a in agents:
+        assert a.wait(10) == 0, a.text()[-2000:]
+
+
+def unit_recorder(tmp_path: Path, *extra: str) -> RecorderProcess:
+    """A recorder process object without a session or a file, to drive by hand."""
+    args = recorder_args(["--run-id", "u", "--record-dir", str(tmp_path), "--n", "2", *extra])
+    proc = RecorderProcess(args, logging.getLogger("unit"))
+    proc.rec = None
+    return proc
+
+
+def state(k: int, ids: list[int]) -> dict:
+    xs = [[float(i), 0.0] for i in ids]
+    return {"step": k, "t": k * TS, "ids": ids, "x": xs, "vel": xs, "pins": [], "stats": {}}
+
+
+def test_the_recorder_inbox_is_bounded_and_drops_the_newest(tmp_path: Path) -> None:
+    proc = unit_recorder(tmp_path, "--inbox", "10")
+    for k in range(100):
+        proc._queue("state", state(k, [0, 1]))
+    assert proc.inbox.qsize() == 10 and proc.dropped == 90
+    kept = [proc.inbox.get_nowait()[1]["step"] for _ in range(10)]
+    assert kept == list(range(10))  # the oldest are kept: the newest were dropped
+    assert proc.summary("done")["dropped"] == 90
+
+
+def test_the_recorder_skips_a_lost_state_instead_of_waiting_forever(tmp_path: Path) -> None:
+    import recorder.process as rp
+
+    proc = unit_recorder(tmp_path)
+    for k in [0, 1, 2, *range(4, 20)]:  # state 3 never comes
+        proc.handle("state", state(k, [0, 1]))
+    for k in proc.came:
+        proc.came[k] -= rp.GRACE  # as if they came a while ago
+    proc.write_ready()
+    assert proc.next_k >= 20 - rp.LAG and proc.counts["steps_missing"] == 1
+    assert len(proc.t) == proc.next_k - 1  # every step but 3 written
+    # and what is written is never buffered again: old states and telemetry are ignored
+    proc.handle("state", state(1, [0, 1]))
+    proc.handle("telemetry", {"step": 2, "id": 0, "nb": [], "d": [], "dhat": []})
+    assert 1 not in proc.states and 2 not in proc.tel
+    assert len(proc.states) <= 2 * rp.LAG + 2
+
+
+def test_a_late_recorder_records_from_the_step_it_joins(tmp_path: Path) -> None:
+    proc = unit_recorder(tmp_path)
+    proc.handle("telemetry", {"step": 500, "id": 0, "nb": [], "d": [], "dhat": []})
+    assert not proc.tel  # before its first state: ignored
+    for k in range(500, 510):
+        proc.handle("state", state(k, [0, 1]))
+    proc.write_ready(final=True)
+    assert proc.first_k == 500 and proc.t[0] == 500 * TS and len(proc.t) == 10
+    assert proc.summary("done")["first_step"] == 500
