@@ -48,7 +48,6 @@ import json
 import os
 import re
 import secrets
-import shutil
 import sys
 import threading
 from dataclasses import dataclass
@@ -202,11 +201,14 @@ def acl(run_id: str, n: int, auto_agents: bool = False, by_cert: bool = False) -
 # -- TLS ------------------------------------------------------------------------------------
 
 
-def make_certs(out: Path, names: list[str], days: int = 7) -> Path:
+def make_certs(
+    out: Path, names: list[str], days: int = 7, router_hosts: list[str] | None = None
+) -> Path:
     """A throwaway CA and one key + certificate per name (CN = name) in ``out``.
 
-    The router's certificate is valid for 127.0.0.1, ::1 and localhost; for other hosts give
-    their names in ``names`` as ``router@HOST`` (not needed here).  Needs ``cryptography``.
+    The router's certificate is valid for 127.0.0.1, ::1, localhost and ``router_hosts``
+    (names or IP addresses: the host clients name in ``--connect tls/HOST:PORT``).  Needs the
+    ``cryptography`` package.
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -265,6 +267,11 @@ def make_certs(out: Path, names: list[str], days: int = 7) -> Path:
                 x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
                 x509.IPAddress(ipaddress.ip_address("::1")),
             ]
+            for host in router_hosts or []:
+                try:
+                    sans.append(x509.IPAddress(ipaddress.ip_address(host)))
+                except ValueError:
+                    sans.append(x509.DNSName(host))
         cert = (
             x509.CertificateBuilder()
             .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
@@ -396,6 +403,7 @@ def init(
     tls: bool = False,
     auto_agents: bool = False,
     acl_by_cert: bool = False,
+    router_hosts: list[str] | None = None,
 ) -> Secure:
     """Write every credential, the ACL and the Zenoh config files of a run into ``out``."""
     if n < 0:
@@ -410,7 +418,7 @@ def init(
     if tls:
         if not have_cryptography():
             raise SystemExit("--tls needs the cryptography package: pip install cryptography")
-        certs = make_certs(out / "certs", [ROUTER_CN, *users])
+        certs = make_certs(out / "certs", [ROUTER_CN, *users], router_hosts=router_hosts)
     acl_conf = acl(run_id, n, auto_agents, by_cert=acl_by_cert)
     (out / ACL_FILE).write_text(json.dumps({"access_control": acl_conf}, indent=1) + "\n")
     router = router_settings(out / USERS_FILE, acl_conf, certs)
@@ -555,25 +563,33 @@ def main(argv: list[str] | None = None) -> int:
     pi.add_argument(
         "--acl-by-cert", action="store_true", help="ACL subjects by certificate CN (with --tls)"
     )
+    hosts_help = "with --tls: a host name or address the router's certificate is valid for"
+    pi.add_argument("--router-host", action="append", default=[], help=hosts_help)
     pc = sub.add_parser("certs", help="only a throwaway CA and per-process certificates")
     pc.add_argument("dir", type=Path)
     pc.add_argument("--agents", type=int, required=True, help="agent-0 .. agent-<N-1>")
     pc.add_argument("--names", nargs="*", default=[], help="more certificate names")
+    pc.add_argument("--router-host", action="append", default=[], help=hosts_help)
     args = p.parse_args(argv)
     if args.cmd == "certs":
         if not have_cryptography():
-            if shutil.which("openssl") is None:
-                print("security: needs the cryptography package", file=sys.stderr)
-                return 2
-            print("security: pip install cryptography (openssl is not used)", file=sys.stderr)
+            print("security: certs needs the cryptography package", file=sys.stderr)
             return 2
         names = [ROUTER_CN, *users_of(args.agents), *args.names]
-        make_certs(args.dir, names)
+        make_certs(args.dir, names, router_hosts=args.router_host)
         print(f"CA and {len(names)} certificates in {args.dir}")
         return 0
     if args.acl_by_cert and not args.tls:
         p.error("--acl-by-cert needs --tls")
-    s = init(args.dir, args.run_id, args.n, args.tls, args.auto_agents, args.acl_by_cert)
+    s = init(
+        args.dir,
+        args.run_id,
+        args.n,
+        args.tls,
+        args.auto_agents,
+        args.acl_by_cert,
+        router_hosts=args.router_host,
+    )
     print(f"secure material of run {args.run_id} in {s.dir} (router config {s.router})")
     return 0
 

@@ -29,7 +29,7 @@ from world import scenario
 from world.runner import run
 
 N = 7
-STEPS = 1000
+STEPS = 2000
 HOSTILE = "agent-7"  # a valid user of the run (id 7 would be a late joiner), not agent 3
 
 
@@ -77,7 +77,13 @@ def flock(procs: Procs, endpoint: str, run_id: str, sec: security.Secure | None)
     """World (with --trace) and N agents, each with its own credentials when ``sec``."""
 
     def creds(user: str) -> list[str]:
-        return ["--zenoh-config", str(sec.config(user))] if sec else []
+        if sec is None:
+            return []
+        if user == "agent-0":  # the same, with flags instead of a config file
+            pw = procs.tmp / "agent-0.password"
+            pw.write_text(sec.password(user) + "\n")
+            return ["--user", user, "--password-file", str(pw)]
+        return ["--zenoh-config", str(sec.config(user))]
 
     common = ["--run-id", run_id, "--connect", endpoint, "--steps", str(STEPS)]
     trace = procs.tmp / f"{run_id}.npz"
@@ -134,7 +140,7 @@ def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
     finally:
         watch.close()
     got = json.loads(bad_out.read_text())
-    assert got["opened"] and got["world_seen"] and got["rounds"] >= 1, got
+    assert got["opened"] and got["world_seen"] and got["rounds"] >= 2, got
     # the run went on as if nobody had tried anything: nothing forged reached the world or
     # agent 3 (a forged beacon answered or a forged command taken would change the run)
     assert end is not None and end["reason"] == "done"
