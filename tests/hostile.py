@@ -91,8 +91,9 @@ def main() -> int:
     t_end = time.monotonic() + a.duration
     world_up.wait(max(0.0, t_end - time.monotonic()))
     v = a.victim
-    beacon_pub = session.declare_publisher(f"{root}/beacon/{v}")
-    command_pub = session.declare_publisher(f"{root}/command/{v}")
+    # session.put, not a declared publisher: a publisher sends nothing until the router tells
+    # it of a matching subscriber, which it does not for keys we may not put on
+    beacon_key, command_key = f"{root}/beacon/{v}", f"{root}/command/{v}"
     print("hostile: attacking", flush=True)
     while not world_gone.is_set() and time.monotonic() < t_end:
         if a.rounds and result["rounds"] >= a.rounds:
@@ -100,7 +101,8 @@ def main() -> int:
             continue
         # 1. forged beacons to the victim: it would answer them and skip the real ones
         for k in range(a.steps + 1):
-            beacon_pub.put(
+            session.put(
+                beacon_key,
                 pack(
                     {
                         "type": "beacon",
@@ -113,11 +115,13 @@ def main() -> int:
                         "nx": [],
                         "nv": [],
                     }
-                )
+                ),
             )
         # 2. forged commands for the victim: the world takes the first command of a step
         for k in range(a.steps + 1):
-            command_pub.put(pack({"type": "command", "step": k, "id": v, "u": [5.0, -5.0]}))
+            session.put(
+                command_key, pack({"type": "command", "step": k, "id": v, "u": [5.0, -5.0]})
+            )
         if result["rounds"] == 0:
             # 3. and 4. eavesdropping
             keep += [
