@@ -184,14 +184,17 @@ class RecorderProcess:
             k = msg["step"]
             if self.first_k is None:  # from the first state seen: step 0, or where we joined
                 self.first_k = self.next_k = k
+                for old in [j for j in self.tel if j < k]:
+                    del self.tel[old]
                 if k > 0:
                     self.log.info("joined run %s at step %d", self.keys.run_id, k)
             if k >= self.next_k:  # an older one was written already (or skipped)
                 self.states[k] = msg
                 self.came[k] = time.monotonic()
         elif kind == "telemetry":
-            if self.first_k is None or msg["step"] < self.next_k:
-                return  # before our first state, or for a step already written
+            if self.first_k is not None and msg["step"] < self.next_k:
+                return  # for a step already written (kept before the first state: Zenoh's
+                # threads may queue an early telemetry before the state that precedes it)
             self.tel.setdefault(msg["step"], {})[msg["id"]] = msg
             if "params" in msg:
                 self.telemetry_params[msg["id"]] = msg["params"]
@@ -352,7 +355,17 @@ class RecorderProcess:
         if self.rec is not None:
             self.rec.close()
         session.put(keys.summary, m.summary(summary))
-        self.log.info("wrote %d steps to %s (%s)", len(self.series), self.path, reason)
+        self.log.info(
+            "wrote %d steps to %s (%s); %d refused, %d dropped (inbox full), %d states and "
+            "%d telemetry missing",
+            len(self.series),
+            self.path,
+            reason,
+            self.rejects.count,
+            self.dropped,
+            self.counts["steps_missing"],
+            self.counts["telemetry_missing"],
+        )
         return 0
 
     def summary(self, reason: str) -> dict[str, Any]:
