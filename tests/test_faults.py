@@ -250,7 +250,8 @@ def test_kill_9_of_the_router_and_restart_resumes_the_run_bit_for_bit(
     assert stats["left"] == [] and stats["missed"] == 0, text[-3000:]
     for a in agents:
         assert a.wait(10) == 0, a.text()[-2000:]
-        assert "lost the router" in a.text()
+        text_a = a.text()  # it noticed, and did not give up (it may be back within 0.1 s)
+        assert "lost the router" in text_a or "the world is back" in text_a, text_a
     assert np.array_equal(np.load(trace)["x"], reference(n, steps).x)
     # the recorder rode it out too: every step written, from the states the world repeated
     assert rec.wait(30) == 0, rec.text()[-3000:]
@@ -372,10 +373,12 @@ def test_the_recorder_skips_a_lost_state_instead_of_waiting_forever(tmp_path: Pa
 
 def test_a_late_recorder_records_from_the_step_it_joins(tmp_path: Path) -> None:
     proc = unit_recorder(tmp_path)
-    proc.handle("telemetry", {"step": 500, "id": 0, "nb": [], "d": [], "dhat": []})
-    assert not proc.tel  # before its first state: ignored
+    proc.handle("telemetry", {"step": 499, "id": 0, "nb": [], "d": [], "dhat": []})
+    proc.handle("telemetry", {"step": 501, "id": 0, "nb": [], "d": [], "dhat": []})
+    assert sorted(proc.tel) == [499, 501]  # kept until the first state says where we are
     for k in range(500, 510):
         proc.handle("state", state(k, [0, 1]))
+    assert sorted(proc.tel) == [501]  # before the first step recorded: forgotten
     proc.write_ready(final=True)
     assert proc.first_k == 500 and proc.t[0] == 500 * TS and len(proc.t) == 10
     assert proc.summary("done")["first_step"] == 500
