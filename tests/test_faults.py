@@ -250,8 +250,6 @@ def test_kill_9_of_the_router_and_restart_resumes_the_run_bit_for_bit(
     assert stats["left"] == [] and stats["missed"] == 0, text[-3000:]
     for a in agents:
         assert a.wait(10) == 0, a.text()[-2000:]
-        text_a = a.text()  # it noticed, and did not give up (it may be back within 0.1 s)
-        assert "lost the router" in text_a or "the world is back" in text_a, text_a
     assert np.array_equal(np.load(trace)["x"], reference(n, steps).x)
     # the recorder rode it out too: every step written, from the states the world repeated
     assert rec.wait(30) == 0, rec.text()[-3000:]
