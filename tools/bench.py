@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -276,6 +277,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
                 proc.kill()
                 proc.wait()
         text = out_path.read_text()
+        log_text = log.read_text(errors="replace") if log.exists() else ""
     if proc.returncode != 0:
         raise RuntimeError(f"spawn failed ({proc.returncode}):\n{text}")
     table_vals = {}
@@ -335,6 +337,24 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
     rows.append(
         SoakRow("soak", f"{case}, command age p99", steps, figure("command age p99"), None, "steps")
     )
+    # the recorder's own account (its last log line): did it keep up?
+    wrote = re.search(
+        r"wrote (\d+) steps .*; (\d+) refused, (\d+) dropped \(inbox full\), (\d+) states and "
+        r"(\d+) telemetry missing",
+        log_text,
+    )
+    if wrote:
+        for label, val in zip(
+            (
+                "steps written",
+                "messages dropped (inbox full)",
+                "states missing",
+                "telemetry missing",
+            ),
+            (wrote[1], wrote[3], wrote[4], wrote[5]),
+            strict=True,
+        ):
+            rows.append(SoakRow("soak", f"{case}, recorder {label}", steps, float(val), None, ""))
     del roles
     return rows
 
