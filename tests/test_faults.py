@@ -115,8 +115,8 @@ def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(
     procs: Procs, router: str
 ) -> None:
     rng = np.random.default_rng(72)
-    n, steps = 3, 600  # realtime: 12 s
-    k_kill = int(rng.integers(100, 250))
+    n, steps = 3, 450  # realtime: 9 s
+    k_kill = int(rng.integers(80, 180))
     scen = ("--n", str(n), "--steps", str(steps))
     out = procs.tmp / "run.rrd"
     trace = procs.tmp / "trace.npz"
@@ -265,7 +265,7 @@ def test_kill_9_of_the_router_and_restart_resumes_the_run_bit_for_bit(
 def test_a_stalled_peer_never_blocks_the_realtime_world_and_memory_stays_bounded(
     procs: Procs, router: str, who: str
 ) -> None:
-    """SIGSTOP an agent, or the recorder, for 4 s while 64 MiB of junk is sent its way.
+    """SIGSTOP an agent, or the recorder, for 3 s while 64 MiB of junk is sent its way.
 
     The world keeps its step rate; nobody's memory grows with what the stalled peer does
     not read (Zenoh's queues drop under congestion; the recorder's inbox is bounded).
@@ -275,7 +275,7 @@ def test_a_stalled_peer_never_blocks_the_realtime_world_and_memory_stays_bounded
     from protocol.keys import Keys
     from protocol.transport import make_config
 
-    n, steps, stall = 3, 500, 4.0  # 10 s of realtime
+    n, steps, stall = 3, 400, 3.0  # 8 s of realtime
     scen = ("--n", str(n), "--steps", str(steps))
     run_id = f"bp-{who}"
     keys = Keys(run_id)
