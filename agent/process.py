@@ -33,6 +33,8 @@ from protocol.transport import (
 from world import cli, scenario
 
 PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many steps
+TELEMETRY_BATCH = 10  # steps of telemetry sent together (one message, not one per step) ...
+TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -110,7 +112,11 @@ class AgentProcess:
         self.world_gone_at: float | None = None
         self.lock = threading.Lock()
         self.base = (0, time.monotonic())  # (a step known real, when): bounds a beacon's step
-        self.last_out: tuple[bytes, bytes] | None = None  # the last command and telemetry sent
+        self.last_cmd: bytes | None = None  # the last command sent
+        self.last_tel: bytes | None = None  # the last telemetry message sent
+        self.tel_buf: list[dict[str, Any]] = []  # telemetry not sent yet, oldest first
+        self.tel_params: dict[str, Any] | None = None
+        self.tel_since = 0.0  # when the oldest buffered entry was made
         self.session: zenoh.Session | None = None
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
@@ -123,6 +129,7 @@ class AgentProcess:
         with self.lock:
             if msg["type"] == "end":
                 self.end_reason = msg["reason"]
+                self.flush_telemetry()
                 self.stop.set()
                 return
             k = msg["step"]
@@ -131,9 +138,10 @@ class AgentProcess:
             if k == self.last_step:
                 # the same step again: the world repeats a step after losing its router, as
                 # our answer may have been lost with it; answer the same (it keeps the first)
-                if self.last_out is not None:
-                    self.cmd_pub.put(self.last_out[0])
-                    self.tel_pub.put(self.last_out[1])
+                if self.last_cmd is not None:
+                    self.cmd_pub.put(self.last_cmd)
+                if not self.tel_buf and self.last_tel is not None:
+                    self.tel_pub.put(self.last_tel)
                 return
             base_k, base_t = self.base
             if k > base_k + (time.monotonic() - base_t + 1.0) * m.MAX_STEP_RATE:
@@ -158,21 +166,29 @@ class AgentProcess:
             self.base = (k, time.monotonic())
             cmd = m.command(k, self.id, u.tolist())
             self.cmd_pub.put(cmd)
+            self.last_cmd = cmd
+            # then, off the world's critical path, the memory at the start of step k + 1
             ids = sorted(self.law.d)
-            params = None
             if self.steps_done % PARAMS_EVERY == 0:
-                params = self.law.params.to_dict()
-            tel = m.telemetry(
-                k + 1,
-                self.id,
-                ids,
-                [self.law.d[j] for j in ids],
-                [self.law.dhat[j] for j in ids],
-                params,
+                self.tel_params = self.law.params.to_dict()
+            if not self.tel_buf:
+                self.tel_since = time.monotonic()
+            d, dhat = self.law.d, self.law.dhat
+            self.tel_buf.append(
+                {"step": k + 1, "nb": ids, "d": [d[j] for j in ids], "dhat": [dhat[j] for j in ids]}
             )
-            self.tel_pub.put(tel)
-            self.last_out = (cmd, tel)
+            if len(self.tel_buf) >= TELEMETRY_BATCH:
+                self.flush_telemetry()
             self.steps_done += 1
+
+    def flush_telemetry(self) -> None:
+        """Send the buffered telemetry as one message (lock held)."""
+        if not self.tel_buf:
+            return
+        tel = m.telemetry_batch(self.id, self.tel_buf, self.tel_params)
+        self.tel_buf, self.tel_params = [], None
+        self.tel_pub.put(tel)
+        self.last_tel = tel
 
     def on_world_presence(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -248,6 +264,9 @@ class AgentProcess:
         code = 0
         said = None  # the world_gone_at we have logged about
         while not self.stop.wait(0.1):
+            with self.lock:
+                if self.tel_buf and time.monotonic() - self.tel_since >= TELEMETRY_AGE:
+                    self.flush_telemetry()
             gone = self.world_gone_at
             if gone is not None and said != gone and time.monotonic() - gone >= 0.1:
                 said = gone  # by now the session knows whether it lost its router too
@@ -264,6 +283,8 @@ class AgentProcess:
                 self.log.error("the world is gone for %.1f s: exiting", args.world_timeout)
                 code = 4
                 break
+        with self.lock:
+            self.flush_telemetry()
         if self.end_reason:
             self.log.info("run ended (%s) after %d steps", self.end_reason, self.steps_done)
         if self.rejects.count:

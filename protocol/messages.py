@@ -229,7 +229,11 @@ def telemetry(
 
 
 def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
-    msg = unpack(payload, "telemetry")
+    """Validate one step's telemetry (type ``telemetry``)."""
+    return _check_telemetry(unpack(payload, "telemetry"), key_id)
+
+
+def _check_telemetry(msg: dict[str, Any], key_id: int | None) -> dict[str, Any]:
     i = _int(msg, "id", 0, MAX_AGENTS)
     if key_id is None:
         raise ProtocolError("the key does not end in a canonical agent id")
@@ -242,6 +246,40 @@ def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
     if "params" in msg and type(msg["params"]) is not dict:
         raise ProtocolError("params must be a map")
     return msg
+
+
+MAX_BATCH = 1000  # steps in one telemetry batch
+
+
+def telemetry_batch(i: int, entries: list[dict[str, Any]], params: dict[str, Any] | None) -> bytes:
+    """Several steps of agent i's telemetry in one message: ``entries`` are maps with
+    ``step``, ``nb``, ``d``, ``dhat`` as in :func:`telemetry`."""
+    msg: dict[str, Any] = {"v": VERSION, "type": "telemetry_batch", "id": i, "entries": entries}
+    if params is not None:
+        msg["params"] = params
+    return encode(msg)
+
+
+def decode_telemetry_any(payload: bytes, key_id: int | None) -> list[dict[str, Any]]:
+    """Validate a ``telemetry`` or ``telemetry_batch`` message: one map per step, each with
+    ``id`` (and ``params`` on the first, when the message carries them)."""
+    msg = unpack(payload, ("telemetry", "telemetry_batch"))
+    if msg["type"] == "telemetry":
+        return [_check_telemetry(msg, key_id)]
+    entries = msg.get("entries")
+    if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
+        raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} steps")
+    i = _int(msg, "id", 0, MAX_AGENTS)
+    if "params" in msg and type(msg["params"]) is not dict:
+        raise ProtocolError("params must be a map")
+    out = []
+    for e in entries:
+        if type(e) is not dict:
+            raise ProtocolError("each entry must be a map")
+        out.append(_check_telemetry({**e, "id": i}, key_id))
+    if "params" in msg:
+        out[0]["params"] = msg["params"]
+    return out
 
 
 # -- world state, lifecycle, summary --------------------------------------------------------

@@ -154,9 +154,12 @@ class RecorderProcess:
 
     def on_telemetry(self, sample: zenoh.Sample) -> None:
         try:
-            msg = m.decode_telemetry(sample.payload.to_bytes(), Keys.last_id(sample.key_expr))
-            self._check_step(msg["step"])
-            self._queue("telemetry", msg)
+            key_id = Keys.last_id(sample.key_expr)
+            msgs = m.decode_telemetry_any(sample.payload.to_bytes(), key_id)
+            for msg in msgs:
+                self._check_step(msg["step"])
+            for msg in msgs:
+                self._queue("telemetry", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
 

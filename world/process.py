@@ -408,6 +408,22 @@ class WorldProcess:
             self.admit(k)
             s, _ = w.sense_step()
             ids, x, v, _ = w.arrays()
+            xl, vl = x.tolist(), v.tolist()
+            if args.realtime and (self.suspended or not self.connected()):
+                paused = time.monotonic()  # no router: simulated time stops until it is back
+                if not self.await_link(k):
+                    return "interrupted" if self.stop.is_set() else "router lost"
+                t_start += time.monotonic() - paused
+            epoch = self.link_epoch
+            last = k == cfg.steps
+            if not last:
+                # beacons first: the agents compute while the world does its bookkeeping
+                with self.lock:
+                    self.k = k
+                    self.expect = set(ids)
+                    self.cmds = {}
+                    self.all_in.clear()
+                self.send_beacons(k, ids, xl, vl, s)
             adj = graph(s)
             n_comp = len(components(adj)) if ids else 0
             vmax = float(np.sqrt((v * v).sum(axis=1)).max()) if ids else 0.0
@@ -416,25 +432,12 @@ class WorldProcess:
             self.edges.append(int(adj.sum()) // 2)
             pins = sorted(w.pins)
             stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
-            xl, vl = x.tolist(), v.tolist()
-            if args.realtime and (self.suspended or not self.connected()):
-                paused = time.monotonic()  # no router: simulated time stops until it is back
-                if not self.await_link(k):
-                    return "interrupted" if self.stop.is_set() else "router lost"
-                t_start += time.monotonic() - paused
-            epoch = self.link_epoch
             state_msg = m.state(k, k * ts, ids, xl, vl, pins, stats)
             self.state_pub.put(state_msg)
             if args.trace:
                 self.trace.append((k, ids, x.copy(), v.copy(), pins))
-            if k == cfg.steps:
+            if last:
                 break
-            with self.lock:
-                self.k = k
-                self.expect = set(ids)
-                self.cmds = {}
-                self.all_in.clear()
-            self.send_beacons(k, ids, xl, vl, s)
             if args.realtime:
                 cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(ids))
             else:
