@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
 import threading
 import time
 import uuid
@@ -26,9 +25,8 @@ from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
-    config_from_args,
-    open_session,
-    setup_logging,
+    process_main,
+    serve,
 )
 from world import cli, scenario
 
@@ -235,13 +233,7 @@ class AgentProcess:
         raise SystemExit(0)
 
     def run(self) -> int:
-        args = self.args
-        conf = config_from_args(args)
-        session = open_session(conf, "agent")
-        try:
-            return self._run(session)
-        finally:
-            session.close()
+        return serve(self.args, "agent", self._run)
 
     def _run(self, session: zenoh.Session) -> int:
         args, keys = self.args, self.keys
@@ -303,11 +295,4 @@ class AgentProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    log = setup_logging(f"agent[{args.id}]", args.log_level)
-    try:
-        proc = AgentProcess(args, log)
-    except (ConfigError, ValueError) as e:
-        print(f"agent: {e}", file=sys.stderr)
-        return 2
-    proc.stop.install()
-    return proc.run()
+    return process_main("agent", f"agent[{args.id}]", args, AgentProcess)

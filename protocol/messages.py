@@ -125,6 +125,16 @@ def _bool(msg: dict[str, Any], name: str) -> bool:
     return val
 
 
+def _sender(msg: dict[str, Any], key_id: int | None) -> int:
+    """The message's ``id``, which must be the id its key ends in (None: a key without one)."""
+    i = _int(msg, "id", 0, MAX_AGENTS)
+    if key_id is None:
+        raise ProtocolError("the key does not end in a canonical agent id")
+    if i != key_id:
+        raise ProtocolError(f"id {i} does not match the key's id {key_id}")
+    return i
+
+
 # -- beacon: world -> agent i ---------------------------------------------------------------
 
 
@@ -192,11 +202,7 @@ def command(step: int, i: int, u: list[float]) -> bytes:
 def decode_command(payload: bytes, key_id: int | None, dim: int) -> dict[str, Any]:
     """Validate a command; its id must match the key it came on (``key_id``, None if none)."""
     msg = unpack(payload, "command")
-    i = _int(msg, "id", 0, MAX_AGENTS)
-    if key_id is None:
-        raise ProtocolError("the key does not end in a canonical agent id")
-    if i != key_id:
-        raise ProtocolError(f"id {i} does not match the key's id {key_id}")
+    _sender(msg, key_id)
     _int(msg, "step", 0, MAX_STEP)
     msg["u"] = vector(msg.get("u"), "u", dim)
     return msg
@@ -234,11 +240,7 @@ def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
 
 
 def _check_telemetry(msg: dict[str, Any], key_id: int | None) -> dict[str, Any]:
-    i = _int(msg, "id", 0, MAX_AGENTS)
-    if key_id is None:
-        raise ProtocolError("the key does not end in a canonical agent id")
-    if i != key_id:
-        raise ProtocolError(f"id {i} does not match the key's id {key_id}")
+    _sender(msg, key_id)
     _int(msg, "step", 0, MAX_STEP)
     nb = _ids(msg.get("nb"), "nb")
     msg["d"] = _nums(msg.get("d"), "d", len(nb))

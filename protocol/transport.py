@@ -13,7 +13,9 @@ import argparse
 import json
 import logging
 import signal
+import sys
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -113,6 +115,32 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         return zenoh.open(conf)
     except Exception as e:
         raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
+
+
+def serve(args: argparse.Namespace, what: str, body: Callable[[zenoh.Session], int]) -> int:
+    """Open this process's session, run ``body`` in it, and always close it (a zenoh-python
+    process with callback subscribers hangs at exit otherwise)."""
+    session = open_session(config_from_args(args), what)
+    try:
+        return body(session)
+    finally:
+        session.close()
+
+
+def process_main(what: str, label: str, args: argparse.Namespace, make: Callable[..., Any]) -> int:
+    """The shared main of the world, agent and recorder processes: log as ``label``, build
+    the process object (a refused configuration is one line and exit code 2), stop cleanly on
+    SIGINT and SIGTERM, run it."""
+    from protocol.config import ConfigError
+
+    log = setup_logging(label, args.log_level)
+    try:
+        proc = make(args, log)
+    except (ConfigError, ValueError) as e:
+        print(f"{what}: {e}", file=sys.stderr)
+        return 2
+    proc.stop.install()
+    return proc.run()
 
 
 class Stopper:

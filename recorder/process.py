@@ -13,7 +13,6 @@ import contextlib
 import logging
 import os
 import queue
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,14 +22,12 @@ import numpy as np
 import zenoh
 
 from protocol import messages as m
-from protocol.config import ConfigError
 from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
-    config_from_args,
-    open_session,
-    setup_logging,
+    process_main,
+    serve,
 )
 from world import cli, scenario
 from world.metrics import METRIC_NAMES, settled_time, step_metrics
@@ -291,11 +288,11 @@ class RecorderProcess:
 
     # -- main -----------------------------------------------------------------------------
     def run(self) -> int:
-        session = open_session(config_from_args(self.args), "recorder")
-        try:
-            return self._run(session)
-        finally:
-            session.close()
+        if self.args.nice:
+            # not on the lockstep's critical path: let the world and the agents go first
+            with contextlib.suppress(OSError):
+                os.nice(self.args.nice)
+        return serve(self.args, "recorder", self._run)
 
     def _open_recording(self) -> None:
         self.rec = None
@@ -397,15 +394,4 @@ class RecorderProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    log = setup_logging("recorder", args.log_level)
-    try:
-        proc = RecorderProcess(args, log)
-    except (ConfigError, ValueError) as e:
-        print(f"recorder: {e}", file=sys.stderr)
-        return 2
-    proc.stop.install()
-    if args.nice:
-        # the recorder is not on the lockstep's critical path: let world and agents go first
-        with contextlib.suppress(OSError):
-            os.nice(args.nice)
-    return proc.run()
+    return process_main("recorder", "recorder", args, RecorderProcess)

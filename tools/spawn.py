@@ -405,6 +405,10 @@ class Spawner:
                 if self.stop.is_set() or not self.alive("recorder"):
                     self.got_summary.wait(0.5)
                     break
+            if not self.got_summary.is_set():
+                print(f"spawn: no summary from the recorder; see {self.log_path}", file=sys.stderr)
+                tail(self.log_path)
+                return 1
         reason = (self.end or {}).get("reason")
         return 0 if reason == "done" else 1
 

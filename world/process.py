@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import threading
 import time
 from typing import Any
@@ -18,14 +17,12 @@ import numpy as np
 import zenoh
 
 from protocol import messages as m
-from protocol.config import ConfigError
 from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
-    config_from_args,
-    open_session,
-    setup_logging,
+    process_main,
+    serve,
 )
 from world import cli, scenario
 from world.metrics import settled_time
@@ -292,16 +289,12 @@ class WorldProcess:
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> int:
-        session = open_session(config_from_args(self.args), "world")
-        try:
-            return self._run(session)
-        finally:
-            session.close()
+        return serve(self.args, "world", self._run)
 
     def _run(self, session: zenoh.Session) -> int:
         keys, args = self.keys, self.args
         self.state_pub = session.declare_publisher(keys.state)
-        self.life_pub = session.declare_publisher(keys.lifecycle_all.replace("*", "start"))
+        self.life_pub = session.declare_publisher(keys.start)
         self.end_pub = session.declare_publisher(keys.end)
         self.beacon_pub: dict[int, zenoh.Publisher] = {}
         live = session.liveliness()
@@ -615,11 +608,4 @@ class WorldProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    log = setup_logging("world", args.log_level)
-    try:
-        proc = WorldProcess(args, log)
-    except (ConfigError, ValueError) as e:
-        print(f"world: {e}", file=sys.stderr)
-        return 2
-    proc.stop.install()
-    return proc.run()
+    return process_main("world", "world", args, WorldProcess)
