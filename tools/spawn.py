@@ -164,6 +164,9 @@ def table(s: dict[str, Any]) -> str:
         ("left", "agents lost", ""),
         ("age_median_steps", "command age median", " steps"),
         ("age_p99_steps", "command age p99", " steps"),
+        ("steps_missing", "recorder: states missing", ""),
+        ("telemetry_missing", "recorder: telemetry missing", ""),
+        ("recorder_dropped", "recorder: messages dropped", ""),
     ):
         if s.get(key) not in (None, []):
             val = s[key]
@@ -340,9 +343,17 @@ class Spawner:
         s = dict(self.end.get("stats", {}))
         s.update(run=self.run_id, scenario=cfg.name, agents=cfg.n)
         if self.summary is not None:
-            for key in ("violations", "settled", "edges", "components"):
+            for key in (
+                "violations",
+                "settled",
+                "edges",
+                "components",
+                "steps_missing",
+                "telemetry_missing",
+            ):
                 if key in self.summary:
                     s[key] = self.summary[key]
+            s["recorder_dropped"] = self.summary.get("dropped")
         else:
             s["violations"] = None
         print(table(s))
