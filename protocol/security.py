@@ -345,6 +345,17 @@ def router_settings(
     return out
 
 
+# a router's network settings, as protocol.transport.make_config gives them (with listen)
+ROUTER_NETWORK: dict[str, Any] = {
+    "mode": "router",
+    "scouting/multicast/enabled": False,
+    "scouting/gossip/enabled": False,
+    "transport/shared_memory/enabled": False,
+    "transport/unicast/max_sessions": 10000,
+    "transport/unicast/max_links": 4,
+}
+
+
 def nest(settings: dict[str, Any]) -> dict[str, Any]:
     """``{"a/b": v}`` -> ``{"a": {"b": v}}``: a config file's shape."""
     out: dict[str, Any] = {}
@@ -404,8 +415,14 @@ def init(
     auto_agents: bool = False,
     acl_by_cert: bool = False,
     router_hosts: list[str] | None = None,
+    listen: list[str] | None = None,
 ) -> Secure:
-    """Write every credential, the ACL and the Zenoh config files of a run into ``out``."""
+    """Write every credential, the ACL and the Zenoh config files of a run into ``out``.
+
+    ``listen``: also make ``router.json5`` a whole router config (router mode, these
+    endpoints, scouting and shared memory off, as :func:`protocol.transport.make_config`
+    sets them), for a router that takes one file, such as the official ``zenohd`` image.
+    """
     if n < 0:
         raise ValueError("n must be >= 0")
     out = Path(out).resolve()
@@ -422,6 +439,8 @@ def init(
     acl_conf = acl(run_id, n, auto_agents, by_cert=acl_by_cert)
     (out / ACL_FILE).write_text(json.dumps({"access_control": acl_conf}, indent=1) + "\n")
     router = router_settings(out / USERS_FILE, acl_conf, certs)
+    if listen:
+        router = {**ROUTER_NETWORK, "listen/endpoints": list(listen), **router}
     _write_private(out / ROUTER_FILE, json.dumps(nest(router), indent=1) + "\n")
     for u in users:
         _write_private(out / f"{u}.json5", json.dumps(nest(client_settings(u, pw[u], certs))))
@@ -565,6 +584,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     hosts_help = "with --tls: a host name or address the router's certificate is valid for"
     pi.add_argument("--router-host", action="append", default=[], help=hosts_help)
+    pi.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="make router.json5 a whole router config listening here (for zenohd)",
+    )
     pc = sub.add_parser("certs", help="only a throwaway CA and per-process certificates")
     pc.add_argument("dir", type=Path)
     pc.add_argument("--agents", type=int, required=True, help="agent-0 .. agent-<N-1>")
@@ -589,6 +615,7 @@ def main(argv: list[str] | None = None) -> int:
         args.auto_agents,
         args.acl_by_cert,
         router_hosts=args.router_host,
+        listen=args.listen,
     )
     print(f"secure material of run {args.run_id} in {s.dir} (router config {s.router})")
     return 0

@@ -257,6 +257,19 @@ def test_acl_and_configs_load_in_zenoh(tmp_path: Path) -> None:
         assert json.loads(c.get_json("transport/auth/usrpwd/user")) == user
 
 
+def test_router_config_with_listen_is_a_whole_router_config(tmp_path: Path) -> None:
+    """init --listen writes a router.json5 that a one-file router (zenohd) can run on."""
+    import zenoh
+
+    sec = security.init(tmp_path, "r", 2, listen=["tcp/0.0.0.0:7447"])
+    conf = zenoh.Config.from_file(str(sec.router))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("access_control"))["default_permission"] == "deny"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")).endswith("users.txt")
+
+
 def test_denial_log_reports_attempts_not_cache_evaluations() -> None:
     records: list[str] = []
 
