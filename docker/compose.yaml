@@ -1,8 +1,14 @@
 # A whole run in containers: a Zenoh router (the official image), the world, the recorder and
 # 7 agents, each its own container, the heterogeneous scenario end to end:
 #
-#   mkdir -p runs && docker compose -f docker/compose.yaml up --build
+#   mkdir -p runs docker/secure && docker compose -f docker/compose.yaml up --build
 #   docker compose -f docker/compose.yaml up --scale agent=7      # the same, explicitly
+#
+# Secure by default: the `secrets` service first writes fresh credentials, the run's access
+# control list and one Zenoh config per process into docker/secure/ (python -m
+# protocol.security init); the router authenticates every process and applies the ACL, and
+# every process logs in with its own file (--zenoh-config /secure/<user>.json5).  Replicated
+# agents (--id auto) share the user `agent`.  See the README's Security section.
 #
 # The world waits for AGENTS agents (--expect) and for the recorder (--wait-recorder), runs
 # the scenario in lockstep and exits; the agents and the recorder exit after it, the recording
@@ -13,8 +19,9 @@
 # file.
 #
 # Variables (environment or docker/.env): RUN_ID (compose), SEED (0), AGENTS (7: also pass
-# --scale agent=$AGENTS), FLOCK_UID/FLOCK_GID (10001: the recorder's user; set them to
-# `id -u`/`id -g` so it can write to a runs/ folder you own), ZENOH_VERSION (the router image
+# --scale agent=$AGENTS), FLOCK_UID/FLOCK_GID (10001: the user of every project process; set
+# them to `id -u`/`id -g` so they can write to the runs/ and docker/secure/ folders you
+# own, and read their credentials there), ZENOH_VERSION (the router image
 # tag: keep it the Zenoh version of the eclipse-zenoh package the image installs).
 
 name: disagree
@@ -25,6 +32,9 @@ x-process: &process
     context: ..
     dockerfile: docker/Dockerfile
   init: true # tini as PID 1 forwards SIGTERM to the process and reaps it
+  user: "${FLOCK_UID:-10001}:${FLOCK_GID:-10001}"
+  volumes:
+    - ./secure:/secure:ro # this process's credentials, written by the secrets service
   restart: "no"
   stop_signal: SIGTERM
   stop_grace_period: 15s
@@ -44,11 +54,35 @@ x-process: &process
     start_period: 5s
 
 services:
+  secrets:
+    <<: *process
+    command:
+      - python
+      - -m
+      - protocol.security
+      - init
+      - /secure
+      - --run-id
+      - ${RUN_ID:-compose}
+      - --n
+      - ${AGENTS:-7}
+      - --auto-agents
+      - --listen
+      - tcp/0.0.0.0:7447
+    volumes:
+      - ./secure:/secure
+    healthcheck:
+      disable: true
+
   router:
     image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
-    command: ["-c", "/etc/zenoh/zenoh-router.json5"]
+    # router.json5: the settings of docker/zenoh-router.json5, the users and the run's ACL
+    command: ["-c", "/secure/router.json5"]
     volumes:
-      - ./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
+      - ./secure:/secure:ro
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
     ports:
       - "7447:7447" # agents on other hosts join with --connect tcp/THIS_HOST:7447
     restart: "no"
@@ -71,15 +105,17 @@ services:
       - ${RUN_ID:-compose}
       - --connect
       - tcp/router:7447
+      - --zenoh-config
+      - /secure/recorder.json5
       - --record-dir
       - /runs
       - --n
       - ${AGENTS:-7}
       - --seed
       - ${SEED:-0}
-    user: "${FLOCK_UID:-10001}:${FLOCK_GID:-10001}"
     volumes:
       - ../runs:/runs
+      - ./secure:/secure:ro
     stop_grace_period: 60s # let it write the last steps and close the file
     depends_on:
       router:
@@ -97,6 +133,8 @@ services:
       - auto
       - --connect
       - tcp/router:7447
+      - --zenoh-config
+      - /secure/agent.json5
       - --n
       - ${AGENTS:-7}
       - --seed
@@ -117,6 +155,8 @@ services:
       - ${RUN_ID:-compose}
       - --connect
       - tcp/router:7447
+      - --zenoh-config
+      - /secure/world.json5
       - --expect
       - ${AGENTS:-7}
       - --wait-recorder

@@ -35,10 +35,26 @@ N = 7
 
 # Service keys of the Compose specification this file may use (a typo fails the test).
 SERVICE_KEYS = {
-    "image", "build", "command", "entrypoint", "environment", "volumes", "ports", "user",
-    "init", "restart", "stop_signal", "stop_grace_period", "healthcheck", "depends_on",
-    "deploy", "working_dir", "networks", "labels", "attach",
-}  # fmt: skip
+    "image",
+    "build",
+    "command",
+    "entrypoint",
+    "environment",
+    "volumes",
+    "ports",
+    "user",
+    "init",
+    "restart",
+    "stop_signal",
+    "stop_grace_period",
+    "healthcheck",
+    "depends_on",
+    "deploy",
+    "working_dir",
+    "networks",
+    "labels",
+    "attach",
+}
 HEALTH_KEYS = {"test", "interval", "timeout", "retries", "start_period", "disable"}
 
 
@@ -95,6 +111,7 @@ PARSERS = {
     "agent": lambda argv: __import__("agent.process", fromlist=["x"]).parse_args(argv),
     "recorder": lambda argv: __import__("recorder.process", fromlist=["x"]).parse_args(argv),
 }
+SECURE = "/secure"  # where every project service finds the run's credentials
 
 
 def module_of(cmd: list[str]) -> tuple[str, list[str]]:
@@ -171,7 +188,7 @@ def ignored(path: str) -> bool:
 # -- compose.yaml -----------------------------------------------------------------------------
 def test_compose_has_the_services_and_only_known_keys(compose: dict[str, Any]) -> None:
     svcs = services(compose)
-    assert set(svcs) == {"router", "world", "recorder", "agent"}
+    assert set(svcs) == {"secrets", "router", "world", "recorder", "agent"}
     for name, svc in svcs.items():
         assert set(svc) <= SERVICE_KEYS, f"{name}: unknown keys {set(svc) - SERVICE_KEYS}"
         assert set(svc["healthcheck"]) <= HEALTH_KEYS, name
@@ -219,12 +236,51 @@ def test_router_service_uses_the_official_image_and_the_mounted_config(
     assert router["image"].startswith("eclipse/zenoh:")
     cmd = [str(a) for a in router["command"]]
     assert cmd[0] == "-c"  # the image's entrypoint runs `zenohd "$@"`
-    mounts = {dst: (src, mode) for src, dst, mode in bind_mounts(router)}
-    assert cmd[1] in mounts, "the router's config file is not mounted"
-    src, mode = mounts[cmd[1]]
-    assert src == DOCKER / "zenoh-router.json5" and src.is_file()
-    assert mode == "ro"
+    # its config is the one the secrets service writes: the settings of zenoh-router.json5,
+    # the users and the run's ACL (see test_secrets_service_writes_the_runs_credentials)
+    assert cmd[1] == f"{SECURE}/router.json5"
+    assert (DOCKER / "secure", SECURE, "ro") in bind_mounts(router)
+    dep = router["depends_on"]["secrets"]["condition"]
+    assert dep == "service_completed_successfully"
     assert "7447" in " ".join(router["healthcheck"]["test"])
+
+
+def test_secrets_service_writes_the_runs_credentials(
+    compose: dict[str, Any], tmp_path: Path
+) -> None:
+    """The secrets service's command, run here, writes what the router and every process
+    mount: a router config with the settings of docker/zenoh-router.json5, users and the ACL
+    of the same run id and agent count as the processes."""
+    import zenoh
+
+    from protocol import security
+
+    svcs = services(compose)
+    sec = svcs["secrets"]
+    assert (DOCKER / "secure", SECURE, "rw") in bind_mounts(sec)
+    assert sec["restart"] == "no" and sec["healthcheck"] == {"disable": True}
+    mod, argv = module_of([str(a) for a in sec["command"]])
+    assert mod == "protocol.security"
+    argv = [str(tmp_path) if a == SECURE else a for a in argv]
+    assert security.main(argv) == 0
+    conf = zenoh.Config.from_file(str(tmp_path / "router.json5"))
+    base = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
+    for key in (
+        "mode",
+        "listen/endpoints",
+        "scouting/multicast/enabled",
+        "scouting/gossip/enabled",
+        "transport/shared_memory/enabled",
+    ):
+        assert conf.get_json(key) == base.get_json(key), key
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    world = parsed(svcs["world"])[1]
+    keys = {k for r in acl["rules"] for k in r["key_exprs"]}
+    assert f"flock/{world.run_id}/beacon/*" in keys
+    users = [ln.split(":")[0] for ln in (tmp_path / "users.txt").read_text().splitlines()]
+    assert {"world", "recorder", "agent"} <= set(users)
+    assert f"agent-{world.n - 1}" in users and f"agent-{world.n}" not in users
 
 
 def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
@@ -263,7 +319,10 @@ def test_every_command_is_a_valid_invocation_of_one_run(compose: dict[str, Any])
         mod, a = parsed(svcs[name])
         assert mod == name
         assert a.connect == [ROUTER_ENDPOINT], name
-        assert a.zenoh_config is None or (DOCKER / a.zenoh_config).exists()
+        # secure by default: each logs in with its own credentials from the secrets volume
+        user = "agent" if name == "agent" else name
+        assert a.zenoh_config == f"{SECURE}/{user}.json5", name
+        assert (DOCKER / "secure", SECURE, "ro") in bind_mounts(svcs[name]), name
         args[name] = a
     assert len({a.run_id for a in args.values()}) == 1
     assert args["agent"].id == "auto"
@@ -301,6 +360,8 @@ def test_stop_and_health(compose: dict[str, Any]) -> None:
     for name, svc in svcs.items():
         assert svc["stop_signal"] == "SIGTERM", name
         assert seconds(svc["stop_grace_period"]) >= 5, name
+        if name == "secrets":
+            continue  # a one-shot step before the router (tested on its own)
         assert svc["healthcheck"]["test"][0] in ("CMD", "CMD-SHELL"), name
         if name != "router":
             assert svc["init"] is True, name  # signals reach the process, zombies are reaped
@@ -396,10 +457,17 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
     started with the mounted config file (through the project's router: no zenohd here)."""
     svcs = services(compose)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    secure = tmp_path / "secure"
+
+    def swap(a: str) -> str:
+        return str(secure) + a[len(SECURE) :] if a.startswith(SECURE) else a
+
+    init = procs.start("secrets", [swap(str(a)) for a in svcs["secrets"]["command"][1:]])
+    assert init.wait(60) == 0, init.text()
+    router_conf = swap(str(svcs["router"]["command"][1]))
     router = procs.start(
         "router",
-        ["-m", "protocol.router", "--zenoh-config", str(DOCKER / "zenoh-router.json5")]
-        + ["--listen", endpoint],
+        ["-m", "protocol.router", "--zenoh-config", router_conf, "--listen", endpoint],
     )
     wait_for(lambda: "router ready" in router.text() or not router.running(), 30, "router")
     assert router.running(), router.text()
@@ -411,7 +479,7 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
         vols = {dst: src for src, dst, _ in bind_mounts(svc)}
         out = []
         for a in cmd[1:]:  # without "python": Procs runs this interpreter
-            a = endpoint if a == ROUTER_ENDPOINT else a
+            a = endpoint if a == ROUTER_ENDPOINT else swap(a)
             out.append(str(runs) if a in vols and vols[a] == ROOT / "runs" else a)
         return [*out, "--steps", "300"]
 
@@ -431,5 +499,13 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
     assert rrd.is_file() and rrd.stat().st_size > 0, rec.text()
     ids = sorted(int(m) for a in agents for m in re.findall(r"as agent (\d+)", a.text()))
     assert ids == list(range(N))  # --id auto gave each replica its own id
+    # and the router really is the secure one: a client without credentials gets no session
+    import zenoh
+
+    from protocol.transport import make_config
+
+    anon = make_config("client", connect=[endpoint], extra={"connect/timeout_ms": 2000})
+    with pytest.raises(Exception):  # noqa: B017 (zenoh raises its own ZError)
+        zenoh.open(anon).close()
     router.popen.send_signal(signal.SIGTERM)
     assert router.wait(10) == 0
