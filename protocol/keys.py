@@ -5,7 +5,8 @@
 | ``flock/<run>/beacon/<id>`` | world | agent ``id`` (and the recorder, to count them) |
 | ``flock/<run>/command/<id>`` | agent ``id`` | world, recorder |
 | ``flock/<run>/telemetry/<id>`` | agent ``id`` | recorder (never an agent) |
-| ``flock/<run>/state`` | world | recorder, spawn |
+| ``flock/<run>/state`` | world | recorder (the true state: positions, velocities) |
+| ``flock/<run>/progress`` | world | spawn (step and graph statistics, ~10 Hz) |
 | ``flock/<run>/lifecycle/start`` | world | recorder |
 | ``flock/<run>/lifecycle/end`` | world | recorder, spawn |
 | ``flock/<run>/summary`` | recorder | spawn |
@@ -37,6 +38,7 @@ class Keys:
         self.run_id = check_run_id(run_id)
         self.root = f"{PREFIX}/{run_id}"
         self.state = f"{self.root}/state"
+        self.progress = f"{self.root}/progress"
         self.start = f"{self.root}/lifecycle/start"
         self.end = f"{self.root}/lifecycle/end"
         self.lifecycle_all = f"{self.root}/lifecycle/*"

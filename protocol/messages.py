@@ -327,6 +327,21 @@ def decode_state(payload: bytes, dim: int) -> dict[str, Any]:
     return msg
 
 
+def progress(step: int, t: float, stats: dict[str, Any]) -> bytes:
+    """How far the run is, for a progress display: no positions, so the ACL can give it to
+    processes that may not see the world's state."""
+    return encode({"v": VERSION, "type": "progress", "step": step, "t": t, "stats": stats})
+
+
+def decode_progress(payload: bytes) -> dict[str, Any]:
+    msg = unpack(payload, "progress")
+    _int(msg, "step", 0, MAX_STEP)
+    _num(msg.get("t"), "t")
+    if type(msg.get("stats")) is not dict:
+        raise ProtocolError("stats must be a map")
+    return msg
+
+
 def lifecycle(kind: str, **fields: Any) -> bytes:
     """``start`` (with ``config``, ``mode``) or ``end`` (with ``step``, ``reason``, ``stats``)."""
     return encode({"v": VERSION, "type": kind, **fields})

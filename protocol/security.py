@@ -27,11 +27,12 @@ Rules, with ``i`` an agent and every key under ``flock/<run>/``:
 
 * agent ``i``: put ``command/i`` and ``telemetry/i``; subscribe ``beacon/i``; liveliness
   token ``presence/agent/i``; query ``join``;
-* world: put ``beacon/*``, ``state``, ``lifecycle/*``; subscribe ``command/*``; queryable
-  and replies on ``join``; token ``presence/world``;
+* world: put ``beacon/*``, ``state``, ``progress``, ``lifecycle/*``; subscribe
+  ``command/*``; queryable and replies on ``join``; token ``presence/world``;
 * recorder: put ``summary``; subscribe ``state``, ``telemetry/*``, ``lifecycle/*``,
   ``beacon/*``, ``command/*``; token ``presence/recorder``;
-* spawn: subscribe ``state``, ``lifecycle/*``, ``summary``;
+* spawn: subscribe ``progress``, ``lifecycle/*``, ``summary`` (not ``state``: only the
+  recorder sees positions);
 
 plus liveliness subscriptions: agents on ``presence/world``, the world on
 ``presence/agent/*`` and ``presence/recorder``, the recorder on ``presence/world``.  Each
@@ -115,7 +116,7 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
     ing, egr = "ingress", "egress"
     if user == WORLD:
         return [
-            _Grant(["put"], [beacon_all, k.state, k.lifecycle_all], ing),
+            _Grant(["put"], [beacon_all, k.state, k.progress, k.lifecycle_all], ing),
             _Grant(["declare_subscriber"], [k.command_all], ing),
             _Grant(["declare_queryable"], [k.join], ing),
             _Grant(["reply"], [k.join], ing),
@@ -140,7 +141,7 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
             _Grant(["liveliness_token"], [k.world_presence], egr),
         ]
     if user == SPAWN:
-        subs = [k.state, k.lifecycle_all, k.summary]
+        subs = [k.progress, k.lifecycle_all, k.summary]
         return [_Grant(["declare_subscriber"], subs, ing), _Grant(["put"], subs, egr)]
     if user == AUTO_AGENT:
         return _agent_grants(keys, "*")

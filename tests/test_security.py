@@ -34,7 +34,7 @@ HOSTILE = "agent-7"  # a valid user of the run (id 7 would be a late joiner), no
 
 
 class SecureWatch:
-    """A Zenoh client in the test process, authenticated as ``spawn``: state and end."""
+    """A Zenoh client in the test process, authenticated as ``spawn``: progress and end."""
 
     def __init__(self, endpoint: str, run_id: str, config_file: Path | None) -> None:
         import zenoh
@@ -51,12 +51,12 @@ class SecureWatch:
         )
         self.session = zenoh.open(conf)
         self._subs = [
-            self.session.declare_subscriber(keys.state, self._state),
+            self.session.declare_subscriber(keys.progress, self._progress),
             self.session.declare_subscriber(keys.end, self._end),
         ]
 
-    def _state(self, sample: Any) -> None:
-        self.step = max(self.step, self.m.decode_state(sample.payload.to_bytes(), 2)["step"])
+    def _progress(self, sample: Any) -> None:
+        self.step = max(self.step, self.m.decode_progress(sample.payload.to_bytes())["step"])
 
     def _end(self, sample: Any) -> None:
         self.end = self.m.decode_lifecycle(sample.payload.to_bytes())

@@ -333,7 +333,7 @@ class Spawner:
         conf = make_config("client", connect=[endpoint], config_file=own)
         with zenoh.open(conf) as session:
             subs = [  # noqa: F841  (declarations live while referenced)
-                session.declare_subscriber(self.keys.state, self.on_state),
+                session.declare_subscriber(self.keys.progress, self.on_progress),
                 session.declare_subscriber(self.keys.end, self.on_end),
                 session.declare_subscriber(self.keys.summary, self.on_summary),
             ]
@@ -362,9 +362,9 @@ class Spawner:
         return code
 
     # -- supervision ---------------------------------------------------------------------
-    def on_state(self, sample: Any) -> None:
+    def on_progress(self, sample: Any) -> None:
         with contextlib.suppress(m.ProtocolError):
-            self.state = m.decode_state(sample.payload.to_bytes(), self.config.dim)
+            self.state = m.decode_progress(sample.payload.to_bytes())
 
     def on_end(self, sample: Any) -> None:
         with contextlib.suppress(m.ProtocolError):

@@ -28,6 +28,7 @@ from world import cli, scenario
 from world.metrics import settled_time
 from world.physics import World, components, graph, neighbours
 
+PROGRESS_EVERY = 0.1  # s between two progress messages (spawn's progress bar)
 JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id after this
 MAX_PENDING = 1000  # joins waiting for their token at once; more are refused (a join flood)
 LINK_GRACE = 3.0  # s: after the router is back, how long tokens lost with it have to return
@@ -294,6 +295,8 @@ class WorldProcess:
     def _run(self, session: zenoh.Session) -> int:
         keys, args = self.keys, self.args
         self.state_pub = session.declare_publisher(keys.state)
+        self.progress_pub = session.declare_publisher(keys.progress)
+        self.progress_at = 0.0
         self.life_pub = session.declare_publisher(keys.start)
         self.end_pub = session.declare_publisher(keys.end)
         self.beacon_pub: dict[int, zenoh.Publisher] = {}
@@ -427,6 +430,10 @@ class WorldProcess:
             stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
             state_msg = m.state(k, k * ts, ids, xl, vl, pins, stats)
             self.state_pub.put(state_msg)
+            now = time.monotonic()
+            if last or now - self.progress_at >= PROGRESS_EVERY:
+                self.progress_at = now
+                self.progress_pub.put(m.progress(k, k * ts, stats))
             if args.trace:
                 self.trace.append((k, ids, x.copy(), v.copy(), pins))
             if last:
