@@ -106,7 +106,6 @@ class AgentProcess:
         self.last_step = -1
         self.steps_done = 0
         self.end_reason = ""
-        self.world_alive = threading.Event()
         self.world_gone_at: float | None = None
         self.lock = threading.Lock()
         self.base = (0, time.monotonic())  # (a step known real, when): bounds a beacon's step
@@ -190,10 +189,8 @@ class AgentProcess:
 
     def on_world_presence(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
-            self.world_alive.set()
             self.world_gone_at = None
         else:
-            self.world_alive.clear()
             self.world_gone_at = time.monotonic()  # the main loop says why, and gives up
 
     # -- main -----------------------------------------------------------------------------
