@@ -168,6 +168,14 @@ def test_malformed_and_wrong_version_messages_are_refused(procs: Procs, router: 
     assert np.array_equal(np.load(trace)["x"], run(cfg).x)
 
 
+def run_spawn(tmp_path: Path, *flags: str, timeout: float) -> subprocess.CompletedProcess:
+    """``tools/spawn.py FLAGS`` run to its end, recording into ``tmp_path``; output captured."""
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), *flags, "--record-dir", str(tmp_path)]
+    return subprocess.run(
+        cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=timeout
+    )
+
+
 def descendants(pid: int) -> set[int]:
     """All descendants of pid, from /proc."""
     out: set[int] = set()
@@ -242,19 +250,7 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
-    cmd = [
-        sys.executable,
-        str(ROOT / "tools" / "spawn.py"),
-        "--n",
-        "7",
-        "--steps",
-        "300",
-        "--run-id",
-        "whole",
-        "--record-dir",
-        str(tmp_path),
-    ]
-    out = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=180)
+    out = run_spawn(tmp_path, "--n", "7", "--steps", "300", "--run-id", "whole", timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr
     for label in ("settled time", "edges", "components", "violations", "wall time"):
         assert label in out.stdout
@@ -264,9 +260,8 @@ def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
 
 def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path) -> None:
     steps = 150  # 3 s of simulated time at ts = 0.02 s
-    cmd = [
-        sys.executable,
-        str(ROOT / "tools" / "spawn.py"),
+    out = run_spawn(
+        tmp_path,
         "--n",
         "7",
         "--steps",
@@ -275,10 +270,8 @@ def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path
         "--no-record",
         "--run-id",
         "rt",
-        "--record-dir",
-        str(tmp_path),
-    ]
-    out = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120)
+        timeout=120,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     # the table is "label  value" lines: label and value two or more spaces apart
     pairs = [re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in out.stdout.splitlines()]
