@@ -218,7 +218,7 @@ class Adversary(Agent):
         """s(t), the desired separation this adversary keeps to every neighbour at time t."""
         return self.behaviour.at(t, self.seed, self.id)
 
-    def step(self, obs: Observation) -> np.ndarray:
+    def step(self, obs: Observation) -> list[float]:
         """Command u_i of model step 6 with d_ij = s(k ts); filter only, no negotiation."""
         s = self._sep = self.separation(obs.step * self.ts)
         for j in obs.ids:

@@ -137,7 +137,7 @@ class Agent:
         self._x_r = [float(c) for c in p.x_r]
         self._v_r = [float(c) for c in p.v_r]
 
-    def step(self, obs: Observation) -> np.ndarray:
+    def step(self, obs: Observation) -> list[float]:
         """Command u_i for this observation (model step 6), then negotiation (model step 7).
 
         u_i = sum_j [cohesion1(d_ij, D) (x_i - x_j) + k_a rho_h(sigma(D)/sigma(r_i)) (v_j - v_i)]
@@ -156,7 +156,7 @@ class Agent:
             x_r, v_r = self._x_r, self._v_r
             for c in range(dim):
                 u[c] = u[c] - (p.k_nx * (x[c] - x_r[c]) + p.k_nv * (v[c] - v_r[c]))
-        return np.array(u)
+        return u  # Python floats: the wire's form, and no numpy call on the agent's hot path
 
     def interaction(
         self,

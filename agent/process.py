@@ -33,6 +33,9 @@ from world import cli, scenario
 PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many steps
 TELEMETRY_BATCH = 10  # steps of telemetry sent together (one message, not one per step) ...
 TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
+# the main thread wakes this often when nothing happens (the world's presence and a stop wake
+# it at once): each wake costs CPU in every agent process, so not every 0.1 s
+IDLE_WAKE = 1.0
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -99,6 +102,8 @@ class AgentProcess:
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.stop = Stopper()
+        self.wake = threading.Event()  # the main loop's: a stop, or the world came or went
+        self.stop.also(self.wake)
         self.rejects = m.RejectLog(log)
         self.law: Any = None
         self.joined = False  # no command is sent before the world accepts our join
@@ -111,7 +116,8 @@ class AgentProcess:
         self.base = (0, time.monotonic())  # (a step known real, when): bounds a beacon's step
         self.last_cmd: bytes | None = None  # the last command sent
         self.last_tel: bytes | None = None  # the last telemetry message sent
-        self.tel_buf: list[dict[str, Any]] = []  # telemetry not sent yet, oldest first
+        # telemetry not sent yet, oldest first: (step, d_ij copy, dhat_ji copy)
+        self.tel_buf: list[tuple[int, dict[int, float], dict[int, float]]] = []
         self.tel_params: dict[str, Any] | None = None
         self.tel_since = 0.0  # when the oldest buffered entry was made
         self.session: zenoh.Session | None = None
@@ -160,21 +166,19 @@ class AgentProcess:
                 self.rejects.reject(str(sample.key_expr), f"the law failed on it: {e!r}")
                 return
             self.last_step = k
-            self.base = (k, time.monotonic())
-            cmd = m.command(k, self.id, u.tolist())
+            now = time.monotonic()
+            self.base = (k, now)
+            cmd = m.command(k, self.id, u)
             self.cmd_pub.put(cmd)
             self.last_cmd = cmd
             # then, off the world's critical path, the memory at the start of step k + 1
-            ids = sorted(self.law.d)
+            # (copies now, the message's maps at the flush: less code run per step)
             if self.steps_done % PARAMS_EVERY == 0:
                 self.tel_params = self.law.params.to_dict()
             if not self.tel_buf:
-                self.tel_since = time.monotonic()
-            d, dhat = self.law.d, self.law.dhat
-            self.tel_buf.append(
-                {"step": k + 1, "nb": ids, "d": [d[j] for j in ids], "dhat": [dhat[j] for j in ids]}
-            )
-            if len(self.tel_buf) >= TELEMETRY_BATCH:
+                self.tel_since = now
+            self.tel_buf.append((k + 1, self.law.d.copy(), self.law.dhat.copy()))
+            if len(self.tel_buf) >= TELEMETRY_BATCH or now - self.tel_since >= TELEMETRY_AGE:
                 self.flush_telemetry()
             self.steps_done += 1
 
@@ -182,7 +186,13 @@ class AgentProcess:
         """Send the buffered telemetry as one message (lock held)."""
         if not self.tel_buf:
             return
-        tel = m.telemetry_batch(self.id, self.tel_buf, self.tel_params)
+        entries = []
+        for step, d, dhat in self.tel_buf:
+            ids = sorted(d)
+            entries.append(
+                {"step": step, "nb": ids, "d": [d[j] for j in ids], "dhat": [dhat[j] for j in ids]}
+            )
+        tel = m.telemetry_batch(self.id, entries, self.tel_params)
         self.tel_buf, self.tel_params = [], None
         self.tel_pub.put(tel)
         self.last_tel = tel
@@ -192,6 +202,7 @@ class AgentProcess:
             self.world_gone_at = None
         else:
             self.world_gone_at = time.monotonic()  # the main loop says why, and gives up
+        self.wake.set()
 
     # -- main -----------------------------------------------------------------------------
     def join(self, session: zenoh.Session) -> int:
@@ -252,7 +263,12 @@ class AgentProcess:
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
         code = 0
         said = None  # the world_gone_at we have logged about
-        while not self.stop.wait(0.1):
+        while True:
+            # steps flush their own telemetry; this loop only catches what a stall leaves
+            self.wake.wait(IDLE_WAKE if self.world_gone_at is None and said is None else 0.1)
+            self.wake.clear()
+            if self.stop.is_set():
+                break
             with self.lock:
                 if self.tel_buf and time.monotonic() - self.tel_since >= TELEMETRY_AGE:
                     self.flush_telemetry()

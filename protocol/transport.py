@@ -149,6 +149,11 @@ class Stopper:
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signal: int | None = None
+        self._also: list[threading.Event] = []
+
+    def also(self, event: threading.Event) -> None:
+        """Set ``event`` too whenever this stops (for a loop that waits on other things)."""
+        self._also.append(event)
 
     def install(self) -> Stopper:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -157,10 +162,12 @@ class Stopper:
 
     def _handle(self, signum: int, _frame: Any) -> None:
         self.signal = signum
-        self.event.set()
+        self.set()
 
     def set(self) -> None:
         self.event.set()
+        for e in self._also:
+            e.set()
 
     def is_set(self) -> bool:
         return self.event.is_set()

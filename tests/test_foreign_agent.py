@@ -171,7 +171,7 @@ def test_the_worked_example_of_the_doc_is_what_the_code_sends() -> None:
     assert beacon_hex == m.beacon(3, 1, x, v, True, [0], xs, vs)
     law = Agent(1, AgentParams(), 0.02)
     u = law.step(Observation(3, np.array(x), np.array(v), True, [0], np.array(xs), np.array(vs)))
-    assert command_hex == m.command(3, 1, u.tolist())
+    assert command_hex == m.command(3, 1, u)
     assert law.d == {0: 10.0} and law.dhat == {0: 10.0}
     join_block = blocks[2]
     rows = [line.split("  ")[0] for line in join_block.strip().splitlines() if line.strip()]

@@ -265,7 +265,7 @@ def test_command_in_three_dimensions() -> None:
     agent = Agent(0, p, TS)
     o = obs((0.0, 0.0, 0.0), {1: ((3.0, 4.0, 5.0), (0.0, 0.0, 1.0))}, v=(0.0, 0.0, 0.0))
     u = agent.step(o)
-    assert u.shape == (3,)
+    assert len(u) == 3
     want = expected_command(p, o.x, o.v, [p.d0], o.xs, o.vs, pinned=False)
     np.testing.assert_allclose(u, want, rtol=1e-12)
 
