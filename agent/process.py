@@ -25,6 +25,7 @@ from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
+    lean_runtime,
     process_main,
     serve,
 )
@@ -308,4 +309,5 @@ class AgentProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    lean_runtime()
     return process_main("agent", f"agent[{args.id}]", args, AgentProcess)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -115,6 +116,18 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         return zenoh.open(conf)
     except Exception as e:
         raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
+
+
+# Zenoh's runtimes for a process that handles one message in and one out per step (an agent):
+# one thread each for receiving, sending and the application side, where the default two
+# receiving threads wake each other for every message.  Measured: about 6 % more lockstep
+# steps per second with 100 agent processes on 2 cores.  A ZENOH_RUNTIME set by the user wins.
+LEAN_RUNTIME = "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1))"
+
+
+def lean_runtime() -> None:
+    """Use :data:`LEAN_RUNTIME` unless ZENOH_RUNTIME is set; call before the first session."""
+    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
 def serve(args: argparse.Namespace, what: str, body: Callable[[zenoh.Session], int]) -> int:
