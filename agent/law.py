@@ -24,7 +24,22 @@ def norm(v: np.ndarray) -> np.ndarray:
 
     sqrt of the squares summed in component order (so a Python loop gives the same bits).
     """
-    return np.sqrt(np.sum(v * v, axis=-1))
+    v = np.asarray(v)
+    q = v[..., 0] * v[..., 0]
+    for c in range(1, v.shape[-1]):  # a column at a time: numpy reduces a short axis slowly
+        q = q + v[..., c] * v[..., c]
+    return np.sqrt(q)
+
+
+def pair_distances(x: np.ndarray) -> np.ndarray:
+    """(n, n) D_ij = ||x_i - x_j||: :func:`norm` of every difference, the same bits, built a
+    column at a time without the (n, n, dim) array of differences."""
+    q = np.zeros((x.shape[0], x.shape[0]))
+    for c in range(x.shape[1]):
+        col = x[:, c]
+        dc = col[:, None] - col[None, :]
+        q = dc * dc if c == 0 else q + dc * dc
+    return np.sqrt(q)
 
 
 # The law's formulas, one scalar function each: the agent evaluates them per neighbour with

@@ -180,6 +180,9 @@ def decode_beacon(payload: bytes, my_id: int, dim: int) -> dict[str, Any]:
         if type(msg.get("reason")) is not str:
             raise ProtocolError("reason must be a string")
         return msg
+    if _plain_beacon(msg, my_id, dim):
+        return msg
+    # field by field: accepts ints as numbers, or says what is wrong
     msg["x"] = vector(msg.get("x"), "x", dim)
     msg["vel"] = vector(msg.get("vel"), "vel", dim)
     _bool(msg, "pinned")
@@ -189,6 +192,35 @@ def decode_beacon(payload: bytes, my_id: int, dim: int) -> dict[str, Any]:
     msg["nx"] = _vectors(msg.get("nx"), "nx", len(nb), dim)
     msg["nv"] = _vectors(msg.get("nv"), "nv", len(nb), dim)
     return msg
+
+
+def _plain_beacon(msg: dict[str, Any], my_id: int, dim: int) -> bool:
+    """The common case of :func:`decode_beacon` in one pass with no call per number: every
+    vector a list of ``dim`` finite floats, ids ascending ints.  It runs for every agent at
+    every step; False leaves the field-by-field checks to accept or to say why not."""
+    nb, nx, nv = msg.get("nb"), msg.get("nx"), msg.get("nv")
+    if not (
+        type(nb) is list
+        and type(nx) is list
+        and type(nv) is list
+        and len(nx) == len(nb) == len(nv) <= MAX_AGENTS
+        and type(msg.get("pinned")) is bool
+    ):
+        return False
+    prev = -1
+    for j in nb:
+        if type(j) is not int or j <= prev or j == my_id:
+            return False
+        prev = j
+    if prev >= MAX_AGENTS:
+        return False
+    for row in (msg.get("x"), msg.get("vel"), *nx, *nv):
+        if type(row) is not list or len(row) != dim:
+            return False
+        for c in row:
+            if type(c) is not float or c - c != 0.0:  # inf - inf and nan - nan are nan
+                return False
+    return True
 
 
 # -- command: agent i -> world --------------------------------------------------------------

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.law import Observation
+from agent.law import Observation, norm, pair_distances
 from protocol.config import WorldParams
 from world.physics import World, components, graph, limit, select_pins, sense
 
@@ -249,3 +249,19 @@ def test_limit() -> None:
     np.testing.assert_array_equal(limit(np.array([0.3, 0.4]), 1.0), [0.3, 0.4])
     np.testing.assert_allclose(limit(np.array([3.0, 4.0]), 1.0), [0.6, 0.8])
     np.testing.assert_allclose(limit(np.array([0.0, 2.0, 0.0]), 0.5), [0.0, 0.5, 0.0])
+
+
+def test_pair_distances_are_the_norm_of_every_difference_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    for n, dim in ((0, 2), (1, 2), (7, 2), (40, 3)):
+        x = rng.normal(size=(n, dim)) * 20
+        want = norm(x[:, None, :] - x[None, :, :])
+        np.testing.assert_array_equal(pair_distances(x), want)
+        # and norm is sqrt of the squares summed in component order, as a Python loop does it
+        for i in range(n):
+            for j in range(n):
+                q = 0.0
+                for c in range(dim):
+                    d = float(x[i, c]) - float(x[j, c])
+                    q += d * d
+                assert want[i, j] == math.sqrt(q)

@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from agent.law import Observation, norm
+from agent.law import Observation, norm, pair_distances
 from protocol.config import WorldParams
 
 
 def sense(x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(S, D): S[i, j] iff j != i and D_ij < r_i (eq:connectivity, model step 1); D distances."""
-    dist = norm(x[:, None, :] - x[None, :, :])
+    dist = pair_distances(x)
     s = dist < r[:, None]
     np.fill_diagonal(s, False)
     return s, dist

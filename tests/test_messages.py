@@ -1,0 +1,82 @@
+"""The beacon's fast check accepts exactly what the field-by-field checks accept."""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import msgpack
+import pytest
+
+from protocol import messages as m
+
+DIM = 2
+BASE: dict[str, Any] = {
+    "v": m.VERSION,
+    "type": "beacon",
+    "step": 4,
+    "id": 3,
+    "x": [0.5, -1.0],
+    "vel": [0.0, 0.25],
+    "pinned": False,
+    "nb": [0, 2, 7],
+    "nx": [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]],
+    "nv": [[0.0, 0.0], [0.1, 0.2], [0.3, 0.4]],
+}
+
+
+def _set(path: tuple[Any, ...], val: Any) -> dict[str, Any]:
+    msg = copy.deepcopy(BASE)
+    at: Any = msg
+    for p in path[:-1]:
+        at = at[p]
+    at[path[-1]] = val
+    return msg
+
+
+CASES = {
+    "plain": BASE,
+    "no neighbours": {**BASE, "nb": [], "nx": [], "nv": []},
+    "int coordinate": _set(("x", 0), 1),
+    "int in a neighbour": _set(("nx", 1, 0), 3),
+    "bool coordinate": _set(("x", 1), True),
+    "inf": _set(("nx", 0, 1), math.inf),
+    "-inf": _set(("vel", 0), -math.inf),
+    "nan": _set(("nv", 2, 0), math.nan),
+    "string": _set(("nv", 2, 0), "1.0"),
+    "short vector": _set(("nx", 2), [1.0]),
+    "vector not a list": _set(("x",), 1.0),
+    "ids descending": _set(("nb",), [2, 0, 7]),
+    "ids repeated": _set(("nb",), [0, 2, 2]),
+    "negative id": _set(("nb",), [-1, 2, 7]),
+    "id too large": _set(("nb",), [0, 2, m.MAX_AGENTS]),
+    "bool id": _set(("nb",), [False, 2, 7]),
+    "own id": _set(("nb",), [0, 3, 7]),
+    "fewer positions": _set(("nx",), [[1.0, 2.0]]),
+    "pinned not bool": _set(("pinned",), 1),
+    "missing nv": {k: v for k, v in BASE.items() if k != "nv"},
+}
+
+
+def _decode(msg: dict[str, Any]) -> Any:
+    try:
+        return m.decode_beacon(msgpack.packb(msg, use_bin_type=True), 3, DIM)
+    except m.ProtocolError as e:
+        return ("refused", str(e))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_fast_check_agrees_with_the_field_by_field_checks(
+    name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fast = _decode(CASES[name])
+    monkeypatch.setattr(m, "_plain_beacon", lambda *a: False)
+    slow = _decode(CASES[name])
+    # same verdict, same reason, same decoded numbers (nan != nan, so compare their repr)
+    assert repr(fast) == repr(slow)
+    if name in ("plain", "no neighbours", "int coordinate", "int in a neighbour"):
+        assert isinstance(fast, dict)
+        assert all(type(c) is float for c in fast["x"] + [c for r in fast["nx"] for c in r])
+    else:
+        assert fast[0] == "refused"
