@@ -280,3 +280,22 @@ def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path
     assert wall >= 0.9 * steps * 0.02  # it waited for the clock, not for the agents
     assert "command age median" in table and "command age p99" in table
     assert float(table["command age median"].split()[0]) <= 1.0  # steps
+
+
+def test_floor_tool_measures_echo_round_trips_and_leaves_no_process(tmp_path: Path) -> None:
+    cmd = [sys.executable, str(ROOT / "tools" / "floor.py"), "--n", "3", "--rounds", "200"]
+    p = subprocess.Popen(cmd, cwd=tmp_path, env=env(), stdout=subprocess.PIPE, text=True)
+    kids: set[int] = set()
+    try:
+        wait_for(lambda: len(descendants(p.pid)) >= 4 or p.poll() is not None, 30, "children")
+        kids = descendants(p.pid)  # the router and the three echo processes
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0
+    word, rate = out.split()
+    assert word == "rounds/s" and float(rate) > 0
+    assert len(kids) >= 4
+    wait_for(lambda: not any(alive(k) for k in kids), 5, "the children to be gone")

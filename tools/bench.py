@@ -123,16 +123,40 @@ def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) 
     raise RuntimeError(f"no steps/s in spawn's table:\n{out.stdout}")
 
 
+def floor_rate(n: int, rounds: int) -> float:
+    """Rounds/s of ``tools/floor.py`` (n echo processes), in a fresh process each time: a
+    process that has opened a Zenoh session cannot fork working Zenoh children any more."""
+    import subprocess
+
+    script = Path(__file__).resolve().parent / "floor.py"
+    cmd = [sys.executable, str(script), "--n", str(n), "--rounds", str(rounds)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if out.returncode != 0 or not out.stdout.startswith("rounds/s"):
+        raise RuntimeError(f"floor.py failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
+    return float(out.stdout.split()[1])
+
+
 def bench_lockstep(opts: Options) -> list[Row]:
-    """Lockstep steps/s with n agent processes over Zenoh (no recorder), n = 7, 30, 100."""
+    """Lockstep steps/s with n agent processes over Zenoh (no recorder), n = 7, 30, 100.
+
+    Beside each, alternated with it in the same run, the transport's floor (``tools/floor.py``:
+    the same round trips with echo processes that run no law): how much of the time is Zenoh
+    and the processes themselves, and how much is the project's Python.
+    """
     cases = [(7, 2000, 700.0), (30, 1000, 200.0), (100, 300, 50.0)]
     rows = []
     for n, steps, target in cases:
         if opts.quick:
             steps = max(50, steps // 10)
         cfg = config_for("heterogeneous", n, steps)
-        best = max(spawn_rate(cfg, record=False) for _ in range(max(1, opts.repeats - 1)))
+        runs, echo = [], []
+        for _ in range(max(1, opts.repeats)):
+            runs.append(spawn_rate(cfg, record=False))
+            echo.append(floor_rate(n, steps))
+        best = max(runs)
         rows.append(Row("lockstep", f"n={n} agent processes", steps, best, target))
+        share = best / max(echo)
+        rows.append(Row("lockstep", f"n={n} echo floor (lockstep = {share:.0%})", steps, max(echo)))
     return rows
 
 
