@@ -118,10 +118,11 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
 
 
-# Zenoh's runtimes for a process that handles one message in and one out per step (an agent):
-# one thread each for receiving, sending and the application side, where the default two
-# receiving threads wake each other for every message.  Measured: about 6 % more lockstep
-# steps per second with 100 agent processes on 2 cores.  A ZENOH_RUNTIME set by the user wins.
+# Zenoh's runtimes for a process that handles a few messages per step (an agent, the
+# recorder): one thread each for receiving, sending and the application side, where the
+# default two receiving threads wake each other for every message.  Measured: about 6 % more
+# lockstep steps per second with 100 agent processes on 2 cores, and a third less receiving
+# CPU in the recorder.  A ZENOH_RUNTIME set by the user wins.
 LEAN_RUNTIME = "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1))"
 
 

@@ -26,6 +26,7 @@ from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
+    lean_runtime,
     process_main,
     serve,
 )
@@ -35,6 +36,8 @@ from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
 GRACE = 1.0  # ... and this many seconds have passed since its own state came (agents lag)
+BOUNDS = ("r", "d_min", "d_max")  # the per-agent parameters the metrics need
+COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 
 
@@ -93,6 +96,8 @@ class RecorderProcess:
         self.sc, self.config = cli.resolve_args(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
+        self.x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
+        self._bounds: tuple[tuple[int, ...], tuple[np.ndarray, ...]] | None = None
         want = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
         self.path = free_path(want)
         if self.path != want:
@@ -248,6 +253,15 @@ class RecorderProcess:
         """How many states after step k are here."""
         return sum(1 for j in self.states if j > k)
 
+    def bounds(self, ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r, d_min, d_max) of these agents, rows in ``ids`` order; kept while ids stay."""
+        key = tuple(ids)
+        if self._bounds is None or self._bounds[0] != key:
+            params = [scenario.params_for(self.sc, self.config, i) for i in ids]
+            arrays = tuple(np.array([getattr(p, f) for p in params]) for f in BOUNDS)
+            self._bounds = (key, arrays)
+        return self._bounds[1]  # type: ignore[return-value]
+
     def write(self, k: int) -> None:
         st = self.states[k]
         ids = st["ids"]
@@ -273,14 +287,11 @@ class RecorderProcess:
                     dh[a, b] = hj
         x = np.array(st["x"], dtype=float).reshape(n, self.dim)
         v = np.array(st["vel"], dtype=float).reshape(n, self.dim)
-        pins = np.array([i in set(st["pins"]) for i in ids], dtype=bool)
-        params = [scenario.params_for(self.sc, self.config, i) for i in ids]
-        r = np.array([p.r for p in params])
+        pinned = set(st["pins"])
+        pins = np.array([i in pinned for i in ids], dtype=bool)
+        r, d_min, d_max = self.bounds(ids)
         s, dist = sense(x, r)
-        d_min = np.array([p.d_min for p in params])
-        d_max = np.array([p.d_max for p in params])
-        x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
-        met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, x_r).as_tuple()
+        met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
         self.series.append(met)
         self.t.append(float(st["t"]))
         if self.rec is not None:
@@ -338,6 +349,9 @@ class RecorderProcess:
             except queue.Empty:
                 pass
             self.write_ready()
+            # let messages gather: one wake for many of them, not one per message (the file
+            # is written seconds behind anyway, see LAG and GRACE); a stop ends the wait
+            self.stop.wait(COALESCE)
             if self.end is not None:
                 if end_deadline is None:
                     end_deadline = time.monotonic() + 2.0
@@ -394,4 +408,5 @@ class RecorderProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    lean_runtime()  # a few messages per step, like an agent: one Zenoh thread per runtime
     return process_main("recorder", "recorder", args, RecorderProcess)
