@@ -34,11 +34,11 @@ def norm(v: np.ndarray) -> np.ndarray:
 def pair_distances(x: np.ndarray) -> np.ndarray:
     """(n, n) D_ij = ||x_i - x_j||: :func:`norm` of every difference, the same bits, built a
     column at a time without the (n, n, dim) array of differences."""
-    q = np.zeros((x.shape[0], x.shape[0]))
-    for c in range(x.shape[1]):
-        col = x[:, c]
-        dc = col[:, None] - col[None, :]
-        q = dc * dc if c == 0 else q + dc * dc
+    dc = x[:, 0, None] - x[None, :, 0]
+    q = dc * dc
+    for c in range(1, x.shape[1]):
+        dc = x[:, c, None] - x[None, :, c]
+        q = q + dc * dc
     return np.sqrt(q)
 
 

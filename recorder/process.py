@@ -31,12 +31,11 @@ from protocol.transport import (
     serve,
 )
 from world import cli, scenario
-from world.metrics import METRIC_NAMES, settled_time, step_metrics
+from world.metrics import METRIC_NAMES, Bounds, settled_time, step_metrics
 from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
 GRACE = 1.0  # ... and this many seconds have passed since its own state came (agents lag)
-BOUNDS = ("r", "d_min", "d_max")  # the per-agent parameters the metrics need
 COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 
@@ -97,7 +96,7 @@ class RecorderProcess:
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
-        self._bounds: tuple[tuple[int, ...], tuple[np.ndarray, ...]] | None = None
+        self.bounds = Bounds(lambda i: scenario.params_for(self.sc, self.config, i))
         want = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
         self.path = free_path(want)
         if self.path != want:
@@ -253,15 +252,6 @@ class RecorderProcess:
         """How many states after step k are here."""
         return sum(1 for j in self.states if j > k)
 
-    def bounds(self, ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(r, d_min, d_max) of these agents, rows in ``ids`` order; kept while ids stay."""
-        key = tuple(ids)
-        if self._bounds is None or self._bounds[0] != key:
-            params = [scenario.params_for(self.sc, self.config, i) for i in ids]
-            arrays = tuple(np.array([getattr(p, f) for p in params]) for f in BOUNDS)
-            self._bounds = (key, arrays)
-        return self._bounds[1]  # type: ignore[return-value]
-
     def write(self, k: int) -> None:
         st = self.states[k]
         ids = st["ids"]
@@ -289,7 +279,7 @@ class RecorderProcess:
         v = np.array(st["vel"], dtype=float).reshape(n, self.dim)
         pinned = set(st["pins"])
         pins = np.array([i in pinned for i in ids], dtype=bool)
-        r, d_min, d_max = self.bounds(ids)
+        r, d_min, d_max = self.bounds(tuple(ids))
         s, dist = sense(x, r)
         met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
         self.series.append(met)

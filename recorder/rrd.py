@@ -53,7 +53,7 @@ import numpy as np
 import pyarrow as pa
 
 from protocol.config import AgentParams, RunConfig, with_dim
-from world.metrics import METRIC_NAMES, step_metrics
+from world.metrics import METRIC_NAMES, Bounds, step_metrics
 from world.physics import graph, sense
 
 # Rerun's viewer sends anonymous usage data unless `CI` is set (re_analytics); tools and tests
@@ -215,6 +215,7 @@ class RunRecorder:
         self._last_flush = time.monotonic()
         self._buf: list[_Row] = []
         self._prev_ids: tuple[int, ...] | None = None
+        self._bounds = Bounds(self.params)
         self._prev_pins: np.ndarray | None = None
         trail_len = max(2, int(round(trail_seconds / (self.ts * self.trail_stride))))
         self._trail: deque[tuple[tuple[int, ...], np.ndarray]] = deque(maxlen=trail_len)
@@ -352,14 +353,10 @@ class RunRecorder:
         d = np.array(d, dtype=float, copy=True).reshape(m, m)
         dhat = np.array(dhat, dtype=float, copy=True).reshape(m, m)
         if ids_t != self._prev_ids:
-            self._id_cache = (
-                np.array([self.params(i).r for i in ids_t], dtype=float),
-                np.array([self.params(i).d_min for i in ids_t], dtype=float),
-                np.array([self.params(i).d_max for i in ids_t], dtype=float),
-                np.array(ids_t, dtype=np.int64),
-            )
+            self._ids_arr = np.array(ids_t, dtype=np.int64)
             self._ids_are_slots = ids_t == tuple(range(len(ids_t)))
-        r, d_min, d_max, ids_arr = self._id_cache
+        ids_arr = self._ids_arr
+        r, d_min, d_max = self._bounds(ids_t)
         if s is None or dist is None:
             s, dist = sense(x, r)
         if metrics is None:

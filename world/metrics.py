@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +52,30 @@ class StepMetrics:
 
     def as_tuple(self) -> tuple[float, ...]:
         return tuple(float(getattr(self, n)) for n in METRIC_NAMES)
+
+
+class Bounds:
+    """(r, d_min, d_max) of the live agents as arrays, rows in ascending id, for
+    :func:`world.physics.sense` and :func:`step_metrics`; rebuilt only when the ids change.
+
+    ``params(i)`` gives agent i's :class:`protocol.config.AgentParams`.
+    """
+
+    def __init__(self, params: Callable[[int], Any]) -> None:
+        self.params = params
+        self._ids: tuple[int, ...] | None = None
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._arrays is None or ids != self._ids:
+            ps = [self.params(i) for i in ids]
+            self._arrays = (
+                np.array([p.r for p in ps], dtype=float),
+                np.array([p.d_min for p in ps], dtype=float),
+                np.array([p.d_max for p in ps], dtype=float),
+            )
+            self._ids = ids
+        return self._arrays
 
 
 def step_metrics(
