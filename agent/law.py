@@ -4,43 +4,20 @@ Implements steps 5-7 of the model in ``docs/model.md`` (paper sections III and I
 (eq:lj), alignment (eq:Va, eq:align1), pinned navigation (eq:dVn), the neighbour-separation
 filter (eq:filter) and the bump-weighted negotiation of d_ij (eq:bump, eq:d_c, eq:dij_feedback).
 Equations are named by their labels in ``agree_to_disagree.tex``.  The same :class:`Agent` runs
-in-process (``world.runner``) and inside an agent process (``agent.__main__``), so both give
-identical numbers.
+in-process (``engine.runner``) and inside an agent process (``agent.process``), so both give
+identical numbers.  The order in which every formula is evaluated is part of the model (it
+fixes the bits): ``docs/model.md``, "Evaluation order".
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from protocol.config import AgentParams
-
-
-def norm(v: np.ndarray) -> np.ndarray:
-    """Euclidean norm over the last axis, the one formula every module uses for distances.
-
-    sqrt of the squares summed in component order (so a Python loop gives the same bits).
-    """
-    v = np.asarray(v)
-    q = v[..., 0] * v[..., 0]
-    for c in range(1, v.shape[-1]):  # a column at a time: numpy reduces a short axis slowly
-        q = q + v[..., c] * v[..., c]
-    return np.sqrt(q)
-
-
-def pair_distances(x: np.ndarray) -> np.ndarray:
-    """(n, n) D_ij = ||x_i - x_j||: :func:`norm` of every difference, the same bits, built a
-    column at a time without the (n, n, dim) array of differences."""
-    dc = x[:, 0, None] - x[None, :, 0]
-    q = dc * dc
-    for c in range(1, x.shape[1]):
-        dc = x[:, c, None] - x[None, :, c]
-        q = q + dc * dc
-    return np.sqrt(q)
-
+from protocol.observation import Observation
 
 # The law's formulas, one scalar function each: the agent evaluates them per neighbour with
 # Python floats (a few neighbours make numpy's per-call overhead dominate), and the array
@@ -125,19 +102,6 @@ def cohesion(d: np.ndarray, dist: np.ndarray, rel: np.ndarray, k_c: float) -> np
     return _cohesion_v(d, dist, k_c)[:, None] * rel
 
 
-@dataclass
-class Observation:
-    """What the world tells agent i at step k (model step 4), and nothing else."""
-
-    step: int
-    x: Any  # (dim,): a numpy array, or a list of floats as decoded from the wire
-    v: Any  # (dim,)
-    pinned: bool
-    ids: list[int]  # neighbour ids, ascending
-    xs: Any  # (m, dim)
-    vs: Any  # (m, dim)
-
-
 class Agent:
     """Agent i's law and its per-neighbour memory (d_ij, dhat_ji), model steps 5-7."""
 
@@ -184,7 +148,8 @@ class Agent:
     ) -> list[float]:
         """Add every neighbour's cohesion and alignment terms to ``u``; returns the D_ij.
 
-        New neighbours get d_ij := d0_i, dhat_ji := d0_i first (model step 5).
+        New neighbours get d_ij := d0_i, dhat_ji := d0_i first (model step 5).  A neighbour
+        at D = 0 (the same position) adds nothing: x_i - x_j has no direction.
         """
         p = self.params
         d_of, dhat_of, d0 = self.d, self.dhat, p.d0
@@ -202,6 +167,8 @@ class Agent:
                 q += r * r
             dist = math.sqrt(q)
             dists.append(dist)
+            if dist == 0.0:
+                continue  # no direction: no term, and no negotiation (docs/model.md, D = 0)
             f = cohesion1(d, dist, k_c)
             w = k_a * rho1(sigma1(dist, eps) / sigma_r, h)
             for c in range(dim):
@@ -224,6 +191,8 @@ class Agent:
         d_min, d_max, pw, use_bump = p.d_min, p.d_max, p.p, p.bump
         d_of, dhat_of = self.d, self.dhat
         for j, dist in zip(ids, dists, strict=True):
+            if dist == 0.0:
+                continue  # skipped, as in the command (docs/model.md, D = 0)
             dh = dhat_of[j]
             dh = dh + a * (dist - dh)
             vb = bump1(dh, d_min, d_max, pw) if use_bump else 1.0

@@ -13,15 +13,17 @@ import os
 import threading
 import time
 import uuid
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
 
-from agent import adversary
-from agent.law import Agent, Observation
+from agent.adversary import law_for
+from agent.law import Agent
 from protocol import messages as m
-from protocol.config import ConfigError, RunConfig
+from protocol.config import AgentParams, ConfigError, WorldParams
 from protocol.keys import Keys
+from protocol.observation import Observation
 from protocol.transport import (
     Stopper,
     add_transport_args,
@@ -29,7 +31,10 @@ from protocol.transport import (
     process_main,
     serve,
 )
-from world import cli, scenario
+from runconfig import cli, draws
+from runconfig.kinds import HONEST, KINDS, kind_params
+from runconfig.run import RunConfig
+from runconfig.scenario import Scenario
 
 PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many steps
 TELEMETRY_BATCH = 10  # steps of telemetry sent together (one message, not one per step) ...
@@ -56,9 +61,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="seconds to wait for a vanished world to come back (default %(default)s)",
     )
     p.add_argument("--log-level", default="INFO")
-    add_adversary_args(p)
+    p.add_argument(
+        "--adversary",
+        choices=list(KINDS),
+        help="run as this adversary kind whatever the run's roles say (parameters: --adv-*)",
+    )
     add_transport_args(p)
-    cli.add_scenario_args(p)
+    # no scenario by default: the world's join reply gives this agent its parameters; given
+    # scenario flags are resolved here too, and must agree with the world's
+    cli.add_scenario_args(p, default_scenario=None)
     args = p.parse_args(argv)
     if args.id != "auto":
         try:
@@ -70,25 +81,66 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def add_adversary_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--adversary",
-        choices=list(adversary.KINDS),
-        help="run as this adversary kind whatever the run's roles say (parameters: --adv-*)",
-    )
+@dataclass(frozen=True)
+class Spec:
+    """What agent i runs with: from the world's join reply, or resolved from the flags."""
 
+    params: AgentParams
+    world: WorldParams
+    role: str
+    adversary: dict[str, Any]
+    seed: int
 
-def build_law(args: argparse.Namespace, sc: scenario.Scenario, config: RunConfig, i: int) -> Agent:
-    """The law of agent i: by the run's roles, or the adversary that --adversary names."""
-    params = scenario.params_for(sc, config, i)
-    if args.adversary:
-        behaviour = adversary.kind_params(
-            args.adversary, adversary.params_from_args(args.adversary, args)
+    @classmethod
+    def of_reply(cls, msg: dict[str, Any]) -> Spec:
+        """From a join reply (``protocol.messages.agent_spec``); ProtocolError if invalid."""
+        try:
+            world = WorldParams.from_dict(msg["world"])
+            world.validate()
+            params = AgentParams.from_dict(msg["params"])
+            params.validate(world.ts, world.dim)
+            if msg["role"] != HONEST:
+                kind_params(msg["role"], msg["adversary"])
+        except ConfigError as e:
+            raise m.ProtocolError(f"join reply: {e}") from None
+        return cls(params, world, msg["role"], dict(msg["adversary"]), msg["seed"])
+
+    @classmethod
+    def of_run(cls, sc: Scenario, config: RunConfig, i: int) -> Spec:
+        """Resolved from the run's configuration, as the world resolves it."""
+        inside = i < config.n
+        return cls(
+            draws.params_for(sc, config, i),
+            config.world,
+            config.role(i) if inside else HONEST,
+            config.adversary_params(i) if inside else {},
+            config.seed,
         )
-        return adversary.Adversary(i, params, config.world.ts, behaviour, seed=config.seed)
-    if i < config.n:
-        return adversary.make_agent(i, config)
-    return Agent(i, params, config.world.ts)
+
+    def differences(self, other: Spec) -> list[str]:
+        """What differs from ``other``, field by field (empty when they agree)."""
+        out = []
+        mine, theirs = self.params.to_dict(), other.params.to_dict()
+        out += [
+            f"{k} {mine[k]!r} here, {theirs[k]!r} at the world"
+            for k in mine
+            if mine[k] != theirs[k]
+        ]
+        wa, wb = self.world.to_dict(), other.world.to_dict()
+        out += [f"world {k} {wa[k]!r} here, {wb[k]!r} at the world" for k in wa if wa[k] != wb[k]]
+        for name in ("role", "adversary", "seed"):
+            a, b = getattr(self, name), getattr(other, name)
+            if a != b:
+                out.append(f"{name} {a!r} here, {b!r} at the world")
+        return out
+
+
+def build_law(args: argparse.Namespace, spec: Spec, i: int) -> Agent:
+    """The law of agent i: by its role, or the adversary that --adversary names."""
+    if args.adversary:
+        params = cli.kind_args(args.adversary, args)
+        return law_for(i, spec.params, spec.world.ts, args.adversary, params, spec.seed)
+    return law_for(i, spec.params, spec.world.ts, spec.role, spec.adversary, spec.seed)
 
 
 class AgentProcess:
@@ -97,17 +149,22 @@ class AgentProcess:
     def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
         self.args = args
         self.log = log
-        self.sc, self.config = cli.resolve_args(args)
+        self.sc: Scenario | None = None
+        self.config: RunConfig | None = None
+        if cli.given(args):  # flags name the run: resolve it here too (checked at the join)
+            self.sc, self.config = cli.resolve_args(args)
         if args.adversary and args.adversaries:
             raise ConfigError("give either --adversary (this process) or --adversaries (the run)")
-        self.dim = self.config.dim
+        if args.adversary:
+            kind_params(args.adversary, cli.kind_args(args.adversary, args))
+        self.dim = 0  # the run's dim, known once the world's join reply is in
         self.keys = Keys(args.run_id)
         self.stop = Stopper()
         self.wake = threading.Event()  # the main loop's: a stop, or the world came or went
         self.stop.also(self.wake)
         self.rejects = m.RejectLog(log)
         self.law: Any = None
-        self.joined = False  # no command is sent before the world accepts our join
+        self.joined = False  # no beacon is read before the world accepts our join
         self.id: int | None = None
         self.last_step = -1
         self.steps_done = 0
@@ -125,6 +182,8 @@ class AgentProcess:
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
     def on_beacon(self, sample: zenoh.Sample) -> None:
+        if not self.joined:
+            return  # the world sends beacons only once we have joined: nothing to read yet
         try:
             msg = m.decode_beacon(sample.payload.to_bytes(), self.id, self.dim)
         except m.ProtocolError as e:
@@ -137,8 +196,8 @@ class AgentProcess:
                 self.stop.set()
                 return
             k = msg["step"]
-            if not self.joined or k < self.last_step:
-                return  # a beacon before the world accepted us, or an old one
+            if k < self.last_step:
+                return  # an old one
             if k == self.last_step:
                 # the same step again: the world repeats a step after losing its router, as
                 # our answer may have been lost with it; answer the same (it keeps the first)
@@ -206,13 +265,14 @@ class AgentProcess:
         self.wake.set()
 
     # -- main -----------------------------------------------------------------------------
-    def join(self, session: zenoh.Session) -> int:
-        """Ask the world to join until it answers; returns our id (exits when refused)."""
+    def join(self, session: zenoh.Session) -> tuple[int, Spec]:
+        """Ask the world to join until it answers; returns our id and what we run with (exits
+        when refused, or when the world's parameters for us differ from our own flags')."""
         nonce = uuid.uuid4().hex
         want = None if self.args.id == "auto" else self.args.id
         r = None
-        if want is not None:
-            r = scenario.params_for(self.sc, self.config, want).r
+        if want is not None and self.config is not None:
+            r = draws.params_for(self.sc, self.config, want).r
         payload = m.join(want, r, nonce)
         deadline = time.monotonic() + self.args.join_timeout
         while not self.stop.is_set():
@@ -227,6 +287,8 @@ class AgentProcess:
                     continue
                 try:
                     msg = m.decode_join_reply(reply.ok.payload.to_bytes())
+                    if msg.get("nonce") == nonce and msg["ok"]:
+                        spec = Spec.of_reply(msg)
                 except m.ProtocolError as e:
                     self.rejects.reject("world", str(e))
                     continue
@@ -236,10 +298,28 @@ class AgentProcess:
                     raise SystemExit(f"agent: the world refused to let us join: {msg['reason']}")
                 step = msg.get("step")
                 if type(step) is int and 0 <= step < m.MAX_STEP:
-                    self.base = (step, time.monotonic())
-                return int(msg["id"])
+                    self.base = (step, time.monotonic())  # "too far ahead" counts from here
+                i = int(msg["id"])
+                self.check_agrees(i, spec)
+                return i, spec
             self.stop.wait(0.2)  # back off between unanswered attempts
         raise SystemExit(0)
+
+    def check_agrees(self, i: int, spec: Spec) -> None:
+        """With scenario flags of our own, they must give what the world gave (else the two
+        hosts run different scenarios, and the flock would not be the run's)."""
+        if self.config is None:
+            return
+        own = Spec.of_run(self.sc, self.config, i)
+        if self.args.adversary:  # the flag replaces the role; the rest must still agree
+            own = replace(own, role=spec.role, adversary=spec.adversary)
+        diff = own.differences(spec)
+        if diff:
+            raise SystemExit(
+                f"agent: this process's scenario flags disagree with the world's run for agent "
+                f"{i}: {'; '.join(diff[:4])}{' ...' if len(diff) > 4 else ''} (give the world's "
+                "scenario flags, or none: the world's join reply has every parameter)"
+            )
 
     def run(self) -> int:
         return serve(self.args, "agent", self._run)
@@ -255,10 +335,12 @@ class AgentProcess:
         want = None if args.id == "auto" else args.id
         if want is not None:
             self._declare(session, want)
-        i = self.join(session)
+        i, spec = self.join(session)
         if want is None:
             self._declare(session, i)
         with self.lock:
+            self.law = build_law(args, spec, i)
+            self.dim = spec.world.dim
             self.joined = True
         self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
@@ -301,7 +383,6 @@ class AgentProcess:
         """Publishers and our one subscription, before joining so no beacon is missed."""
         with self.lock:
             self.id = i
-            self.law = build_law(self.args, self.sc, self.config, i)
         self.cmd_pub = session.declare_publisher(self.keys.command(i))
         self.tel_pub = session.declare_publisher(self.keys.telemetry(i))
         self.beacon_sub = session.declare_subscriber(self.keys.beacon(i), self.on_beacon)

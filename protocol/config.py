@@ -1,9 +1,12 @@
-"""The one typed configuration of a run: every parameter, its paper symbol and unit, defined once.
+"""The typed parameters of the law and the world: every parameter, its paper symbol and unit,
+defined once.
 
 Every process reads its parameters from here: the world its :class:`WorldParams`, each agent its
 :class:`AgentParams`, the recorder both (they travel on the wire as plain maps, see
-``docs/protocol.md``).  Invalid values are refused when a configuration is built, with a message
-that names the parameter, never deep inside a step.
+``docs/protocol.md``: the world's join reply gives an agent its own).  Invalid values are
+refused when a configuration is built, with a message that names the parameter, never deep
+inside a step.  A whole run (every agent's parameters, positions, roles) is
+``runconfig.run.RunConfig``, one layer up.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ class ConfigError(ValueError):
     """A parameter has an invalid value; the message names it."""
 
 
-def _param(default: Any, symbol: str, unit: str, doc: str) -> Any:
+def param(default: Any, symbol: str, unit: str, doc: str) -> Any:
+    """A typed parameter: its default, paper symbol, unit and one-line doc (for --help and docs)."""
     return field(default=default, metadata={"symbol": symbol, "unit": unit, "doc": doc})
 
 
@@ -25,36 +29,36 @@ def _param(default: Any, symbol: str, unit: str, doc: str) -> Any:
 class AgentParams:
     """Parameters of one agent's law (paper sections II-IV).  One instance per agent."""
 
-    r: float = _param(
+    r: float = param(
         13.0, "r_i", "m", "sensing range: j is sensed iff ||x_i - x_j|| < r_i (eq:connectivity)"
     )
-    d0: float = _param(10.0, "d_ij(0)", "m", "initial desired separation to every new neighbour")
-    d_min: float = _param(5.0, "d_i,min", "m", "lower bound of the negotiated separation")
-    d_max: float = _param(15.0, "d_i,max", "m", "upper bound of the negotiated separation")
-    k_c: float = _param(
+    d0: float = param(10.0, "d_ij(0)", "m", "initial desired separation to every new neighbour")
+    d_min: float = param(5.0, "d_i,min", "m", "lower bound of the negotiated separation")
+    d_max: float = param(15.0, "d_i,max", "m", "upper bound of the negotiated separation")
+    k_c: float = param(
         1e5,
         "k_c",
         "m^8/s^2",
         "cohesion gain of the Lennard-Jones-like term (eq:lj and its gradient)",
     )
-    k_a: float = _param(2.0, "k_a", "1/s", "alignment gain (eq:Va); the author's code's value")
-    eps: float = _param(0.1, "epsilon", "-", "sigma-norm parameter of the alignment term")
-    h: float = _param(0.2, "beta", "-", "plateau of the alignment weight rho_h (eq:align1)")
-    k_nx: float = _param(2.0, "k_n,x", "1/s^2", "navigation position gain (eq:dVn)")
-    k_nv: float = _param(4.5, "k_n,v", "1/s", "navigation velocity gain (eq:dVn)")
-    x_r: tuple[float, ...] = _param((0.0, 0.0), "x_r", "m", "navigation target position")
-    v_r: tuple[float, ...] = _param((0.0, 0.0), "v_r", "m/s", "navigation target velocity")
-    tau: float = _param(
+    k_a: float = param(2.0, "k_a", "1/s", "alignment gain (eq:Va); the author's code's value")
+    eps: float = param(0.1, "epsilon", "-", "sigma-norm parameter of the alignment term")
+    h: float = param(0.2, "beta", "-", "plateau of the alignment weight rho_h (eq:align1)")
+    k_nx: float = param(2.0, "k_n,x", "1/s^2", "navigation position gain (eq:dVn)")
+    k_nv: float = param(4.5, "k_n,v", "1/s", "navigation velocity gain (eq:dVn)")
+    x_r: tuple[float, ...] = param((0.0, 0.0), "x_r", "m", "navigation target position")
+    v_r: tuple[float, ...] = param((0.0, 0.0), "v_r", "m/s", "navigation target velocity")
+    tau: float = param(
         0.5, "tau", "s", "time constant of the neighbour-separation filter (eq:filter)"
     )
-    p: float = _param(4.0, "p", "-", "flatness of the bump function (eq:bump), p > 1")
-    k_d: float = _param(
+    p: float = param(4.0, "p", "-", "flatness of the bump function (eq:bump), p > 1")
+    k_d: float = param(
         10.0, "k_d", "1/s", "negotiation gain (eq:Vd_PF, eq:dij_feedback); 0.2 per 0.02 s step"
     )
-    negotiate: bool = _param(
+    negotiate: bool = param(
         True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed"
     )
-    bump: bool = _param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
+    bump: bool = param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:
         """Refuse invalid values; ``ts`` and ``dim`` come from the world."""
@@ -103,11 +107,11 @@ class AgentParams:
 class WorldParams:
     """Parameters of the world: physics (eq:dyn), actuator and speed limits, pin selection."""
 
-    ts: float = _param(0.02, "t_s", "s", "sample time: one step is ts seconds")
-    dim: int = _param(2, "-", "-", "dimension of positions and velocities (2 or 3)")
-    v_max: float = _param(5.0, "-", "m/s", "speed limit applied after integration")
-    u_max: float = _param(math.inf, "-", "m/s^2", "actuator limit applied to each command")
-    pin_period: int = _param(10, "-", "steps", "pins are recomputed when k % pin_period == 0")
+    ts: float = param(0.02, "t_s", "s", "sample time: one step is ts seconds")
+    dim: int = param(2, "-", "-", "dimension of positions and velocities (2 or 3)")
+    v_max: float = param(5.0, "-", "m/s", "speed limit applied after integration")
+    u_max: float = param(math.inf, "-", "m/s^2", "actuator limit applied to each command")
+    pin_period: int = param(10, "-", "steps", "pins are recomputed when k % pin_period == 0")
 
     def validate(self) -> None:
         _check_finite(self, "world", allow_inf=("u_max", "v_max"))
@@ -210,95 +214,3 @@ def with_dim(a: AgentParams, dim: int) -> AgentParams:
         if len(val) != dim and all(x == 0 for x in val):
             out = replace(out, **{name: (0.0,) * dim})
     return out
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """A resolved run: everything needed to replay it, as stored in exports and recordings."""
-
-    name: str
-    seed: int
-    steps: int
-    spread: float
-    world: WorldParams
-    agents: tuple[AgentParams, ...]
-    x0: tuple[tuple[float, ...], ...]
-    v0: tuple[tuple[float, ...], ...]
-    # per agent: "honest", or an adversary kind (agent/adversary.py); empty means all honest
-    roles: tuple[str, ...] = ()
-    # per agent: the adversary's parameters (empty map for honest agents); empty means none
-    adversary: tuple[dict[str, Any], ...] = ()
-
-    def role(self, i: int) -> str:
-        return self.roles[i] if self.roles else "honest"
-
-    def adversary_params(self, i: int) -> dict[str, Any]:
-        return dict(self.adversary[i]) if self.adversary else {}
-
-    @property
-    def n(self) -> int:
-        return len(self.agents)
-
-    @property
-    def dim(self) -> int:
-        return self.world.dim
-
-    @property
-    def duration(self) -> float:
-        return self.steps * self.world.ts
-
-    def validate(self) -> None:
-        self.world.validate()
-        if self.steps < 0:
-            raise ConfigError(f"steps must be >= 0, got {self.steps}")
-        if len(self.x0) != self.n or len(self.v0) != self.n:
-            raise ConfigError("x0 and v0 must have one row per agent")
-        for i, a in enumerate(self.agents):
-            a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
-        if self.roles and len(self.roles) != self.n:
-            raise ConfigError("roles must have one entry per agent")
-        if self.adversary and len(self.adversary) != self.n:
-            raise ConfigError("adversary must have one entry per agent")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "seed": self.seed,
-            "steps": self.steps,
-            "spread": self.spread,
-            "world": self.world.to_dict(),
-            "agents": [a.to_dict() for a in self.agents],
-            "x0": [list(r) for r in self.x0],
-            "v0": [list(r) for r in self.v0],
-            "roles": [self.role(i) for i in range(self.n)],
-            "adversary": [self.adversary_params(i) for i in range(self.n)],
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
-        try:
-            return cls(
-                name=str(d["name"]),
-                seed=int(d["seed"]),
-                steps=int(d["steps"]),
-                spread=float(d["spread"]),
-                world=WorldParams.from_dict(d["world"]),
-                agents=tuple(AgentParams.from_dict(a) for a in d["agents"]),
-                x0=tuple(tuple(float(c) for c in r) for r in d["x0"]),
-                v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
-                roles=_roles(d.get("roles", ())),
-                adversary=_adversary(d.get("adversary", ())),
-            )
-        except (KeyError, TypeError) as e:
-            raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None
-
-
-def _roles(roles: Any) -> tuple[str, ...]:
-    """Roles as stored: empty when every agent is honest (so maps round-trip exactly)."""
-    out = tuple(str(r) for r in roles)
-    return () if all(r == "honest" for r in out) else out
-
-
-def _adversary(params: Any) -> tuple[dict[str, Any], ...]:
-    out = tuple(dict(a) for a in params)
-    return () if all(not a for a in out) else out

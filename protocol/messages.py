@@ -16,7 +16,7 @@ from typing import Any
 
 import msgpack
 
-VERSION = 1
+VERSION = 2  # 2: the join reply carries the agent's parameters (docs/protocol.md, 3)
 MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
 MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
 MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
@@ -49,7 +49,10 @@ def unpack(payload: bytes, expected_type: str | Sequence[str]) -> dict[str, Any]
         raise ProtocolError(f"expected a map, got {type(msg).__name__}")
     v = msg.get("v")
     if v != VERSION:
-        raise ProtocolError(f"schema version {v!r}, expected {VERSION}")
+        raise ProtocolError(
+            f"schema version {v!r}, expected {VERSION} (the sender speaks another version of "
+            "docs/protocol.md)"
+        )
     t = msg.get("type")
     types = (expected_type,) if isinstance(expected_type, str) else tuple(expected_type)
     if t not in types:
@@ -429,25 +432,61 @@ def nonce_of(payload: bytes) -> str:
     return nonce if isinstance(nonce, str) and len(nonce) <= 64 else ""
 
 
-def join_reply(ok: bool, i: int | None, nonce: str, step: int, reason: str = "") -> bytes:
-    return encode(
-        {
-            "v": VERSION,
-            "type": "join_reply",
-            "ok": ok,
-            "id": i,
-            "nonce": nonce,
-            "step": step,
-            "reason": reason,
-        }
-    )
+def agent_spec(
+    params: dict[str, Any],
+    world: dict[str, Any],
+    role: str,
+    adversary: dict[str, Any],
+    seed: int,
+) -> dict[str, Any]:
+    """The fields of a join reply that tell an agent everything it runs with: its law's
+    parameters (``AgentParams.to_dict()``), the world's (``WorldParams.to_dict()``: ``ts``,
+    ``dim``, ...), its role (``honest`` or an adversary kind), that kind's parameters and the
+    run's seed (an erratic adversary's draws)."""
+    return {"params": params, "world": world, "role": role, "adversary": adversary, "seed": seed}
+
+
+def join_reply(
+    ok: bool,
+    i: int | None,
+    nonce: str,
+    step: int,
+    reason: str = "",
+    agent: dict[str, Any] | None = None,
+) -> bytes:
+    """The world's answer to a join; an admitted agent also gets :func:`agent_spec`."""
+    msg = {
+        "v": VERSION,
+        "type": "join_reply",
+        "ok": ok,
+        "id": i,
+        "nonce": nonce,
+        "step": step,
+        "reason": reason,
+    }
+    if ok and agent is not None:
+        msg.update(agent)
+    return encode(msg)
 
 
 def decode_join_reply(payload: bytes) -> dict[str, Any]:
+    """Validate a join reply; an admitted one must carry the fields of :func:`agent_spec`
+    (their values are checked by the agent when it builds its law from them)."""
     msg = unpack(payload, "join_reply")
     _bool(msg, "ok")
     if msg["ok"]:
         _int(msg, "id", 0, MAX_AGENTS)
+        for name in ("params", "world", "adversary"):
+            if type(msg.get(name)) is not dict:
+                raise ProtocolError(f"{name} must be a map")
+        if type(msg.get("role")) is not str:
+            raise ProtocolError("role must be a string")
+        _int(msg, "seed", 0, 1 << 63)
+        world = msg["world"]
+        if world.get("dim") not in (2, 3) or type(world.get("dim")) is not int:
+            raise ProtocolError("world.dim must be 2 or 3")
+        if _num(world.get("ts"), "world.ts") <= 0:
+            raise ProtocolError("world.ts must be > 0")
     return msg
 
 

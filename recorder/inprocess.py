@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import world.runner as runner
-from protocol.config import RunConfig
+import engine.runner as runner
+from engine.runner import RunResult
 from recorder.rrd import RunRecorder
-from world.runner import RunResult
+from runconfig.run import RunConfig
 
 
 def record_run(

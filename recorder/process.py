@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import logging
 import os
 import queue
@@ -30,7 +31,8 @@ from protocol.transport import (
     process_main,
     serve,
 )
-from world import cli, scenario
+from recorder.rrd import RunRecorder
+from runconfig import cli, draws
 from world.metrics import METRIC_NAMES, Bounds, settled_time, step_metrics
 from world.physics import sense
 
@@ -96,7 +98,8 @@ class RecorderProcess:
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
-        self.bounds = Bounds(lambda i: scenario.params_for(self.sc, self.config, i))
+        self.params = functools.partial(draws.params_for, self.sc, self.config)
+        self.bounds = Bounds(self.params)
         want = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
         self.path = free_path(want)
         if self.path != want:
@@ -121,6 +124,7 @@ class RecorderProcess:
         self.end: dict[str, Any] | None = None
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
+        self.rec: RunRecorder | None = None  # opened by run()
 
     # -- callbacks: decode and queue; the main thread does the work ----------------------
     def _queue(self, kind: str, msg: dict[str, Any]) -> None:
@@ -296,18 +300,13 @@ class RecorderProcess:
         return serve(self.args, "recorder", self._run)
 
     def _open_recording(self) -> None:
-        self.rec = None
-        try:
-            from recorder.rrd import RunRecorder
-        except ImportError as e:  # the Rerun SDK is a dependency; say so if it is broken
-            self.log.error("no recording: %s", e)
-            return
         self.rec = RunRecorder(
             self.config,
             self.path,
             run_id=self.keys.run_id,
             serve=self.args.serve,
             grpc_port=self.args.grpc_port,
+            params=self.params,
         )
         if self.args.serve:
             self.log.info("live stream at %s", self.rec.url)

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.config import ConfigError, RunConfig
+from protocol.config import ConfigError
+from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES
 
 os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd)

@@ -36,6 +36,7 @@ kill -9 the file ends without a footer (possibly in the middle of a frame), and
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -43,7 +44,7 @@ import platform
 import subprocess
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -52,7 +53,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from protocol.config import AgentParams, RunConfig, with_dim
+from protocol.config import AgentParams
+from runconfig import draws, kinds, scenario
+from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
 from world.physics import graph, sense
 
@@ -67,14 +70,6 @@ APPLICATION_ID = "disagree"
 RECORD_DIR = Path("runs")
 FORMAT_VERSION = 1  # layout of the entities above; readers check it
 
-ROLE_COLORS: dict[str, tuple[int, int, int]] = {
-    "honest": (31, 119, 180),  # blue
-    "close": (214, 39, 40),  # red
-    "far": (255, 127, 14),  # orange
-    "drift": (148, 103, 189),  # purple
-    "erratic": (44, 160, 44),  # green
-}
-OTHER_ROLE_COLOR = (127, 127, 127)
 METRIC_COLORS: dict[str, tuple[int, int, int]] = {
     "edges": (31, 119, 180),
     "components": (214, 39, 40),
@@ -94,8 +89,9 @@ HEATMAP_COLUMNS = 600  # time bins of the separation-error heatmap
 
 
 def role_color(role: str) -> tuple[int, int, int]:
-    """Colour of an agent's role in the viewer and in the review figures."""
-    return ROLE_COLORS.get(role, OTHER_ROLE_COLOR)
+    """Colour of an agent's role in the viewer and in the review figures (each kind declares
+    its own: ``runconfig/kinds/``)."""
+    return kinds.color(role)
 
 
 def new_run_id(config: RunConfig) -> str:
@@ -198,8 +194,13 @@ class RunRecorder:
         trail_seconds: float = 2.0,
         trail_stride: int = 5,
         heatmap_steps: int = 250,
+        params: Callable[[int], AgentParams] | None = None,
     ) -> None:
         self.config = config
+        if params is None:  # the run's draws (runconfig.draws.params_for), the one source
+            sc = scenario.of_config(config)
+            params = functools.partial(draws.params_for, sc, config)
+        self.params = params
         self.run_id = run_id or new_run_id(config)
         self.path = Path(path) if path is not None else default_path(self.run_id)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -247,12 +248,6 @@ class RunRecorder:
         self.flush()
 
     # -- per-agent parameters ------------------------------------------------------------
-
-    def params(self, agent_id: int) -> AgentParams:
-        """Agent ``agent_id``'s parameters (defaults for an id beyond the configuration)."""
-        if 0 <= agent_id < self.config.n:
-            return self.config.agents[agent_id]
-        return with_dim(AgentParams(), self.dim)
 
     def role(self, agent_id: int) -> str:
         """Role of ``agent_id`` from the run's configuration (never from the agent)."""

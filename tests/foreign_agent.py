@@ -6,13 +6,14 @@ about the wire comes from ``docs/protocol.md`` and everything it knows about the
 ``docs/model.md`` (steps 5-7), reimplemented here in plain Python floats.
 
     python tests/foreign_agent.py --connect tcp/127.0.0.1:7447 --run-id R --id 1|auto \
-        --params '{"r": 13.0, ...}' --ts 0.02 [--log out.jsonl]
+        [--log out.jsonl]
 
-``--params`` is a JSON map of the agent's law parameters (docs/model.md, "Parameters"); the
-wire does not carry them to an agent.  ``--log`` writes one JSON line per event (join reply,
-every beacon with the command and telemetry sent back, the end message) for tests to check.
-Exit status: 0 when the world ended the run, 3 when refused, 4 when the world vanished, 5 when
-no world answered the join.
+Everything it runs with comes in the world's join reply (docs/protocol.md, section 5): its law's
+parameters (docs/model.md, "Parameters"), the run's ts and dim, its role.  ``--log`` writes one
+JSON line per event (join reply, every beacon with the command and telemetry sent back, the end
+message) for tests to check.  Exit status: 0 when the world ended the run, 3 when refused, 4
+when the world vanished, 5 when no world answered the join, 6 when the world gave it a role
+other than honest (this agent implements only the honest law).
 """
 
 from __future__ import annotations
@@ -28,31 +29,10 @@ import uuid
 import msgpack
 import zenoh
 
-VERSION = 1
+VERSION = 2
 MAX_AGENTS = 10_000
 MAX_STEP = 1 << 40
 MAX_BYTES = 4 << 20
-
-DEFAULTS = {  # docs/model.md, "Parameters"
-    "r": 13.0,
-    "d0": 10.0,
-    "d_min": 5.0,
-    "d_max": 15.0,
-    "k_c": 1e5,
-    "k_a": 2.0,
-    "eps": 0.1,
-    "h": 0.2,
-    "k_nx": 2.0,
-    "k_nv": 4.5,
-    "x_r": [0.0, 0.0],
-    "v_r": [0.0, 0.0],
-    "tau": 0.5,
-    "p": 4.0,
-    "k_d": 10.0,
-    "negotiate": True,
-    "bump": True,
-}
-
 
 # -- the law (docs/model.md, steps 5-7), plain floats ---------------------------------------
 
@@ -79,11 +59,7 @@ def bump(s: float, d_min: float, d_max: float, p: float) -> float:
 
 class Law:
     def __init__(self, params: dict, ts: float, dim: int) -> None:
-        self.p = {**DEFAULTS, **params}
-        if len(self.p["x_r"]) != dim:
-            self.p["x_r"] = [0.0] * dim
-        if len(self.p["v_r"]) != dim:
-            self.p["v_r"] = [0.0] * dim
+        self.p = dict(params)  # every parameter, as the join reply gave them
         self.ts = ts
         self.dim = dim
         self.d: dict[int, float] = {}  # d_ij
@@ -105,12 +81,16 @@ class Law:
                 ss += rel[c] * rel[c]
             dist = math.sqrt(ss)
             dists.append(dist)
+            if dist == 0.0:  # D = 0: no direction, so no term and no negotiation
+                continue
             mag = 6.0 * p["k_c"] * (d**6 / dist**13 - 1.0 / dist**7)
             w = p["k_a"] * rho(sigma(dist, p["eps"]) / self.sigma_r, p["h"])
             for c in range(dim):  # step 6: cohesion + alignment
                 u[c] += (mag / dist) * rel[c] + w * (vj[c] - v[c])
         if p["negotiate"]:  # step 7, after the command
             for j, dist in zip(nb, dists, strict=True):
+                if dist == 0.0:
+                    continue
                 dh = self.dhat[j] + (self.ts / p["tau"]) * (dist - self.dhat[j])
                 vb = bump(dh, p["d_min"], p["d_max"], p["p"]) if p["bump"] else 1.0
                 self.d[j] = self.d[j] - self.ts * p["k_d"] * vb * (self.d[j] - dh)
@@ -195,7 +175,9 @@ class ForeignAgent:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.root = f"flock/{args.run_id}"
-        self.law = Law(json.loads(args.params), args.ts, args.dim)
+        self.law: Law | None = None  # built from the join reply
+        self.dim = 0
+        self.joined = False
         self.id: int | None = None
         self.last_step = -1
         self.done = threading.Event()
@@ -216,9 +198,11 @@ class ForeignAgent:
         self.world_gone_at = None if alive else time.monotonic()
 
     def on_beacon(self, sample: zenoh.Sample) -> None:
+        if not self.joined:
+            return  # beacons come only after the join: nothing to read yet
         try:
             msg = decode(sample.payload.to_bytes(), ("beacon", "end"))
-            check_beacon(msg, self.id, self.args.dim)
+            check_beacon(msg, self.id, self.dim)
         except Refused as e:
             with self.lock:
                 self.rejected += 1
@@ -267,9 +251,9 @@ class ForeignAgent:
 
     def join(self, session: zenoh.Session, want: int | None) -> int:
         nonce = uuid.uuid4().hex
-        r = self.law.p["r"]
         payload = msgpack.packb(
-            {"v": VERSION, "type": "join", "id": want, "r": r, "nonce": nonce}, use_bin_type=True
+            {"v": VERSION, "type": "join", "id": want, "r": None, "nonce": nonce},
+            use_bin_type=True,
         )
         deadline = time.monotonic() + self.args.join_timeout
         while time.monotonic() < deadline:
@@ -286,6 +270,12 @@ class ForeignAgent:
                 if not msg["ok"]:
                     print(f"foreign agent: refused: {msg.get('reason')}", flush=True)
                     raise SystemExit(3)
+                if msg.get("role") != "honest":
+                    print(f"foreign agent: role {msg.get('role')!r} not implemented", flush=True)
+                    raise SystemExit(6)
+                world = msg["world"]
+                self.dim = world["dim"]
+                self.law = Law(msg["params"], world["ts"], self.dim)
                 return msg["id"]
             time.sleep(0.2)  # back off, then ask again with the same nonce
         print("foreign agent: no world answered", flush=True)
@@ -305,6 +295,8 @@ class ForeignAgent:
             i = self.join(session, want)
             if want is None:
                 self.declare(session, i)
+            with self.lock:
+                self.joined = True
             keep.append(live.declare_token(f"{self.root}/presence/agent/{i}"))
             print(f"foreign agent joined run {args.run_id} as agent {i}", flush=True)
             while not self.done.wait(0.2):
@@ -330,9 +322,6 @@ def main() -> int:
     p.add_argument("--connect", action="append", required=True, help="router endpoint")
     p.add_argument("--run-id", required=True)
     p.add_argument("--id", default="auto")
-    p.add_argument("--params", default="{}", help="JSON map of law parameters")
-    p.add_argument("--ts", type=float, default=0.02)
-    p.add_argument("--dim", type=int, default=2)
     p.add_argument("--join-timeout", type=float, default=30.0)
     p.add_argument("--log")
     return ForeignAgent(p.parse_args()).run()

@@ -30,7 +30,7 @@ import zenoh
 
 
 def pack(msg: dict) -> bytes:
-    return msgpack.packb({"v": 1, **msg}, use_bin_type=True)
+    return msgpack.packb({"v": 2, **msg}, use_bin_type=True)  # docs/protocol.md, version 2
 
 
 def main() -> int:

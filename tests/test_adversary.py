@@ -1,4 +1,5 @@
-"""Adversarial agents (agent/adversary.py): separation schedules s(t), same law, honest bounds."""
+"""Adversarial agents (agent/adversary.py, runconfig/kinds/, runconfig/roles.py): separation
+schedules s(t), same law, honest bounds."""
 
 from __future__ import annotations
 
@@ -8,12 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent import adversary
-from agent.adversary import KINDS, Adversary, assign, kind_params, make_agents
-from agent.law import Agent, Observation
-from protocol.config import AgentParams, ConfigError, RunConfig
-from world import scenario
-from world.runner import run
+from agent.adversary import Adversary, make_agents
+from agent.law import Agent
+from engine.runner import run
+from protocol.config import AgentParams, ConfigError
+from protocol.observation import Observation
+from runconfig import cli, roles, scenario
+from runconfig.kinds import KINDS, kind_params
+from runconfig.roles import assign
+from runconfig.run import RunConfig
 
 TS = 0.02
 TIMES = np.arange(0, 60.0, 0.5)
@@ -102,9 +106,7 @@ def test_unknown_kind_is_refused() -> None:
     with pytest.raises(ConfigError, match="kind"):
         kind_params("sneaky")
     with pytest.raises(ConfigError, match="agent 1"):
-        adversary.validate_roles(
-            replace(hetero(steps=1), roles=("honest", "sneaky") + ("honest",) * 5)
-        )
+        roles.validate_roles(replace(hetero(steps=1), roles=("honest", "sneaky") + ("honest",) * 5))
 
 
 def obs(step: int = 0) -> Observation:
@@ -141,15 +143,15 @@ def test_assign_marks_the_last_ids_and_roles_travel_with_the_config() -> None:
     assert cfg.roles == ("honest",) * 5 + ("far", "far")
     assert cfg.adversary_params(6) == {"separation": 12.5}
     assert cfg.adversary_params(0) == {}
-    assert list(adversary.role_array(cfg)) == ["honest"] * 5 + ["far"] * 2
-    assert adversary.adversary_ids(cfg) == [5, 6]
+    assert list(roles.role_array(cfg)) == ["honest"] * 5 + ["far"] * 2
+    assert roles.adversary_ids(cfg) == [5, 6]
     assert cfg.agents == base.agents and cfg.x0 == base.x0  # honest draws unchanged
     back = RunConfig.from_dict(cfg.to_dict())
     assert back.roles == cfg.roles and back.adversary_params(5) == {"separation": 12.5}
     agents = make_agents(cfg)
     assert [type(a) for a in agents] == [Agent] * 5 + [Adversary] * 2
     assert assign(base, 0, "close").roles == ("honest",) * 7
-    assert list(adversary.role_array(base)) == ["honest"] * 7
+    assert list(roles.role_array(base)) == ["honest"] * 7
     with pytest.raises(ConfigError, match="adversaries"):
         assign(base, 8, "close")
     with pytest.raises(ConfigError, match="adversaries"):
@@ -158,47 +160,45 @@ def test_assign_marks_the_last_ids_and_roles_travel_with_the_config() -> None:
 
 def test_bounds_warnings() -> None:
     base = hetero(steps=1)
-    assert adversary.bounds_warnings(assign(base, 1, "close")) == []
-    assert adversary.bounds_warnings(assign(base, 1, "close", {"separation": 6.5}))
-    assert adversary.bounds_warnings(assign(base, 1, "far", {"separation": 13.5}))
+    assert roles.bounds_warnings(assign(base, 1, "close")) == []
+    assert roles.bounds_warnings(assign(base, 1, "close", {"separation": 6.5}))
+    assert roles.bounds_warnings(assign(base, 1, "far", {"separation": 13.5}))
 
 
 def test_scenario_table() -> None:
     base = hetero(steps=1)
-    cfg = adversary.from_scenario_table(base, {"count": 2, "kind": "close", "separation": 2.0})
+    cfg = roles.from_scenario_table(base, {"count": 2, "kind": "close", "separation": 2.0})
     assert cfg.roles[-2:] == ("close", "close") and cfg.adversary_params(5) == {"separation": 2.0}
-    assert adversary.from_scenario_table(base, {}) is base
-    assert adversary.from_scenario_table(base, {"count": 0}) is base
+    assert roles.from_scenario_table(base, {}) is base
+    assert roles.from_scenario_table(base, {"count": 0}) is base
     with pytest.raises(ConfigError, match="rate"):
-        adversary.from_scenario_table(base, {"count": 1, "kind": "close", "rate": 1.0})
+        roles.from_scenario_table(base, {"count": 1, "kind": "close", "rate": 1.0})
     with pytest.raises(ConfigError, match="count"):
-        adversary.from_scenario_table(base, {"count": 1.5})
+        roles.from_scenario_table(base, {"count": 1.5})
 
 
 def test_cli_args() -> None:
     p = argparse.ArgumentParser()
-    adversary.add_cli_args(p)
+    cli.add_scenario_args(p)
+
+    def resolve(*argv: str) -> RunConfig:
+        return cli.resolve_args(p.parse_args(["--steps", "1", *argv]))[1]
+
     base = hetero(steps=1)
-    a = p.parse_args(["--adversaries", "2", "--adversary-kind", "drift", "--adv-rate", "1"])
-    cfg = adversary.apply_args(base, a)
+    cfg = resolve("--adversaries", "2", "--adversary-kind", "drift", "--adv-rate", "1")
     assert cfg.roles[-2:] == ("drift", "drift") and cfg.adversary_params(6)["rate"] == 1.0
-    assert adversary.apply_args(base, p.parse_args([])) is base
+    assert resolve() == base
     with pytest.raises(ConfigError, match="--adv-separation"):
-        adversary.apply_args(
-            base,
-            p.parse_args(
-                ["--adversaries", "1", "--adversary-kind", "drift", "--adv-separation", "3"]
-            ),
-        )
+        resolve("--adversaries", "1", "--adversary-kind", "drift", "--adv-separation", "3")
     with pytest.raises(ConfigError, match="--adv-rate"):
-        adversary.apply_args(base, p.parse_args(["--adv-rate", "1"]))
+        resolve("--adv-rate", "1")
     assert "--adv-separation" in p.format_help()
 
 
 def honest_violations(config: RunConfig) -> int:
     """Steps x pairs where an honest agent's own d_ij is outside its [d_min, d_max]."""
     res = run(config, agents=make_agents(config))
-    h = adversary.honest_mask(config)
+    h = roles.honest_mask(config)
     lo = np.array([a.d_min for a in config.agents])[h][None, :, None]
     hi = np.array([a.d_max for a in config.agents])[h][None, :, None]
     d = res.d[:, h, :]

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.config import RunConfig
-from world import scenario
+from engine.runner import RunResult, StepState, run
+from runconfig import scenario
+from runconfig.run import RunConfig
 from world.metrics import settled_time
-from world.runner import RunResult, StepState, run
 
 
 def resolved(name: str, seed: int) -> RunConfig:

@@ -11,14 +11,14 @@ import pytest
 from protocol.config import (
     AgentParams,
     ConfigError,
-    RunConfig,
     WorldParams,
     coerce,
     field_docs,
     from_dict,
     with_dim,
 )
-from world import scenario
+from runconfig import scenario
+from runconfig.run import RunConfig
 
 TS = 0.02
 

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from procs import Procs, Watch, wait_for
 
+from engine.runner import run
 from recorder.process import RecorderProcess, free_path
 from recorder.process import parse_args as recorder_args
 from recorder.readback import load
-from world import scenario
-from world.runner import run
+from runconfig import scenario
 
 TS = 0.02  # the heterogeneous scenario's step
 

@@ -14,13 +14,15 @@ import json
 import sys
 import threading
 
+import msgpack
 import numpy as np
 from procs import ROOT, Procs, Watch, wait_for
 
-from agent.law import Agent, Observation
+from agent.law import Agent
 from protocol import messages as m
-from protocol.config import AgentParams
-from world import scenario
+from protocol.config import AgentParams, WorldParams
+from protocol.observation import Observation
+from runconfig import draws, scenario
 
 FOREIGN = ROOT / "tests" / "foreign_agent.py"
 STEPS = 300
@@ -45,7 +47,7 @@ def test_foreign_agent_imports_only_zenoh_msgpack_and_the_stdlib() -> None:
 def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, router: str) -> None:
     sc = scenario.override(scenario.load("heterogeneous"), {"n": 2, "seed": 1, "steps": STEPS})
     cfg = scenario.resolve(sc)
-    params = scenario.params_for(sc, cfg, 1)
+    params = draws.params_for(sc, cfg, 1)
     trace = procs.tmp / "trace.npz"
     log = procs.tmp / "foreign.jsonl"
     common = ["--run-id", RUN, "--connect", router]
@@ -77,10 +79,6 @@ def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, r
                 *common,
                 "--id",
                 "auto",
-                "--params",
-                json.dumps(params.to_dict()),
-                "--ts",
-                repr(cfg.world.ts),
                 "--log",
                 str(log),
             ],
@@ -111,9 +109,18 @@ def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, r
     reply = events[0]["join_reply"]
     assert reply["ok"] is True and reply["id"] == 1 and reply["reason"] == ""
     assert isinstance(reply["nonce"], str) and isinstance(reply["step"], int)
+    # everything it ran with came in the reply: no scenario, no --params, no random generator
+    assert reply["params"] == params.to_dict() and reply["world"] == cfg.world.to_dict()
+    assert (reply["role"], reply["adversary"], reply["seed"]) == ("honest", {}, cfg.seed)
     steps = [e for e in events if "beacon" in e]
     assert [e["beacon"]["step"] for e in steps] == list(range(STEPS))  # every step, once
-    assert events[-1]["end"] == {"v": 1, "type": "end", "step": STEPS, "id": 1, "reason": "done"}
+    assert events[-1]["end"] == {
+        "v": m.VERSION,
+        "type": "end",
+        "step": STEPS,
+        "id": 1,
+        "reason": "done",
+    }
 
     # every beacon holds the fields the document promises, with their types
     tr = np.load(trace)
@@ -121,7 +128,7 @@ def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, r
         b = e["beacon"]
         k = b["step"]
         assert set(b) == BEACON_FIELDS
-        assert b["v"] == 1 and b["type"] == "beacon" and b["id"] == 1
+        assert b["v"] == m.VERSION and b["type"] == "beacon" and b["id"] == 1
         assert isinstance(b["pinned"], bool)
         for vec in [b["x"], b["vel"], *b["nx"], *b["nv"]]:
             assert len(vec) == 2 and all(isinstance(c, float) for c in vec)
@@ -135,7 +142,7 @@ def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, r
             assert np.linalg.norm(tr["x"][k, 0] - tr["x"][k, 1]) >= params.r
     assert steps[0]["beacon"]["nb"] == [0]  # the law has a neighbour to work with
 
-    # its commands are the law's (to rounding: plain-Python pow and exp are not numpy's) ...
+    # its commands are the law's, bit for bit (docs/model.md gives the evaluation order) ...
     law = Agent(1, params, cfg.world.ts)
     for e in steps:
         b = e["beacon"]
@@ -150,11 +157,11 @@ def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, r
             vs=np.array(b["nv"], dtype=float).reshape(len(nb), 2),
         )
         u = law.step(obs)
-        np.testing.assert_allclose(e["u"], u, rtol=1e-9, atol=1e-9)
+        assert e["u"] == u
         tel = e["telemetry"]
         assert tel["step"] == b["step"] + 1 and tel["nb"] == sorted(law.d)
-        np.testing.assert_allclose(tel["d"], [law.d[j] for j in tel["nb"]], rtol=1e-12)
-        np.testing.assert_allclose(tel["dhat"], [law.dhat[j] for j in tel["nb"]], rtol=1e-12)
+        assert tel["d"] == [law.d[j] for j in tel["nb"]]
+        assert tel["dhat"] == [law.dhat[j] for j in tel["nb"]]
     # ... and the world integrated them (model step 8; v_max = 5 m/s never binds here)
     us = np.array([e["u"] for e in steps])
     v_next = tr["v"][:STEPS, 1] + cfg.world.ts * us
@@ -175,6 +182,9 @@ def test_the_worked_example_of_the_doc_is_what_the_code_sends() -> None:
     assert law.d == {0: 10.0} and law.dhat == {0: 10.0}
     join_block = blocks[2]
     rows = [line.split("  ")[0] for line in join_block.strip().splitlines() if line.strip()]
-    join, reply = " ".join(rows[:2]), " ".join(rows[2:])
-    assert bytes.fromhex(join) == m.join(None, None, "3f2a")
-    assert bytes.fromhex(reply) == m.join_reply(True, 1, "3f2a", 0)
+    assert bytes.fromhex(" ".join(rows)) == m.join(None, None, "3f2a")
+    reply_block = section.split("```json\n", 1)[1].split("```", 1)[0]
+    spec = m.agent_spec(AgentParams().to_dict(), WorldParams().to_dict(), "honest", {}, 0)
+    sent = m.join_reply(True, 1, "3f2a", 0, "", spec)
+    assert json.loads(reply_block) == msgpack.unpackb(sent)
+    assert f"({len(sent)} bytes;" in section

@@ -31,10 +31,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from procs import Procs, wait_for
 
+from engine.runner import run
 from protocol import messages as m
 from protocol.keys import Keys
-from world import scenario
-from world.runner import run
+from runconfig import scenario
 
 DIM = 2
 FAR = 1 << 32  # a step no run reaches (yet below MAX_STEP, so it validates)

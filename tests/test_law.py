@@ -12,8 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.law import Agent, Observation, bump, bump_gradient, cohesion, norm, rho, sigma
+from agent.law import Agent, bump, bump_gradient, cohesion, rho, sigma
 from protocol.config import AgentParams
+from protocol.geometry import norm
+from protocol.observation import Observation
 
 TS = 0.02
 

@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 from procs import env, wait_for
 
-from world import scenario
-from world.runner import run
+from engine.runner import run
+from runconfig import scenario
 
 N = 7
 STEPS = 300

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from agent.law import Observation, norm, pair_distances
 from protocol.config import WorldParams
+from protocol.geometry import norm, pair_distances
+from protocol.observation import Observation
 from world.physics import World, components, graph, limit, select_pins, sense
 
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from procs import ROOT, Procs, Watch, env, wait_for
 
+from engine.runner import run
 from protocol import messages as m
-from world import scenario
-from world.runner import run
+from runconfig import scenario
 
 N = 7
 
@@ -156,7 +156,7 @@ def test_malformed_and_wrong_version_messages_are_refused(procs: Procs, router: 
         watch.close()
     text = w.text()
     assert "not msgpack" in text
-    assert "schema version 99, expected 1" in text
+    assert f"schema version 99, expected {m.VERSION}" in text
     assert "does not match the key's id" in text
     assert "u is not finite" in text
     assert agents[2].wait(10) == 0 and agents[1].wait(10) == 0

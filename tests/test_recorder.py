@@ -16,13 +16,13 @@ os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
 
 from procs import Procs, wait_for  # noqa: E402
 
-from protocol.config import RunConfig  # noqa: E402
+from engine.runner import RunResult, run  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
 from recorder.readback import RecordingError, load  # noqa: E402
 from recorder.rrd import RunRecorder, default_path  # noqa: E402
-from world import scenario  # noqa: E402
+from runconfig import scenario  # noqa: E402
+from runconfig.run import RunConfig  # noqa: E402
 from world.metrics import METRIC_NAMES  # noqa: E402
-from world.runner import RunResult, run  # noqa: E402
 
 STEPS = 200
 
@@ -181,8 +181,8 @@ def test_cut_before_first_flush_is_a_clear_error(recorded: tuple, tmp_path: Path
 KILL_SCRIPT = """
 import sys
 from recorder.rrd import RunRecorder
-from world import scenario
-from world.runner import run
+from runconfig import scenario
+from engine.runner import run
 
 sc = scenario.override(scenario.load("heterogeneous"), {"steps": 200000, "seed": 5})
 cfg = scenario.resolve(sc)

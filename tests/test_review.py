@@ -15,12 +15,12 @@ import pytest
 
 os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
 
-from protocol.config import RunConfig  # noqa: E402
+from engine.runner import RunResult  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
-from world import scenario  # noqa: E402
+from runconfig import scenario  # noqa: E402
+from runconfig.run import RunConfig  # noqa: E402
 from world.export import export_arrays  # noqa: E402
 from world.metrics import settled_time  # noqa: E402
-from world.runner import RunResult  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
@@ -97,9 +97,9 @@ def test_separation_error_matches_definition(recorded: tuple) -> None:
 
 
 def test_viewer_heatmap_has_the_same_pairs(tmp_path: Path) -> None:
+    from engine.runner import run
     from recorder.readback import load
     from recorder.rrd import RunRecorder
-    from world.runner import run
 
     sc = scenario.override(scenario.load("heterogeneous"), {"steps": 120, "seed": 4})
     cfg = scenario.resolve(sc)

@@ -1,4 +1,4 @@
-"""Tests of scenarios (world/scenario.py, world/cli.py) and of the export (tools/spawn.py)."""
+"""Scenarios (runconfig/scenario.py, runconfig/cli.py) and the export (tools/spawn.py)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.config import ConfigError, RunConfig
-from world import cli, scenario
+from engine.runner import run
+from protocol.config import ConfigError
+from runconfig import cli, scenario
+from runconfig.run import RunConfig
 from world.physics import graph, select_pins, sense
-from world.runner import run
 
 ROOT = Path(__file__).resolve().parent.parent
 

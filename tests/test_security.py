@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 from procs import ROOT, Procs, env, free_port, wait_for
 
+from engine.runner import run
 from protocol import security
 from protocol.keys import Keys
-from world import scenario
-from world.runner import run
+from runconfig import scenario
 
 N = 7
 STEPS = 2000

@@ -1,20 +1,24 @@
-"""tools/trials.py: grid, resume, aggregation and the per-run metrics on a tiny grid."""
+"""tools/trials.py and the study package: grid, resume, aggregation and the per-run metrics on
+a tiny grid."""
 
 from __future__ import annotations
 
 import csv
 import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agent.adversary import assign, make_agents
+from agent.adversary import make_agents
+from engine.runner import run
 from protocol.config import ConfigError
-from world import scenario
-from world.runner import run
+from runconfig import scenario
+from runconfig.roles import assign
+from study import aggregate as agg
+from study import grid as gr
+from study import honest, report, results, runs
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -22,7 +26,6 @@ ROOT = Path(__file__).resolve().parent.parent
 def _load():
     spec = importlib.util.spec_from_file_location("trials", ROOT / "tools" / "trials.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["trials"] = mod  # so pool workers (fork) can unpickle its functions
     spec.loader.exec_module(mod)
     return mod
 
@@ -37,15 +40,15 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_parsing_and_grid() -> None:
-    assert trials.parse_ints("0-3,7,2", "seeds") == [0, 1, 2, 3, 7]
-    assert trials.parse_switch("on,off", "bump") == [True, False]
+    assert gr.parse_ints("0-3,7,2", "seeds") == [0, 1, 2, 3, 7]
+    assert gr.parse_switch("on,off", "bump") == [True, False]
     with pytest.raises(ConfigError, match="seeds"):
-        trials.parse_ints("3-1", "seeds")
+        gr.parse_ints("3-1", "seeds")
     with pytest.raises(ConfigError, match="bump"):
-        trials.parse_switch("maybe", "bump")
+        gr.parse_switch("maybe", "bump")
     with pytest.raises(ConfigError, match="kinds"):
-        trials.parse_kinds("close,sneaky")
-    cells = trials.grid(["close", "far"], [0, 2], [True], [True, False])
+        gr.parse_kinds("close,sneaky")
+    cells = gr.grid(["close", "far"], [0, 2], [True], [True, False])
     # a count of 0 is one cell whatever the kinds
     assert [(c.kind, c.adversaries, c.bump) for c in cells] == [
         ("none", 0, True),
@@ -59,21 +62,21 @@ def test_parsing_and_grid() -> None:
 
 def test_resume_skips_finished_runs(tmp_path: Path) -> None:
     base = scenario.override(scenario.load("heterogeneous"), {"steps": 60})
-    cells = trials.grid(["close"], [0, 1], [True], [True, False])
-    tasks = trials.build_tasks(base, cells, [0, 1], {})
+    cells = gr.grid(["close"], [0, 1], [True], [True, False])
+    tasks = gr.build_tasks(base, cells, [0, 1], {})
     assert len(tasks) == 8 and len({t.key for t in tasks}) == 8
-    first = trials.run_grid(tasks[:5], tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    first = runs.run_grid(tasks[:5], tmp_path, jobs=1, stream=open("/dev/null", "w"))
     assert (first.executed, first.skipped) == (5, 0)
     assert len(rows(tmp_path / "results.csv")) == 5
-    again = trials.run_grid(tasks, tmp_path, jobs=2, stream=open("/dev/null", "w"))
+    again = runs.run_grid(tasks, tmp_path, jobs=2, stream=open("/dev/null", "w"))
     assert (again.executed, again.skipped) == (3, 5)  # only the unfinished runs, in a pool
     assert len(rows(tmp_path / "results.csv")) == 8 and len(again.rows) == 8
-    done = trials.run_grid(tasks, tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    done = runs.run_grid(tasks, tmp_path, jobs=1, stream=open("/dev/null", "w"))
     assert (done.executed, done.skipped) == (0, 8)
     assert len(rows(tmp_path / "results.csv")) == 8
     # a changed configuration (more steps) is a different run, not a finished one
-    longer = trials.build_tasks(scenario.override(base, {"steps": 61}), cells[:1], [0], {})
-    assert trials.run_grid(longer, tmp_path, stream=open("/dev/null", "w")).executed == 1
+    longer = gr.build_tasks(scenario.override(base, {"steps": 61}), cells[:1], [0], {})
+    assert runs.run_grid(longer, tmp_path, stream=open("/dev/null", "w")).executed == 1
 
 
 def test_main_writes_tables_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -98,9 +101,9 @@ def test_main_writes_tables_and_resumes(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_aggregation_means_and_spreads() -> None:
-    cell = trials.Cell("close", 1, True, False)
-    other = trials.Cell("none", 0, True, False)
-    base = {c: "" for c in trials.COLUMNS}
+    cell = gr.Cell("close", 1, True, False)
+    other = gr.Cell("none", 0, True, False)
+    base = {c: "" for c in results.COLUMNS}
     mk = [
         {
             **base,
@@ -125,14 +128,14 @@ def test_aggregation_means_and_spreads() -> None:
             "settled_time": "5.0",
         }
     )
-    s_cell, s_other = trials.aggregate(mk, [cell, other])
+    s_cell, s_other = agg.aggregate(mk, [cell, other])
     assert (s_cell.runs, s_cell.settled, s_cell.honest_viol_runs) == (3, 2, 3)
     m, sd, n = s_cell.stats["honest_viol"]
     assert (m, n) == (20.0, 3) and sd == pytest.approx(10.0)  # sample sd
     assert s_cell.stats["settled_time"][:3] == (30.0, pytest.approx(math.sqrt(200)), 2)
     assert (s_other.runs, s_other.honest_viol_runs) == (1, 0)
     assert math.isnan(s_other.stats["closest_adv"][0])
-    table = trials.markdown([s_cell, s_other])
+    table = report.markdown([s_cell, s_other])
     assert "| 1 close | on | off | 3 | 2/3 | 3/3 | 30.0 ± 14.1 | 20 ± 10 |" in table
     assert "| 0 | on | off | 1 | 1/1 | 0/1 | 5.0 | 0 |" in table
 
@@ -145,9 +148,9 @@ def test_metrics_from_arrays_match_the_in_process_tracker() -> None:
         2,
         "close",
     )
-    live = trials.run_inprocess(cfg)
+    live = runs.run_inprocess(cfg)
     res = run(cfg, agents=make_agents(cfg))
-    again = trials.metrics_from_arrays(cfg, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+    again = honest.metrics_from_arrays(cfg, res.t, res.x, res.v, res.pins, res.d, res.dhat)
     assert live.keys() == again.keys()
     for k in live:
         assert live[k] == pytest.approx(again[k], nan_ok=True), k

@@ -19,9 +19,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from protocol.config import RunConfig  # noqa: E402
-from world import scenario  # noqa: E402
-from world.runner import run  # noqa: E402
+from engine.runner import run  # noqa: E402
+from runconfig import scenario  # noqa: E402
+from runconfig.run import RunConfig  # noqa: E402
 
 
 @dataclass
@@ -71,7 +71,7 @@ def best_rate(config: RunConfig, repeats: int) -> float:
 
 
 def bench_in_process(opts: Options) -> list[Row]:
-    """The issue's figure: steps/s of world.runner.run, heterogeneous draws, n = 7, 30, 100."""
+    """The issue's figure: steps/s of engine.runner.run, heterogeneous draws, n = 7, 30, 100."""
     # (n, steps, target): targets from the issue, for this 2-core machine
     cases = [(7, 1000, 2000.0), (30, 1000, 500.0), (100, 300, None)]
     rows = []

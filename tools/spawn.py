@@ -27,10 +27,12 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
 from agent import process as agent_process  # noqa: E402  (imported once, then forked)
 from protocol import messages as m  # noqa: E402
-from protocol.config import ConfigError, RunConfig  # noqa: E402
+from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import make_config  # noqa: E402
-from world import cli  # noqa: E402
+from runconfig import cli  # noqa: E402
+from runconfig.roles import role_array  # noqa: E402
+from runconfig.run import RunConfig  # noqa: E402
 
 STOP_GRACE = 1.5  # s: children get SIGTERM, then SIGKILL after this (all gone within 2 s)
 PR_SET_PDEATHSIG = 1
@@ -94,20 +96,20 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> int:
+    # imported here, not at the top: the multi-process path forks every agent from this
+    # process, and they should not carry Rerun and the engine with them
+    from engine.runner import run
+    from recorder.inprocess import record_run
     from world.export import export_arrays, write_npz
-    from world.runner import run
+    from world.metrics import settled_time
 
     t0 = time.perf_counter()
     path = None
     if args.no_record:
         res = run(config)
     else:
-        from recorder.inprocess import record_run
-
         res, path = record_run(config, Path(args.record_dir) / f"{run_id}.rrd", run_id)
     wall = time.perf_counter() - t0
-    from world.metrics import settled_time
-
     settled = settled_time(res.t, res.metric("max_speed"), res.metric("components"))
     print(
         table(
@@ -125,8 +127,6 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
         )
     )
     if args.export:
-        from agent.adversary import role_array
-
         arrays = export_arrays(
             config, res.t, res.x, res.v, res.pins, res.d, res.dhat, {"role": role_array(config)}
         )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.config import RunConfig
+from runconfig.run import RunConfig
 
 PER_AGENT = ("r", "d0", "d_min", "d_max", "k_d")
 

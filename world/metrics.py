@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.law import norm
+from protocol.geometry import norm
 from world.physics import components, graph
 
 SETTLE_SPEED = 0.05  # m/s: "at rest" for the settled time

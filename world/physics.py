@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from agent.law import Observation, norm, pair_distances
 from protocol.config import WorldParams
+from protocol.geometry import norm, pair_distances
+from protocol.observation import Observation
 
 
 def sense(x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ import argparse
 import logging
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -24,13 +25,13 @@ from protocol.transport import (
     process_main,
     serve,
 )
-from world import cli, scenario
+from runconfig import cli, draws
+from runconfig.kinds import HONEST
+from world.membership import Membership
 from world.metrics import settled_time
 from world.physics import World, components, graph, neighbours
 
 PROGRESS_EVERY = 0.1  # s between two progress messages (spawn's progress bar)
-JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id after this
-MAX_PENDING = 1000  # joins waiting for their token at once; more are refused (a join flood)
 LINK_GRACE = 3.0  # s: after the router is back, how long tokens lost with it have to return
 LINK_SETTLE = 0.2  # s: then a pause for every client's declarations to reach the router
 # s: a token's DELETE is acted on this much later, once it is clear whether the agent or the
@@ -99,18 +100,8 @@ class WorldProcess:
         self.stop = Stopper()
         self.rejects = m.RejectLog(log)
         self.lock = threading.Lock()
-        self.claimed: dict[int, str] = {}  # id -> nonce of the process that joined with it
-        self.claimed_at: dict[int, float] = {}  # when, to expire a join whose token never shows
-        self.r_of: dict[int, float] = {}
-        self.present: set[int] = set()  # ids whose liveliness token is up
-        self.pending: set[int] = set()  # claimed ids whose token has not shown yet
-        # tokens that vanished because the router did (not the agent): kept until it is back
-        self.suspended: set[int] = set()
-        self.link_epoch = 0  # +1 whenever the router is seen gone
-        self.token_gen: dict[int, int] = {}  # +1 on every PUT of an agent's token
+        self.members = Membership(max_misses=args.max_misses)  # joins, tokens, misses
         self.session: zenoh.Session | None = None
-        self.to_remove: set[int] = set()
-        self.dropped: set[int] = set()
         self.recorder_present = threading.Event()
         self.gone = threading.Event()  # set when no agent token is left
         self.ended = False
@@ -120,7 +111,6 @@ class WorldProcess:
         self.cmds: dict[int, list[float]] = {}
         self.all_in = threading.Event()
         self.latest: dict[int, tuple[int, list[float], float]] = {}  # realtime
-        self.misses: dict[int, int] = {}
         self.stats: dict[str, Any] = {
             "missed": 0,
             "joined": [],
@@ -140,39 +130,32 @@ class WorldProcess:
             nonce = m.nonce_of(payload)  # echoed when readable, so the asker learns why
             query.reply(self.keys.join, m.join_reply(False, None, nonce, 0, f"bad join: {e}"))
             return
-        nonce, want = msg["nonce"], msg.get("id")
+        nonce = msg["nonce"]
         with self.lock:
-            if self.ended:
-                ok, i, reason = False, want, "the run is over"
-            elif want is not None and want in self.claimed and self.claimed[want] != nonce:
-                ok, i, reason = False, want, f"id {want} is already taken by a live agent"
-            elif want is not None and want in self.dropped:
-                ok, i, reason = False, want, f"id {want} was dropped from this run"
-            else:
-                i = want
-                if i is None:
-                    i = next((c for c, n in self.claimed.items() if n == nonce), None)
-                if i is None:
-                    i = 0
-                    while i in self.claimed or i in self.dropped:
-                        i += 1
-                ok, reason = True, ""
-                if i not in self.claimed and i >= m.MAX_AGENTS:
-                    ok, i, reason = False, want, "no free id"
-                elif i not in self.claimed and len(self.pending) >= MAX_PENDING:
-                    ok, i, reason = False, want, "too many joins waiting for their token"
-                elif i not in self.claimed:
-                    self.claimed[i] = nonce
-                    self.claimed_at[i] = time.monotonic()
-                    if i not in self.present:
-                        self.pending.add(i)
-                    self.r_of.pop(i, None)
-                    if msg.get("r") is not None:
-                        self.r_of[i] = float(msg["r"])
-                    self.log.info("agent %d joined (step %d)", i, max(self.k, 0))
-        query.reply(self.keys.join, m.join_reply(ok, i, nonce, max(self.k, 0), reason))
-        if not ok:
-            self.log.warning("refused a join: %s", reason)
+            ans = self.members.join(msg.get("id"), nonce, msg.get("r"), time.monotonic())
+            k = max(self.k, 0)
+            if ans.new:
+                self.log.info("agent %d joined (step %d)", ans.id, k)
+        agent = self.agent_spec(ans.id, msg.get("r")) if ans.ok else None
+        query.reply(self.keys.join, m.join_reply(ans.ok, ans.id, nonce, k, ans.reason, agent))
+        if not ans.ok:
+            self.log.warning("refused a join: %s", ans.reason)
+
+    def agent_spec(self, i: int, r: float | None) -> dict[str, Any]:
+        """What agent i is told when it joins: its parameters (with the range it gave, which
+        the world senses with), the world's, its role, its kind's parameters, the seed."""
+        params = draws.params_for(self.sc, self.config, i)
+        if r is not None:
+            params = replace(params, r=float(r))
+        cfg = self.config
+        inside = i < cfg.n
+        return m.agent_spec(
+            params.to_dict(),
+            cfg.world.to_dict(),
+            cfg.role(i) if inside else HONEST,
+            cfg.adversary_params(i) if inside else {},
+            cfg.seed,
+        )
 
     def on_presence(self, sample: zenoh.Sample) -> None:
         i = Keys.last_id(sample.key_expr)
@@ -180,15 +163,12 @@ class WorldProcess:
             return
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.token_gen[i] = self.token_gen.get(i, 0) + 1
-                self.present.add(i)
-                self.pending.discard(i)
-                self.suspended.discard(i)
+                self.members.token_up(i)
                 self.gone.clear()
             elif not self.connected():
                 self._suspend(i)
             else:
-                args = (i, self.token_gen.get(i, 0), self.link_epoch)
+                args = (i, self.members.token_gen.get(i, 0), self.members.link_epoch)
                 timer = threading.Timer(CONFIRM, self._confirm_vanish, args)
                 timer.daemon = True
                 timer.start()
@@ -196,32 +176,28 @@ class WorldProcess:
     def _suspend(self, i: int) -> None:
         """The router is gone, not (necessarily) agent i: every token vanishes with it; keep
         the agent until the router is back (see await_link).  Lock held."""
-        if not self.suspended:
+        if self.members.suspend(i):
             self.log.warning("lost the router (step %d)", max(self.k, 0))
-        self.suspended.add(i)
-        self.link_epoch += 1
 
     def _confirm_vanish(self, i: int, gen: int, epoch: int) -> None:
         with self.lock:
-            if self.token_gen.get(i, 0) != gen or i in self.suspended:
+            if not self.members.still_gone(i, gen):
                 return  # the token is back already, or was taken for the router's
-            if self.link_epoch != epoch or not self.connected():
+            if self.members.link_epoch != epoch or not self.connected():
                 self._suspend(i)
             else:
                 self._vanish(i)
 
     def _vanish(self, i: int) -> None:
         """Agent i's token is gone for good: free its id, stop waiting for it (lock held)."""
-        self.present.discard(i)
-        self.pending.discard(i)
-        self.claimed.pop(i, None)
-        self.r_of.pop(i, None)
         self.latest.pop(i, None)
-        if not self.present:
+        if self.members.vanish(i, i in self.world or i in self.expect):
+            if self.ended:  # every agent leaves at the end of the run: nothing to warn about
+                self.log.debug("agent %d left after the end", i)
+            else:
+                self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
+        if not self.members.present:
             self.gone.set()
-        if i in self.world or i in self.expect:
-            self.to_remove.add(i)
-            self.log.warning("agent %d vanished (step %d)", i, max(self.k, 0))
         if i in self.expect:
             self.expect.discard(i)
             if len(self.cmds.keys() & self.expect) >= len(self.expect):
@@ -249,14 +225,13 @@ class WorldProcess:
         back = time.monotonic()
         while time.monotonic() - back < LINK_GRACE:
             with self.lock:
-                if not self.suspended:
+                if not self.members.suspended:
                     break
             if self.stop.wait(0.02):
                 return False
         with self.lock:
-            for i in sorted(self.suspended):
+            for i in self.members.resume():
                 self._vanish(i)
-            self.suspended.clear()
         self.stop.wait(LINK_SETTLE)
         self.log.info("router back after %.1f s: resuming at step %d", time.monotonic() - t_lost, k)
         return not self.stop.is_set()
@@ -330,15 +305,11 @@ class WorldProcess:
         self.finish(reason, wall)
         return {"done": 0, "router lost": 3}.get(reason, 130)
 
-    def ready(self) -> set[int]:
-        """Ids that joined and whose presence token is up."""
-        return self.claimed.keys() & self.present
-
     def wait_start(self, expect: int) -> bool:
         deadline = time.monotonic() + self.args.start_timeout
         while not self.stop.is_set():
             with self.lock:
-                n_ready = len(self.ready())
+                n_ready = len(self.members.ready())
             rec_ok = self.recorder_present.is_set() or not self.args.wait_recorder
             if n_ready >= expect and rec_ok:
                 return True
@@ -360,16 +331,11 @@ class WorldProcess:
         """Apply joins and departures between steps (the new flock holds from step k)."""
         w, cfg = self.world, self.config
         with self.lock:
-            now = time.monotonic()
-            for i in sorted(self.pending):
-                if now - self.claimed_at.get(i, now) > JOIN_GRACE:
-                    self.log.warning("agent %d joined but never showed its token: freed", i)
-                    self.claimed.pop(i, None)
-                    self.pending.discard(i)
-            gone = set(self.to_remove)
-            self.to_remove.clear()
-            new = sorted(self.ready() - set(w.ids) - gone - self.dropped)
-        for i in sorted(gone):
+            for i in self.members.expire(time.monotonic()):
+                self.log.warning("agent %d joined but never showed its token: freed", i)
+            gone, new = self.members.changes(set(w.ids))
+            r_of = dict(self.members.r_of)
+        for i in gone:
             if i in w:
                 w.remove(i)
                 self.stats["left"].append([i, k])
@@ -377,17 +343,15 @@ class WorldProcess:
             if pub is not None:
                 pub.undeclare()
         for i in new:
-            r = self.r_of.get(i, scenario.params_for(self.sc, cfg, i).r)
+            r = r_of.get(i, draws.params_for(self.sc, cfg, i).r)
             if k == 0 and i < cfg.n:
                 x, v = cfg.x0[i], cfg.v0[i]
             else:
                 _, xs, _, _ = w.arrays()
-                rng = scenario.joiner_rng(cfg.seed, i)
-                x, v = scenario.place(rng, xs, cfg.spread, self.dim), (0.0,) * self.dim
+                x, v = draws.joiner_position(cfg, i, xs), (0.0,) * self.dim
                 self.log.info("agent %d enters at step %d", i, k)
             w.add(i, x, v, r)
             self.beacon_pub[i] = self.session.declare_publisher(self.keys.beacon(i))
-            self.misses[i] = 0
             self.stats["joined"].append([i, k])
 
     def loop(self) -> str:
@@ -405,12 +369,12 @@ class WorldProcess:
             s, _ = w.sense_step()
             ids, x, v, _ = w.arrays()
             xl, vl = x.tolist(), v.tolist()
-            if args.realtime and (self.suspended or not self.connected()):
+            if args.realtime and (self.members.suspended or not self.connected()):
                 paused = time.monotonic()  # no router: simulated time stops until it is back
                 if not self.await_link(k):
                     return "interrupted" if self.stop.is_set() else "router lost"
                 t_start += time.monotonic() - paused
-            epoch = self.link_epoch
+            epoch = self.members.link_epoch
             last = k == cfg.steps
             if not last:
                 # beacons first: the agents compute while the world does its bookkeeping
@@ -484,11 +448,11 @@ class WorldProcess:
             with self.lock:
                 cmds = dict(self.cmds)
                 missing = self.expect - cmds.keys()
-            if not missing or (epoch == self.link_epoch and self.connected()):
+            if not missing or (epoch == self.members.link_epoch and self.connected()):
                 break
             if not self.await_link(k):
                 return None
-            epoch = self.link_epoch
+            epoch = self.members.link_epoch
             with self.lock:
                 if self.expect - self.cmds.keys():
                     self.all_in.clear()
@@ -497,18 +461,17 @@ class WorldProcess:
             self.state_pub.put(state_msg)
             self.send_beacons(k, *beacons)
         with self.lock:
-            leaving = set(self.to_remove)
-        for i in sorted(asked):
-            if i in cmds:
-                self.misses[i] = 0
-                continue
-            if i not in self.world or i in leaving:
-                continue
-            self.stats["missed"] += 1
-            self.misses[i] = self.misses.get(i, 0) + 1
-            self.log.warning("agent %d missed step %d (%d in a row)", i, k, self.misses[i])
-            if self.misses[i] >= self.args.max_misses:
-                self.drop(i, k)
+            leaving = set(self.members.to_remove)
+            for i in sorted(asked):
+                if i in cmds:
+                    self.members.answered(i)
+                elif i in self.world and i not in leaving:
+                    self.stats["missed"] += 1
+                    drop = self.members.missed(i)
+                    row = self.members.misses[i]
+                    self.log.warning("agent %d missed step %d (%d in a row)", i, k, row)
+                    if drop:
+                        self.drop(i, k)
         return cmds
 
     def collect_realtime(self, k: int, tick: float, asked: set[int]) -> dict[int, Any]:
@@ -531,10 +494,9 @@ class WorldProcess:
         return cmds
 
     def drop(self, i: int, k: int) -> None:
-        self.log.error("dropping agent %d after %d missed steps", i, self.misses[i])
-        with self.lock:
-            self.dropped.add(i)
-            self.to_remove.add(i)
+        """Drop agent i for its misses (lock held): it gets an end on its beacon key."""
+        self.log.error("dropping agent %d after %d missed steps", i, self.members.misses[i])
+        self.members.drop(i)
         self.stats["dropped"].append([i, k])
         pub = self.beacon_pub.get(i)
         if pub is not None:
@@ -567,7 +529,7 @@ class WorldProcess:
             summary["age_median_steps"] = float(np.median(ages))
             summary["age_p99_steps"] = float(np.percentile(ages, 99))
         with self.lock:
-            self.ended = True
+            self.ended = self.members.ended = True
         self.end_pub.put(m.lifecycle("end", step=max(k_last, 0), reason=reason, stats=summary))
         self.say_goodbye(k_last, reason)
         if self.args.trace:
@@ -587,7 +549,7 @@ class WorldProcess:
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             with self.lock:
-                left = sorted(self.present)
+                left = sorted(self.members.present)
             if not left:
                 return
             for i in left:

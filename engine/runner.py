@@ -1,7 +1,8 @@
 """In-process runner: N agents and one world in one process, no transport.
 
-It drives exactly the modules the processes use (``agent.law.Agent``, ``world.physics.World``),
-so a lockstep multi-process run gives the same numbers bit for bit.
+It drives exactly the modules the processes use (``agent.law.Agent`` and its adversaries, one
+per agent by its role; ``world.physics.World``), so a lockstep multi-process run gives the same
+numbers bit for bit.  This is the reference the process runtime is checked against.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.adversary import make_agents
 from agent.law import Agent
-from protocol.config import RunConfig
+from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES, step_metrics
 from world.physics import World
 
@@ -57,13 +59,6 @@ def make_world(config: RunConfig) -> World:
     for i, a in enumerate(config.agents):
         world.add(i, config.x0[i], config.v0[i], a.r)
     return world
-
-
-def make_agents(config: RunConfig) -> list[Agent]:
-    """One law per agent of the run, ids 0..n-1: honest, or the adversary its role names."""
-    from agent.adversary import make_agent
-
-    return [make_agent(i, config) for i in range(config.n)]
 
 
 def memory(agents: list[Agent], n: int) -> tuple[np.ndarray, np.ndarray]:

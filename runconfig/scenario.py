@@ -1,9 +1,11 @@
-"""Scenarios are data (TOML files in ``world/scenarios/``); this module resolves them into runs.
+"""Scenarios are data (one TOML file each, bundled ones in ``runconfig/scenarios/``); this
+module reads them and resolves them into runs.
 
 A scenario has a name, n, dim, duration, spread, seed, base ``[agent]`` and ``[world]``
-parameters and per-agent ``[draw]`` rules.  :func:`resolve` turns it, plus any overrides, into a
-:class:`protocol.config.RunConfig`: initial positions and every agent's parameters, all drawn
-from the one seed.  See ``docs/model.md`` for the exact drawing order.
+parameters, per-agent ``[draw]`` rules and an optional ``[adversaries]`` table.
+:func:`resolve` turns it, plus any overrides, into a :class:`runconfig.run.RunConfig`: initial
+positions and every agent's parameters, all drawn from the one seed (``runconfig.draws``), and
+the roles (``runconfig.roles``).  See ``docs/model.md`` for the exact drawing order.
 """
 
 from __future__ import annotations
@@ -16,19 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from agent.law import norm
-from protocol.config import (
-    AgentParams,
-    ConfigError,
-    RunConfig,
-    WorldParams,
-    coerce,
-    with_dim,
-)
+from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
+from runconfig import roles
+from runconfig.draws import draw_params, place, rngs
+from runconfig.run import RunConfig
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-MIN_GAP = 2.0  # m: initial positions are redrawn until every pair is at least this far apart
-MAX_TRIES = 10_000  # redraws of one agent's position before the spread is declared too small
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
 AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
 WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
@@ -48,7 +43,7 @@ class Scenario:
     agent: dict[str, Any] = field(default_factory=dict)
     world: dict[str, Any] = field(default_factory=dict)
     draw: dict[str, dict[str, Any]] = field(default_factory=dict)
-    adversaries: dict[str, Any] = field(default_factory=dict)  # see agent/adversary.py
+    adversaries: dict[str, Any] = field(default_factory=dict)  # see runconfig/roles.py
 
 
 def available() -> list[str]:
@@ -163,59 +158,6 @@ def _check_top(sc: Scenario) -> None:
         raise ConfigError(f"scenario: seed must be >= 0, got {sc.seed}")
 
 
-def place(rng: np.random.Generator, others: np.ndarray, spread: float, dim: int) -> np.ndarray:
-    """One position uniform in [-spread/2, spread/2]^dim, redrawn until >= MIN_GAP from others."""
-    for _ in range(MAX_TRIES):
-        x = rng.uniform(-spread / 2, spread / 2, size=dim)
-        if len(others) == 0 or float(np.min(norm(others - x))) >= MIN_GAP:
-            return x
-    raise ConfigError(
-        f"scenario: spread {spread} is too small to place {len(others) + 1} agents "
-        f"at least {MIN_GAP} m apart"
-    )
-
-
-def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
-    """(positions, parameters) generators, both from the run's one seed."""
-    return np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
-
-
-def joiner_rng(seed: int, agent_id: int) -> np.random.Generator:
-    """Generator that places agent ``agent_id`` joining late (derived from the run's seed)."""
-    return np.random.default_rng([seed, 2, agent_id])
-
-
-def draw_params(sc: Scenario, base: AgentParams, rng: np.random.Generator) -> AgentParams:
-    """One agent's parameters: base, then the [draw] rules in order, then their clips.
-
-    A drawn field that is also set in ``sc.agent`` (an override) is drawn all the same, so the
-    other draws stay as they were, and then replaced by the override before clipping.
-    """
-    vals = {name: float(rng.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
-    vals = {k: v for k, v in vals.items() if k not in sc.agent}
-    a = base
-    if vals:
-        a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
-    for name, rule in sc.draw.items():
-        if "clip" in rule:
-            lo, hi = (getattr(a, c) for c in rule["clip"])
-            a = replace(a, **{name: float(min(max(getattr(a, name), lo), hi))})
-    return a
-
-
-def extra_params(sc: Scenario, agent_id: int) -> AgentParams:
-    """Parameters of an agent beyond the scenario's n (joining late), drawn from the seed."""
-    base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
-    return draw_params(sc, base, np.random.default_rng([sc.seed, 3, agent_id]))
-
-
-def params_for(sc: Scenario, config: RunConfig, agent_id: int) -> AgentParams:
-    """Agent ``agent_id``'s parameters: the run's for ids < n, else :func:`extra_params`."""
-    if agent_id < config.n:
-        return config.agents[agent_id]
-    return extra_params(sc, agent_id)
-
-
 def resolve(sc: Scenario) -> RunConfig:
     """Draw positions and per-agent parameters; validate everything; return the run."""
     _check_top(sc)
@@ -240,8 +182,19 @@ def resolve(sc: Scenario) -> RunConfig:
     )
     run.validate()
     if sc.adversaries:
-        from agent.adversary import from_scenario_table
-
-        run = from_scenario_table(run, sc.adversaries)
+        run = roles.from_scenario_table(run, sc.adversaries)
         run.validate()
     return run
+
+
+def of_config(config: RunConfig) -> Scenario:
+    """The scenario a resolved run stands for when it came without one (``--config``): its
+    name, n, dim, spread, seed and steps, with no draws (late joiners get the defaults)."""
+    return Scenario(
+        name=config.name,
+        n=config.n,
+        dim=config.dim,
+        spread=config.spread,
+        seed=config.seed,
+        steps=config.steps,
+    )

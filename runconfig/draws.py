@@ -1,0 +1,82 @@
+"""Every random draw of a run, from its one seed (numpy's ``default_rng``; ``docs/model.md``,
+"Scenarios and randomness"): initial positions, per-agent parameters, late joiners.
+
+The world's join reply carries an agent's resolved parameters (``docs/protocol.md``), so an
+agent in another language needs none of this; :func:`params_for` is the one source of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from protocol.config import AgentParams, ConfigError, coerce, with_dim
+from protocol.geometry import norm
+from runconfig.run import RunConfig
+
+if TYPE_CHECKING:  # only for the annotations: scenario imports this module
+    from runconfig.scenario import Scenario
+
+MIN_GAP = 2.0  # m: initial positions are redrawn until every pair is at least this far apart
+MAX_TRIES = 10_000  # redraws of one agent's position before the spread is declared too small
+
+
+def place(rng: np.random.Generator, others: np.ndarray, spread: float, dim: int) -> np.ndarray:
+    """One position uniform in [-spread/2, spread/2]^dim, redrawn until >= MIN_GAP from others."""
+    for _ in range(MAX_TRIES):
+        x = rng.uniform(-spread / 2, spread / 2, size=dim)
+        if len(others) == 0 or float(np.min(norm(others - x))) >= MIN_GAP:
+            return x
+    raise ConfigError(
+        f"scenario: spread {spread} is too small to place {len(others) + 1} agents "
+        f"at least {MIN_GAP} m apart"
+    )
+
+
+def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(positions, parameters) generators, both from the run's one seed."""
+    return np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
+
+
+def joiner_rng(seed: int, agent_id: int) -> np.random.Generator:
+    """Generator that places agent ``agent_id`` joining late (derived from the run's seed)."""
+    return np.random.default_rng([seed, 2, agent_id])
+
+
+def draw_params(sc: Scenario, base: AgentParams, rng: np.random.Generator) -> AgentParams:
+    """One agent's parameters: base, then the [draw] rules in order, then their clips.
+
+    A drawn field that is also set in ``sc.agent`` (an override) is drawn all the same, so the
+    other draws stay as they were, and then replaced by the override before clipping.
+    """
+    vals = {name: float(rng.uniform(*rule["uniform"])) for name, rule in sc.draw.items()}
+    vals = {k: v for k, v in vals.items() if k not in sc.agent}
+    a = base
+    if vals:
+        a = replace(a, **{k: coerce(AgentParams, k, v) for k, v in vals.items()})
+    for name, rule in sc.draw.items():
+        if "clip" in rule:
+            lo, hi = (getattr(a, c) for c in rule["clip"])
+            a = replace(a, **{name: float(min(max(getattr(a, name), lo), hi))})
+    return a
+
+
+def extra_params(sc: Scenario, agent_id: int) -> AgentParams:
+    """Parameters of an agent beyond the scenario's n (joining late), drawn from the seed."""
+    base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
+    return draw_params(sc, base, np.random.default_rng([sc.seed, 3, agent_id]))
+
+
+def params_for(sc: Scenario, config: RunConfig, agent_id: int) -> AgentParams:
+    """Agent ``agent_id``'s parameters: the run's for ids < n, else :func:`extra_params`."""
+    if agent_id < config.n:
+        return config.agents[agent_id]
+    return extra_params(sc, agent_id)
+
+
+def joiner_position(config: RunConfig, agent_id: int, others: np.ndarray) -> np.ndarray:
+    """Where agent ``agent_id`` enters when it joins late (or beyond n): drawn from
+    :func:`joiner_rng`, at least MIN_GAP from ``others`` (the live agents), at rest."""
+    return place(joiner_rng(config.seed, agent_id), others, config.spread, config.dim)

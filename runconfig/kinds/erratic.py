@@ -1,0 +1,36 @@
+"""``erratic``: jumps to a new separation, uniform in [low, high], every ``period`` seconds."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.config import ConfigError, param
+from runconfig.kinds.base import Kind
+
+STREAM = 173  # tag of the erratic draws: np.random.default_rng([seed, 173, id, m])
+
+
+@dataclass(frozen=True)
+class Erratic(Kind):
+    """``erratic``: interval m = floor(t / period) has s = U(low, high) drawn from
+    ``np.random.default_rng([seed, 173, agent_id, m])``: deterministic from the run's seed and
+    the agent's id, and the same whatever order the times are asked in."""
+
+    name = "erratic"
+    color = (44, 160, 44)  # green
+    low: float = param(3.0, "s_lo", "m", "lowest separation of an erratic adversary")
+    high: float = param(12.8, "s_hi", "m", "highest separation of an erratic adversary")
+    period: float = param(3.0, "T", "s", "time between the erratic adversary's jumps")
+
+    def check(self) -> None:
+        self.positive("low", "high", "period")
+        if not self.low < self.high:
+            raise ConfigError(f"adversary erratic: low ({self.low}) must be < high ({self.high})")
+
+    def at(self, t: float, seed: int, agent_id: int) -> float:
+        m = math.floor(t / self.period + 1e-9)
+        rng = np.random.default_rng([seed, STREAM, agent_id, max(m, 0)])
+        return float(rng.uniform(self.low, self.high))

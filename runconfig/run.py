@@ -1,0 +1,105 @@
+"""A resolved run: everything needed to replay it, as stored in exports and recordings.
+
+:class:`RunConfig` is what ``runconfig.scenario.resolve`` makes of a scenario and its
+overrides, and what ``--config JSON`` reads back; it travels once on the wire, in the world's
+``lifecycle/start`` (``docs/protocol.md``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from protocol.config import AgentParams, ConfigError, WorldParams
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A resolved run: everything needed to replay it, as stored in exports and recordings."""
+
+    name: str
+    seed: int
+    steps: int
+    spread: float
+    world: WorldParams
+    agents: tuple[AgentParams, ...]
+    x0: tuple[tuple[float, ...], ...]
+    v0: tuple[tuple[float, ...], ...]
+    # per agent: "honest", or an adversary kind (agent/adversary.py); empty means all honest
+    roles: tuple[str, ...] = ()
+    # per agent: the adversary's parameters (empty map for honest agents); empty means none
+    adversary: tuple[dict[str, Any], ...] = ()
+
+    def role(self, i: int) -> str:
+        return self.roles[i] if self.roles else "honest"
+
+    def adversary_params(self, i: int) -> dict[str, Any]:
+        return dict(self.adversary[i]) if self.adversary else {}
+
+    @property
+    def n(self) -> int:
+        return len(self.agents)
+
+    @property
+    def dim(self) -> int:
+        return self.world.dim
+
+    @property
+    def duration(self) -> float:
+        return self.steps * self.world.ts
+
+    def validate(self) -> None:
+        self.world.validate()
+        if self.steps < 0:
+            raise ConfigError(f"steps must be >= 0, got {self.steps}")
+        if len(self.x0) != self.n or len(self.v0) != self.n:
+            raise ConfigError("x0 and v0 must have one row per agent")
+        for i, a in enumerate(self.agents):
+            a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
+        if self.roles and len(self.roles) != self.n:
+            raise ConfigError("roles must have one entry per agent")
+        if self.adversary and len(self.adversary) != self.n:
+            raise ConfigError("adversary must have one entry per agent")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "seed": self.seed,
+            "steps": self.steps,
+            "spread": self.spread,
+            "world": self.world.to_dict(),
+            "agents": [a.to_dict() for a in self.agents],
+            "x0": [list(r) for r in self.x0],
+            "v0": [list(r) for r in self.v0],
+            "roles": [self.role(i) for i in range(self.n)],
+            "adversary": [self.adversary_params(i) for i in range(self.n)],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        try:
+            return cls(
+                name=str(d["name"]),
+                seed=int(d["seed"]),
+                steps=int(d["steps"]),
+                spread=float(d["spread"]),
+                world=WorldParams.from_dict(d["world"]),
+                agents=tuple(AgentParams.from_dict(a) for a in d["agents"]),
+                x0=tuple(tuple(float(c) for c in r) for r in d["x0"]),
+                v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
+                roles=_roles(d.get("roles", ())),
+                adversary=_adversary(d.get("adversary", ())),
+            )
+        except (KeyError, TypeError) as e:
+            raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None
+
+
+def _roles(roles: Any) -> tuple[str, ...]:
+    """Roles as stored: empty when every agent is honest (so maps round-trip exactly)."""
+    out = tuple(str(r) for r in roles)
+    return () if all(r == "honest" for r in out) else out
+
+
+def _adversary(params: Any) -> tuple[dict[str, Any], ...]:
+    out = tuple(dict(a) for a in params)
+    return () if all(not a for a in out) else out

@@ -1,0 +1,71 @@
+"""Aggregating a study's rows: per grid cell, mean and sample standard deviation over seeds."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from study.grid import Cell, onoff
+
+# (column, header, format) of the summary, in order
+SUMMARY = (
+    ("settled_time", "settled time (s)", "{:.1f}"),
+    ("honest_viol", "honest bound violations (pair-steps)", "{:.0f}"),
+    ("honest_excursion", "max honest excursion (m)", "{:.2f}"),
+    ("paper_viol_end", "paper violations at end", "{:.1f}"),
+    ("paper_viol_max", "paper violations max", "{:.1f}"),
+    ("honest_components", "honest components at end", "{:.1f}"),
+    ("honest_sep_error", "honest sep. error at end (m)", "{:.2f}"),
+    ("closest_adv", "closest honest-adversary (m)", "{:.2f}"),
+    ("centroid_end", "centroid to target at end (m)", "{:.2f}"),
+)
+
+
+def num(s: str) -> float:
+    return math.nan if s in ("", None) else float(s)
+
+
+def mean_sd(vals: Iterable[float]) -> tuple[float, float, int]:
+    """(mean, sample standard deviation, count) over the non-NaN values; NaN when none."""
+    a = np.array([v for v in vals if not math.isnan(v)], dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan, 0
+    sd = float(a.std(ddof=1)) if a.size > 1 else 0.0
+    return float(a.mean()), sd, int(a.size)
+
+
+@dataclass
+class CellSummary:
+    cell: Cell
+    runs: int
+    settled: int
+    honest_viol_runs: int  # runs with at least one honest bound violation
+    stats: dict[str, tuple[float, float, int]]
+
+
+def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary]:
+    """Per cell, in grid order: runs, settled runs, runs with honest violations, mean/sd/count."""
+    out = []
+    for cell in cells:
+        mine = [
+            r
+            for r in rows
+            if r["kind"] == cell.kind
+            and int(r["adversaries"]) == cell.adversaries
+            and r["negotiate"] == onoff(cell.negotiate)
+            and r["bump"] == onoff(cell.bump)
+        ]
+        stats = {col: mean_sd(num(r[col]) for r in mine) for col, _, _ in SUMMARY}
+        out.append(
+            CellSummary(
+                cell,
+                len(mine),
+                sum(1 for r in mine if r["settled_time"] != ""),
+                sum(1 for r in mine if num(r["honest_viol"]) > 0),
+                stats,
+            )
+        )
+    return out

@@ -1,0 +1,136 @@
+"""The grid of a study: cells (adversary kind and count, the law's switches) times seeds.
+
+Each (cell, seed) is a :class:`Task`: its resolved configuration and the key a results file
+resumes by (a hash of that configuration).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from protocol.config import ConfigError
+from runconfig import scenario
+from runconfig.kinds import KINDS
+from runconfig.roles import assign
+from runconfig.run import RunConfig
+
+NONE_KIND = "none"  # the kind label of a cell without adversaries
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid cell: adversary kind and count, and the honest law's switches."""
+
+    kind: str
+    adversaries: int
+    negotiate: bool
+    bump: bool
+
+    @property
+    def label(self) -> str:
+        adv = "honest" if not self.adversaries else f"{self.adversaries} {self.kind}"
+        return f"{adv}, neg {onoff(self.negotiate)}, bump {onoff(self.bump)}"
+
+    @property
+    def slug(self) -> str:
+        return f"{self.kind}{self.adversaries}-neg{onoff(self.negotiate)}-bump{onoff(self.bump)}"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One run of the grid: its cell, seed, resolved configuration and key."""
+
+    cell: Cell
+    seed: int
+    config: RunConfig
+    key: str
+    record: str | None  # path stem of the kept recording, or None
+
+
+def onoff(b: bool) -> str:
+    return "on" if b else "off"
+
+
+def parse_ints(text: str, what: str) -> list[int]:
+    """``0-9``, ``0,2,5-7``: a sorted list of distinct non-negative integers."""
+    out: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1)
+                a, b = int(lo), int(hi)
+                if a > b:
+                    raise ValueError
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise ConfigError(f"--{what}: cannot read {part!r} (use e.g. 0-9 or 0,2,5)") from None
+    if not out or min(out) < 0:
+        raise ConfigError(f"--{what}: expected non-negative integers, got {text!r}")
+    return sorted(out)
+
+
+def parse_switch(text: str, what: str) -> list[bool]:
+    """``on``, ``off``, ``on,off``: the values of one of the law's switches."""
+    vals = []
+    for part in text.split(","):
+        part = part.strip().lower()
+        if part not in ("on", "off"):
+            raise ConfigError(f"--{what}: expected on, off or on,off, got {text!r}")
+        if (part == "on") not in vals:
+            vals.append(part == "on")
+    return vals
+
+
+def parse_kinds(text: str) -> list[str]:
+    kinds = [k.strip() for k in text.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise ConfigError(f"--kinds: expected some of {', '.join(KINDS)}, got {text!r}")
+    return list(dict.fromkeys(kinds))
+
+
+def grid(
+    kinds: list[str], counts: list[int], negotiate: list[bool], bump: list[bool]
+) -> list[Cell]:
+    """Every cell, in table order; a count of 0 is one cell (kind ``none``) whatever the kinds."""
+    cells: list[Cell] = []
+    for neg in negotiate:
+        for b in bump:
+            for c in counts:
+                for k in [NONE_KIND] if c == 0 else kinds:
+                    cells.append(Cell(k, c, neg, b))
+    return list(dict.fromkeys(cells))
+
+
+def config_key(config: RunConfig) -> str:
+    """A short hash of the whole resolved configuration: the resume key of a run."""
+    text = json.dumps(config.to_dict(), sort_keys=True, allow_nan=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def build_tasks(
+    base: scenario.Scenario,
+    cells: list[Cell],
+    seeds: list[int],
+    kind_params: dict[str, dict[str, float]],
+    record_dir: Path | None = None,
+) -> list[Task]:
+    """Resolve every (cell, seed) into a run (validated; adversaries by runconfig.roles.assign)."""
+    tasks = []
+    for cell in cells:
+        sc = scenario.override(base, {"negotiate": cell.negotiate, "bump": cell.bump})
+        for seed in seeds:
+            config = scenario.resolve(replace(sc, seed=seed))
+            if cell.adversaries:
+                config = assign(config, cell.adversaries, cell.kind, kind_params.get(cell.kind))
+            rec = str(record_dir / f"{cell.slug}-s{seed}") if record_dir else None
+            tasks.append(Task(cell, seed, config, config_key(config), rec))
+    return tasks

@@ -1,0 +1,104 @@
+"""Per-run metrics of a semi-trust study, honest agents apart (see ``tools/trials.py``).
+
+:class:`HonestTracker` accumulates them over the steps of a live run; :func:`metrics_from_arrays`
+computes the same numbers from a run's export arrays (of a recording, say).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from runconfig.roles import honest_mask
+from runconfig.run import RunConfig
+from world.metrics import METRIC_NAMES, settled_time, step_metrics
+from world.physics import components, graph, sense
+
+
+class HonestTracker:
+    """Accumulates the per-run honest metrics over the steps of one run (see the module doc)."""
+
+    def __init__(self, config: RunConfig) -> None:
+        self.h = honest_mask(config)
+        self.a = ~self.h
+        self.d_min = np.array([a.d_min for a in config.agents])[self.h][:, None]
+        self.d_max = np.array([a.d_max for a in config.agents])[self.h][:, None]
+        self.viol = 0
+        self.excursion = 0.0
+        self.closest = math.inf
+        self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def update(self, s: np.ndarray, dist: np.ndarray, d: np.ndarray, dhat: np.ndarray) -> None:
+        """One step's sensing S, distances D and memories d, dhat (NaN where never seen)."""
+        dh = d[self.h]
+        with np.errstate(invalid="ignore"):
+            below = np.where(dh < self.d_min, self.d_min - dh, 0.0)
+            above = np.where(dh > self.d_max, dh - self.d_max, 0.0)
+        out = np.maximum(below, above)
+        bad = out > 0
+        if bad.any():
+            self.viol += int(bad.sum())
+            self.excursion = max(self.excursion, float(out.max()))
+        if self.a.any() and self.h.any():
+            self.closest = min(self.closest, float(dist[np.ix_(self.h, self.a)].min()))
+        self.last = (s, d, dhat)
+
+    def result(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "honest_viol": self.viol,
+            "honest_excursion": self.excursion,
+            "closest_adv": self.closest if math.isfinite(self.closest) else math.nan,
+            "honest_components": math.nan,
+            "honest_sep_error": math.nan,
+        }
+        if self.last is not None and self.h.any():
+            s, d, dhat = self.last
+            hh = np.ix_(self.h, self.h)
+            out["honest_components"] = len(components(graph(s)[hh]))
+            err = (dhat - d)[self.h][s[self.h]]
+            err = err[~np.isnan(err)]
+            out["honest_sep_error"] = float(np.abs(err).mean()) if err.size else math.nan
+        return out
+
+
+def flock_metrics(t: np.ndarray, mets: np.ndarray) -> dict[str, Any]:
+    def col(name: str) -> np.ndarray:
+        return mets[:, METRIC_NAMES.index(name)]
+
+    st = settled_time(t, col("max_speed"), col("components"))
+    return {
+        "settled_time": math.nan if st is None else st,
+        "paper_viol_end": int(col("violations")[-1]),
+        "paper_viol_max": int(col("violations").max()),
+        "centroid_end": float(col("centroid_dist")[-1]),
+    }
+
+
+def metrics_from_arrays(
+    config: RunConfig,
+    t: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    pins: np.ndarray,
+    d: np.ndarray,
+    dhat: np.ndarray,
+) -> dict[str, Any]:
+    """The per-run metrics from a run's export arrays (world/export.py), e.g. of a recording.
+
+    The same numbers as the in-process tracker: a multi-process runner can plug in here.
+    """
+    tracker = HonestTracker(config)
+    r = np.array([a.r for a in config.agents])
+    d_min = np.array([a.d_min for a in config.agents])
+    d_max = np.array([a.d_max for a in config.agents])
+    x_r = np.asarray(config.agents[0].x_r, dtype=float)
+    mets = np.zeros((len(t), len(METRIC_NAMES)))
+    for k in range(len(t)):
+        s, dist = sense(x[k], r)
+        mets[k] = step_metrics(
+            x[k], v[k], s, dist, pins[k], d[k], dhat[k], d_min, d_max, x_r
+        ).as_tuple()
+        tracker.update(s, dist, d[k], dhat[k])
+    return {**flock_metrics(np.asarray(t), mets), **tracker.result()}

@@ -1,0 +1,66 @@
+"""``results.csv``: one row per finished run of a study, appended as each run ends, so a study
+resumes where it stopped (rows are keyed by a hash of the run's configuration)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+from protocol.config import ConfigError
+
+KEY_COLS = ("key", "scenario", "kind", "adversaries", "negotiate", "bump", "seed", "steps")
+METRIC_COLS = (
+    "settled_time",
+    "honest_viol",
+    "honest_excursion",
+    "paper_viol_end",
+    "paper_viol_max",
+    "honest_components",
+    "honest_sep_error",
+    "closest_adv",
+    "centroid_end",
+    "wall_s",
+)
+COLUMNS = KEY_COLS + METRIC_COLS
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """Rows of a results CSV (empty if it does not exist)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def fmt_cell(v: Any) -> str:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else repr(v)
+    return str(v)
+
+
+class ResultsFile:
+    """``results.csv``: one row per finished run, appended and flushed as each run ends."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = read_rows(path)
+        if rows and tuple(rows[0].keys()) != COLUMNS:
+            raise ConfigError(f"{path}: written by another version of trials.py (columns differ)")
+        self.done = {r["key"] for r in rows}
+        new = not path.is_file() or path.stat().st_size == 0
+        self._f = path.open("a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=COLUMNS)
+        if new:
+            self._w.writeheader()
+            self._f.flush()
+
+    def append(self, row: dict[str, Any]) -> None:
+        self._w.writerow({k: fmt_cell(row[k]) for k in COLUMNS})
+        self._f.flush()
+        self.done.add(row["key"])
+
+    def close(self) -> None:
+        self._f.close()

@@ -1,0 +1,192 @@
+"""Running a study's tasks: one trial in this process or as real processes, many in
+parallel, each finished run appended to the results file at once."""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from engine.runner import StepState, run
+from recorder.inprocess import record_run
+from recorder.readback import load
+from runconfig.roles import role_array
+from runconfig.run import RunConfig
+from study.grid import Task, config_key, onoff
+from study.honest import HonestTracker, flock_metrics, metrics_from_arrays
+from study.results import ResultsFile, read_rows
+from world.export import export_arrays, write_npz
+
+RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
+
+
+def run_inprocess(config: RunConfig, record: str | None = None) -> dict[str, Any]:
+    """One trial in this process (``engine.runner.run``; every agent by its role).
+
+    ``record``: a path stem; keeps ``STEM.rrd`` (``recorder.inprocess.record_run``) and
+    ``STEM.npz`` (the export, with ``role``); the metrics then come from the recorded arrays,
+    the same numbers as the live tracker's.
+    """
+    if record is not None:
+        res, _ = record_run(config, record + ".rrd", Path(record).name, record=True)
+        out = metrics_from_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+        extra = {**res.extra, "role": role_array(config)}
+        write_npz(
+            record + ".npz",
+            export_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat, extra),
+        )
+        return out
+    tracker = HonestTracker(config)
+
+    def on_step(st: StepState) -> None:
+        tracker.update(st.s, st.dist, st.d, st.dhat)
+
+    res = run(config, record=False, on_step=on_step)
+    return {**flock_metrics(res.t, res.metrics), **tracker.result()}
+
+
+def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any]:
+    """One trial as real processes: ``tools/spawn.py --config`` (router, world, recorder, one
+    process per agent), then the metrics from its recording, read back through the Rerun SDK.
+
+    ``record``: a path stem; keeps ``STEM.rrd`` and ``STEM.npz`` (the export, with ``role``).
+    """
+    spawn = Path(__file__).resolve().parent.parent / "tools" / "spawn.py"
+    with tempfile.TemporaryDirectory(prefix="trial-") as tmp:
+        cfg_path = Path(tmp) / "config.json"
+        cfg_path.write_text(json.dumps(config.to_dict(), allow_nan=False))
+        run_id = f"trial-{config_key(config)}-{os.getpid()}"
+        rec_dir = Path(record).parent if record else Path(tmp)
+        cmd = [sys.executable, str(spawn), "--config", str(cfg_path), "--run-id", run_id,
+               "--record-dir", str(rec_dir), "--quiet"]  # fmt: skip
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        if out.returncode != 0:
+            raise RuntimeError(f"spawn.py failed ({out.returncode}): {out.stderr[-2000:]}")
+        path = rec_dir / f"{run_id}.rrd"
+        rec = load(path)
+        if record:
+            path = path.rename(record + ".rrd")
+            (rec_dir / f"{run_id}.log").unlink(missing_ok=True)
+    n = config.n
+    x, v, pins = rec.x[:, :n], rec.v[:, :n], rec.pins[:, :n]
+    d, dhat = rec.d[:, :n, :n], rec.dhat[:, :n, :n]
+    if record is not None:
+        extra = {"role": role_array(config)}
+        write_npz(record + ".npz", export_arrays(config, rec.t, x, v, pins, d, dhat, extra))
+    return metrics_from_arrays(config, rec.t, x, v, pins, d, dhat)
+
+
+RUNNERS: dict[str, RunFn] = {"inprocess": run_inprocess, "processes": run_processes}
+
+
+def execute(args: tuple[str, Task]) -> dict[str, Any]:
+    """Run one task with the named runner and return its CSV row (a pool worker's job)."""
+    runner, task = args
+    t0 = time.perf_counter()
+    metrics = RUNNERS[runner](task.config, task.record)
+    cell = task.cell
+    row = {
+        "key": task.key,
+        "scenario": task.config.name,
+        "kind": cell.kind,
+        "adversaries": cell.adversaries,
+        "negotiate": onoff(cell.negotiate),
+        "bump": onoff(cell.bump),
+        "seed": task.seed,
+        "steps": task.config.steps,
+        **metrics,
+        "wall_s": time.perf_counter() - t0,
+    }
+    return row
+
+
+class Progress:
+    """A progress bar on stderr (one line per run when stderr is not a terminal)."""
+
+    def __init__(self, total: int, skipped: int, stream: Any = None) -> None:
+        self.total, self.done, self.t0 = total, 0, time.perf_counter()
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        if skipped:
+            print(f"trials: {skipped} run(s) already in the results, skipped", file=self.stream)
+        self.show("")
+
+    def show(self, what: str) -> None:
+        if not self.total:
+            return
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done) if self.done else math.nan
+        width = 30
+        fill = int(width * self.done / self.total)
+        bar = "#" * fill + "." * (width - fill)
+        eta_s = "" if math.isnan(eta) else f" eta {eta:4.0f}s"
+        line = f"[{bar}] {self.done}/{self.total} {el:4.0f}s{eta_s} {what}"
+        if self.tty:
+            print("\r" + line[:110].ljust(110), end="", file=self.stream, flush=True)
+        elif self.done:
+            print(line, file=self.stream, flush=True)
+
+    def step(self, what: str) -> None:
+        self.done += 1
+        self.show(what)
+
+    def close(self) -> None:
+        if self.tty and self.total:
+            print(file=self.stream)
+
+
+@dataclass
+class GridResult:
+    """What :func:`run_grid` did: runs executed and skipped, and this grid's rows."""
+
+    executed: int
+    skipped: int
+    rows: list[dict[str, str]]
+
+
+def run_grid(
+    tasks: list[Task],
+    out: Path,
+    jobs: int = 1,
+    runner: str = "inprocess",
+    stream: Any = None,
+) -> GridResult:
+    """Run the tasks not yet in ``out/results.csv``, ``jobs`` at a time; return this grid's rows."""
+    results = ResultsFile(out / "results.csv")
+    todo = [t for t in tasks if t.key not in results.done]
+    todo = list({t.key: t for t in todo}.values())
+    progress = Progress(len(todo), len(tasks) - len(todo), stream)
+    try:
+        work = [(runner, t) for t in todo]
+        if jobs <= 1 or len(todo) <= 1:
+            for w in work:
+                row = execute(w)
+                results.append(row)
+                progress.step(_what(row))
+        else:
+            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+            with ctx.Pool(min(jobs, len(todo))) as pool:
+                for row in pool.imap_unordered(execute, work):
+                    results.append(row)
+                    progress.step(_what(row))
+    finally:
+        progress.close()
+        results.close()
+    keys = {t.key for t in tasks}
+    rows = [r for r in read_rows(out / "results.csv") if r["key"] in keys]
+    rows = list({r["key"]: r for r in rows}.values())
+    return GridResult(len(todo), len(tasks) - len(todo), rows)
+
+
+def _what(row: dict[str, Any]) -> str:
+    adv = "honest" if not row["adversaries"] else f"{row['adversaries']} {row['kind']}"
+    return f"{adv} neg {row['negotiate']} bump {row['bump']} seed {row['seed']}"
