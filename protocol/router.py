@@ -31,6 +31,7 @@ from protocol.transport import (
 
 
 def main(argv: list[str] | None = None) -> int:
+    # about 60 lines: flags, the secure configuration, and the session kept in one place
     parser = argparse.ArgumentParser(prog="python -m protocol.router", description=__doc__)
     add_transport_args(parser, router=True)
     parser.add_argument(

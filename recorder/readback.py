@@ -202,6 +202,30 @@ def _assemble(path: Path, chunks: list[tuple[str, Any]]) -> Recording:
     by_entity: dict[str, list[Any]] = {}
     for ent, batch in chunks:
         by_entity.setdefault(ent, []).append(batch)
+    scalar, config = _run_properties(path, by_entity)
+    ks, ids, arrays = _state(path, config, by_entity.get("/state", []))
+    k_arr = np.asarray(ks, dtype=np.int64)
+    # k ts exactly, as the runner computes it (the recording's ``time`` timeline is in whole
+    # nanoseconds, so 205 x 0.02 s would read back as 4.0999999990000005)
+    t = k_arr * config.world.ts
+    return Recording(
+        path=path,
+        run_id=str(scalar.get("run_id", "")),
+        config=config,
+        properties=scalar,
+        k=k_arr,
+        t=t,
+        ids=ids,
+        **arrays,
+        metrics=_metrics(ks, by_entity),
+        agent_params=_static_values(by_entity.get("/__properties/agents", [])),
+    )
+
+
+def _run_properties(
+    path: Path, by_entity: dict[str, list[Any]]
+) -> tuple[dict[str, Any], RunConfig]:
+    """The run's properties (one value each) and its configuration."""
     props = _static_values(by_entity.get("/__properties/run", []))
     if "config" not in props:
         raise RecordingError(
@@ -212,16 +236,15 @@ def _assemble(path: Path, chunks: list[tuple[str, Any]]) -> Recording:
         config = RunConfig.from_dict(json.loads(scalar["config"]))
     except (json.JSONDecodeError, ConfigError, TypeError) as e:
         raise RecordingError(f"{path}: its run configuration does not parse: {e}") from None
-    agent_params = _static_values(by_entity.get("/__properties/agents", []))
+    return scalar, config
 
+
+def _state(
+    path: Path, config: RunConfig, batches: list[Any]
+) -> tuple[list[int], list[np.ndarray], dict[str, np.ndarray]]:
+    """(steps, live ids per step, the arrays x, v, pins, d, dhat by agent id) of ``/state``."""
     state: dict[str, dict[int, np.ndarray]] = {}
-    t_by_k: dict[int, float] = {}
-    for batch in by_entity.get("/state", []):
-        if "time" in batch.schema.names:
-            ks = batch.column("step").to_numpy(zero_copy_only=False)
-            tt = batch.column("time").cast("int64").to_numpy(zero_copy_only=False)
-            for k, tn in zip(ks.tolist(), tt.tolist(), strict=True):
-                t_by_k[k] = tn * 1e-9
+    for batch in batches:
         for name in ("ids", "pins", "x", "v", "d", "dhat"):
             rows = _column_rows(batch, name)
             if rows:
@@ -249,29 +272,16 @@ def _assemble(path: Path, chunks: list[tuple[str, Any]]) -> Recording:
             d[a][np.ix_(g, g)] = np.asarray(state["d"][k], dtype=float).reshape(m, m)
         if k in state.get("dhat", {}):
             dhat[a][np.ix_(g, g)] = np.asarray(state["dhat"][k], dtype=float).reshape(m, m)
-    k_arr = np.asarray(ks, dtype=np.int64)
-    ts = config.world.ts
-    t = np.array([t_by_k.get(k, k * ts) for k in ks])
-    metrics = np.full((K, len(METRIC_NAMES)), math.nan)
+    return ks, ids, {"x": x, "v": v, "pins": pins, "d": d, "dhat": dhat}
+
+
+def _metrics(ks: list[int], by_entity: dict[str, list[Any]]) -> np.ndarray:
+    """(len(ks), len(METRIC_NAMES)) of ``/metrics/*``, NaN where not recorded."""
+    metrics = np.full((len(ks), len(METRIC_NAMES)), math.nan)
     pos = {k: a for a, k in enumerate(ks)}
     for c, name in enumerate(METRIC_NAMES):
         for batch in by_entity.get(f"/metrics/{name}", []):
             for k, vals in _column_rows(batch, "Scalars:scalars") or []:
                 if k in pos and len(vals):
                     metrics[pos[k], c] = float(vals[0])
-    return Recording(
-        path=path,
-        run_id=str(scalar.get("run_id", "")),
-        config=config,
-        properties=scalar,
-        k=k_arr,
-        t=t,
-        ids=ids,
-        x=x,
-        v=v,
-        pins=pins,
-        d=d,
-        dhat=dhat,
-        metrics=metrics,
-        agent_params=agent_params,
-    )
+    return metrics

@@ -196,6 +196,7 @@ class RunRecorder:
         heatmap_steps: int = 250,
         params: Callable[[int], AgentParams] | None = None,
     ) -> None:
+        # about 60 lines: every option and buffer of a recording is set up here, in one place
         self.config = config
         if params is None:  # the run's draws (runconfig.draws.params_for), the one source
             sc = scenario.of_config(config)
@@ -338,6 +339,7 @@ class RunRecorder:
         NaN where never seen.  ``s``, ``dist`` (from :func:`world.physics.sense`) and
         ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given.
         """
+        # about 60 lines: one step copied, its metrics, and the buffering rule, kept together
         if self._closed:
             raise RuntimeError("RunRecorder is closed")
         ids_t = tuple(int(i) for i in ids)
@@ -384,9 +386,9 @@ class RunRecorder:
             self.flush()
 
     def on_step(self, state: Any) -> None:
-        """Adapter for ``world.runner.run(config, on_step=recorder.on_step)``.
+        """Adapter for ``engine.runner.run(config, on_step=recorder.on_step)``.
 
-        ``state`` is a :class:`world.runner.StepState` (ids 0..n-1); its ``s`` and ``dist``
+        ``state`` is a :class:`engine.runner.StepState` (ids 0..n-1); its ``s`` and ``dist``
         are reused, and so are its metrics if the runner provides them (``state.metrics``).
         """
         n = state.x.shape[0]
@@ -490,24 +492,37 @@ class RunRecorder:
         self._last_flush = time.monotonic()
 
     def _send(self, rows: list[_Row]) -> None:
-        rec = self.rec
-        dim = self.dim
-        ks = np.array([r.k for r in rows], dtype=np.int64)
-        ts = np.array([r.t for r in rows], dtype=float)
+        """Send a batch of steps, one ``send_columns`` (or a few) per entity; the raw state
+        last, so a step whose state is in the file has all its other rows too, even when the
+        file is cut in the middle of a flush."""
+        b = _Batch(rows)
+        self._send_metrics(b)
+        self._send_d(b)
+        self._send_agents(b)
+        self._send_pins(b)
+        self._send_edges(b)
+        self._send_trails(b)
+        self._send_state(b)
 
-        def index(sel: np.ndarray | None = None) -> list[rr.TimeColumn]:
-            kk, tt = (ks, ts) if sel is None else (ks[sel], ts[sel])
-            return [rr.TimeColumn("step", sequence=kk), rr.TimeColumn("time", duration=tt)]
+    def _points(self) -> Any:
+        return rr.Points3D if self.dim == 3 else rr.Points2D
 
-        lens = np.array([len(r.ids) for r in rows])
+    def _strips(self) -> Any:
+        return rr.LineStrips3D if self.dim == 3 else rr.LineStrips2D
 
-        # metrics
-        mets = np.stack([r.metrics for r in rows])
+    def _send_metrics(self, b: _Batch) -> None:
+        """``/metrics/<name>``: one scalar series per name of ``METRIC_NAMES``."""
+        mets = np.stack([r.metrics for r in b.rows])
         for c, name in enumerate(METRIC_NAMES):
-            rec.send_columns(
-                f"/metrics/{name}", indexes=index(), columns=rr.Scalars.columns(scalars=mets[:, c])
+            self.rec.send_columns(
+                f"/metrics/{name}",
+                indexes=b.index(),
+                columns=rr.Scalars.columns(scalars=mets[:, c]),
             )
-        # per-agent d_ij over fixed pair slots
+
+    def _send_d(self, b: _Batch) -> None:
+        """``/agents/d``: every agent's d_ij over fixed pair slots (ids 0..slots-1)."""
+        rows = b.rows
         full = tuple(range(self.slots))
         if all(len(r.ids) == self.slots and tuple(r.ids) == full for r in rows):
             dd = np.stack([r.d for r in rows])
@@ -518,19 +533,22 @@ class RunRecorder:
                 g = r.ids[inside]
                 dd[a][np.ix_(g, g)] = r.d[np.ix_(inside, inside)]
         dd = dd[:, self._pair_mask]
-        rec.send_columns(
+        self.rec.send_columns(
             "/agents/d",
-            indexes=index(),
+            indexes=b.index(),
             columns=rr.Scalars.columns(scalars=dd.ravel()).partition(
                 np.full(len(rows), dd.shape[1])
             ),
         )
-        # the flock
-        points = rr.Points3D if dim == 3 else rr.Points2D
-        strips_t = rr.LineStrips3D if dim == 3 else rr.LineStrips2D
+
+    def _send_agents(self, b: _Batch) -> None:
+        """``/world/agents``: positions every step; colours, labels and radii when they change."""
+        points, rows = self._points(), b.rows
         pos = np.concatenate([r.x for r in rows]).astype(np.float32)
-        rec.send_columns(
-            "/world/agents", indexes=index(), columns=points.columns(positions=pos).partition(lens)
+        self.rec.send_columns(
+            "/world/agents",
+            indexes=b.index(),
+            columns=points.columns(positions=pos).partition(b.lens),
         )
         sel = np.array([r.new_ids for r in rows])
         if sel.any():
@@ -538,9 +556,9 @@ class RunRecorder:
             ids_all = np.concatenate([r.ids for r in chosen])
             colors = np.array([role_color(self.role(int(i))) for i in ids_all], dtype=np.uint8)
             labels = [str(int(i)) for i in ids_all]
-            rec.send_columns(
+            self.rec.send_columns(
                 "/world/agents",
-                indexes=index(sel),
+                indexes=b.index(sel),
                 columns=points.columns(colors=colors, labels=labels).partition(
                     [len(r.ids) for r in chosen]
                 ),
@@ -551,56 +569,74 @@ class RunRecorder:
             radii = np.concatenate(
                 [np.where(r.pins, 1.6 * AGENT_RADIUS, AGENT_RADIUS) for r in chosen]
             ).astype(np.float32)
-            rec.send_columns(
+            self.rec.send_columns(
                 "/world/agents",
-                indexes=index(sel),
+                indexes=b.index(sel),
                 columns=points.columns(radii=radii).partition([len(r.ids) for r in chosen]),
             )
-        pin_pos = np.concatenate([r.x[r.pins] for r in rows]).astype(np.float32)
-        pin_lens = np.array([int(r.pins.sum()) for r in rows])
-        rec.send_columns(
+
+    def _send_pins(self, b: _Batch) -> None:
+        """``/world/pins``: a gold ring under every pinned agent."""
+        pin_pos = np.concatenate([r.x[r.pins] for r in b.rows]).astype(np.float32)
+        pin_lens = np.array([int(r.pins.sum()) for r in b.rows])
+        self.rec.send_columns(
             "/world/pins",
-            indexes=index(),
-            columns=points.columns(
-                positions=pin_pos.reshape(-1, dim),
+            indexes=b.index(),
+            columns=self._points()
+            .columns(
+                positions=pin_pos.reshape(-1, self.dim),
                 radii=np.full(len(pin_pos), PIN_RADIUS, dtype=np.float32),
                 colors=np.tile(np.array([[255, 215, 0, 160]], dtype=np.uint8), (len(pin_pos), 1)),
-            ).partition(pin_lens),
+            )
+            .partition(pin_lens),
         )
-        edge_pos, edge_lens = _edge_strips(rows)
-        rec.send_columns(
+
+    def _send_edges(self, b: _Batch) -> None:
+        """``/world/edges``: the sensing graph's edges {i, j}."""
+        edge_pos, edge_lens = _edge_strips(b.rows)
+        self.rec.send_columns(
             "/world/edges",
-            indexes=index(),
-            columns=strips_t.columns(
+            indexes=b.index(),
+            columns=self._strips()
+            .columns(
                 strips=edge_pos.astype(np.float32),
                 colors=np.tile(
                     np.array([[160, 160, 160, 200]], dtype=np.uint8), (len(edge_pos), 1)
                 ),
                 radii=np.full(len(edge_pos), 0.05, dtype=np.float32),
-            ).partition(edge_lens),
+            )
+            .partition(edge_lens),
         )
+
+    def _send_trails(self, b: _Batch) -> None:
+        """``/world/trails``: every agent's last seconds, on the steps that carry a trail."""
+        rows = b.rows
         sel = np.array([r.trail is not None for r in rows])
-        if sel.any():
-            chosen = [r for r in rows if r.trail is not None]
-            # strips of different lengths (the first seconds) are sent one batch per length
-            by_len: dict[int, list[int]] = {}
-            for a, r in enumerate(chosen):
-                by_len.setdefault(r.trail.shape[1], []).append(a)
-            ksel = np.flatnonzero(sel)
-            for group in by_len.values():
-                sub = ksel[group]
-                tr = np.concatenate([chosen[a].trail for a in group]).astype(np.float32)
-                ids_all = np.concatenate([chosen[a].ids for a in group])
-                colors = np.array(
-                    [(*role_color(self.role(int(i))), 110) for i in ids_all], dtype=np.uint8
-                )
-                rec.send_columns(
-                    "/world/trails",
-                    indexes=index(sub),
-                    columns=strips_t.columns(
-                        strips=tr, colors=colors, radii=np.full(len(tr), 0.04, dtype=np.float32)
-                    ).partition([len(chosen[a].ids) for a in group]),
-                )
+        if not sel.any():
+            return
+        chosen = [r for r in rows if r.trail is not None]
+        # strips of different lengths (the first seconds) are sent one batch per length
+        by_len: dict[int, list[int]] = {}
+        for a, r in enumerate(chosen):
+            by_len.setdefault(r.trail.shape[1], []).append(a)
+        ksel = np.flatnonzero(sel)
+        for group in by_len.values():
+            tr = np.concatenate([chosen[a].trail for a in group]).astype(np.float32)
+            ids_all = np.concatenate([chosen[a].ids for a in group])
+            colors = np.array(
+                [(*role_color(self.role(int(i))), 110) for i in ids_all], dtype=np.uint8
+            )
+            self.rec.send_columns(
+                "/world/trails",
+                indexes=b.index(ksel[group]),
+                columns=self._strips()
+                .columns(strips=tr, colors=colors, radii=np.full(len(tr), 0.04, dtype=np.float32))
+                .partition([len(chosen[a].ids) for a in group]),
+            )
+
+    def _send_state(self, b: _Batch) -> None:
+        """``/state``: the raw state, float64, exact (what ``recorder.readback`` reads)."""
+        rows, lens, dim = b.rows, b.lens, self.dim
 
         def raw(name: str, parts: list[np.ndarray], lengths: np.ndarray) -> Any:
             # a pyarrow array skips the SDK's per-element conversion of a flat numpy array
@@ -608,7 +644,6 @@ class RunRecorder:
                 lengths
             )
 
-        # the raw state, float64, exact
         cols = [
             *raw("ids", [r.ids for r in rows], lens),
             *raw("pins", [r.pins for r in rows], lens),
@@ -617,9 +652,7 @@ class RunRecorder:
             *raw("d", [r.d.ravel() for r in rows], lens * lens),
             *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
         ]
-        # the raw state last: a step whose state is in the file has all its other rows too,
-        # even when the file is cut in the middle of a flush
-        rec.send_columns("/state", indexes=index(), columns=cols)
+        self.rec.send_columns("/state", indexes=b.index(), columns=cols)
 
     def close(self) -> None:
         """Flush everything, log the final heatmap and close the file cleanly (with footer)."""
@@ -666,6 +699,20 @@ class _Row:
             self.s,
         ) = values
         self.trail: np.ndarray | None = None
+
+
+class _Batch:
+    """Steps sent together: their rows, and the two timelines of all or some of them."""
+
+    def __init__(self, rows: list[_Row]) -> None:
+        self.rows = rows
+        self.ks = np.array([r.k for r in rows], dtype=np.int64)
+        self.ts = np.array([r.t for r in rows], dtype=float)
+        self.lens = np.array([len(r.ids) for r in rows])
+
+    def index(self, sel: np.ndarray | None = None) -> list[rr.TimeColumn]:
+        kk, tt = (self.ks, self.ts) if sel is None else (self.ks[sel], self.ts[sel])
+        return [rr.TimeColumn("step", sequence=kk), rr.TimeColumn("time", duration=tt)]
 
 
 def _edge_strips(rows: list[_Row]) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ def pack(msg: dict) -> bytes:
 
 
 def main() -> int:
+    # long on purpose: the attacks one after the other, as an attacker would script them
     p = argparse.ArgumentParser()
     p.add_argument("--connect", required=True)
     p.add_argument("--run-id", required=True)

@@ -21,6 +21,16 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def tool(name: str) -> Any:
+    """A script of tools/ imported as a module (``tool("spawn").main([...])``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"tool_{name}", ROOT / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 from procs import ROOT, Procs, free_port, wait_for
 
-from world import cli, scenario
+from runconfig import cli, scenario
 
 DOCKER = ROOT / "docker"
 COMPOSE = DOCKER / "compose.yaml"
@@ -444,7 +444,7 @@ def test_dockerignore_keeps_outputs_and_history_out() -> None:
     outputs += ["world/__pycache__/x.pyc", ".pytest_cache", "x.npz", "world/trace.npz"]
     for path in outputs:
         assert ignored(path), f"{path} would be sent to the build"
-    for path in ("pyproject.toml", "README.md", "world/scenarios/heterogeneous.toml"):
+    for path in ("pyproject.toml", "README.md", "runconfig/scenarios/heterogeneous.toml"):
         assert not ignored(path), path
 
 

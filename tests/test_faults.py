@@ -270,6 +270,7 @@ def test_a_stalled_peer_never_blocks_the_realtime_world_and_memory_stays_bounded
     The world keeps its step rate; nobody's memory grows with what the stalled peer does
     not read (Zenoh's queues drop under congestion; the recorder's inbox is bounded).
     """
+    # long on purpose: one run with two stalled peers, then what each process shows
     import zenoh
 
     from protocol.keys import Keys

@@ -45,6 +45,7 @@ def test_foreign_agent_imports_only_zenoh_msgpack_and_the_stdlib() -> None:
 
 
 def test_an_agent_written_from_the_protocol_doc_joins_a_real_run(procs: Procs, router: str) -> None:
+    # long on purpose: one real run, then every promise of the document checked against it
     sc = scenario.override(scenario.load("heterogeneous"), {"n": 2, "seed": 1, "steps": STEPS})
     cfg = scenario.resolve(sc)
     params = draws.params_for(sc, cfg, 1)

@@ -368,6 +368,7 @@ class StateWatch:
 
 
 def test_ten_thousand_hostile_messages_during_a_run(procs: Procs, router: str) -> None:
+    # long on purpose: one run under attack, then what each receiver counted
     import zenoh
 
     from protocol.transport import make_config

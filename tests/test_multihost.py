@@ -159,6 +159,7 @@ def test_hosts_are_isolated(hosts: Hosts) -> None:
 
 
 def test_flock_across_three_hosts_equals_in_process_run(hosts: Hosts) -> None:
+    # long on purpose: three hosts set up, one run, then its trace against the in-process run
     run_id = f"netns{os.getpid()}"
     scen = ["--seed", str(SEED), "--steps", str(STEPS)]
     listen = [a for peer, subnet in LINKS for a in ("--listen", f"tcp/{subnet}.1:{PORT}")]

@@ -299,3 +299,76 @@ def test_floor_tool_measures_echo_round_trips_and_leaves_no_process(tmp_path: Pa
     assert word == "rounds/s" and float(rate) > 0
     assert len(kids) >= 4
     wait_for(lambda: not any(alive(k) for k in kids), 5, "the children to be gone")
+
+
+def test_agents_without_scenario_flags_fly_the_run_bit_for_bit(procs: Procs, router: str) -> None:
+    """The join reply gives each agent everything it runs with (docs/protocol.md, 5): four
+    agents started with no scenario flag at all, three with the world's, two of them erratic
+    adversaries, make the in-process run bit for bit; an agent whose flags disagree exits."""
+    steps = 300
+    scen = ("--seed", "3", "--adversaries", "2", "--adversary-kind", "erratic")
+    trace = procs.tmp / "noflags.npz"
+    w = procs.start(
+        "world",
+        world_args("noflags", router, "--steps", str(steps), "--trace", str(trace), *scen),
+    )
+    # (an id the run does not need: a refused process's claim holds its id for JOIN_GRACE)
+    wrong = procs.start("wrong agent", agent_args("noflags", router, 9, "--seed", "4"))
+    assert wrong.wait(60) == 1
+    assert "disagree with the world's run for agent 9" in wrong.text()
+    assert "d_min" in wrong.text()  # the differences are listed
+    agents = [procs.start(f"agent {i}", agent_args("noflags", router, i)) for i in range(4)]
+    agents += [
+        procs.start(f"agent {i}", agent_args("noflags", router, i, "--steps", str(steps), *scen))
+        for i in range(4, N)
+    ]
+    assert w.wait(120) == 0, w.text()[-3000:]
+    for a in agents:
+        assert a.wait(10) == 0, a.text()[-2000:]
+    sc = scenario.override(
+        scenario.load("heterogeneous"),
+        {"steps": steps, "seed": 3, "adversaries": {"count": 2, "kind": "erratic"}},
+    )
+    ref = run(scenario.resolve(sc))
+    got = np.load(trace)
+    assert np.array_equal(got["x"], ref.x) and np.array_equal(got["v"], ref.v)
+    assert np.array_equal(got["pins"], ref.pins)
+
+
+def test_the_join_reply_carries_each_ids_parameters(procs: Procs, router: str) -> None:
+    """What the world sends equals what an agent resolves from the same flags, for every id:
+    the scenario's n, late joiners beyond it, roles and an auto id included."""
+    import zenoh
+
+    from agent.process import Spec, parse_args
+    from protocol.keys import Keys
+    from protocol.transport import make_config
+    from runconfig import cli
+
+    scen = ["--n", "5", "--seed", "6", "--adversaries", "1", "--adversary-kind", "drift"]
+    w = procs.start(
+        "world", world_args("params", router, "--expect", "99", "--start-timeout", "60", *scen)
+    )
+    wait_for(lambda: "agents expected" in w.text() or not w.running(), 30, "the world")
+    sc, cfg = cli.resolve_args(parse_args(["--run-id", "params", *scen]))
+    keys = Keys("params")
+    with zenoh.open(make_config("client", connect=[router])) as session:
+
+        def ask(want: int | None, nonce: str, r: float | None = None) -> dict:
+            for reply in session.get(keys.join, payload=m.join(want, r, nonce), timeout=5.0):
+                if reply.ok is not None:
+                    msg = m.decode_join_reply(reply.ok.payload.to_bytes())
+                    if msg["nonce"] == nonce:
+                        return msg
+            raise AssertionError(f"no join reply for {want}")
+
+        for i in [*range(5), 5, 6, 11]:  # ids < n, and late joiners beyond n
+            msg = ask(i, f"n{i}")
+            assert msg["ok"] and msg["id"] == i
+            assert Spec.of_reply(msg) == Spec.of_run(sc, cfg, i), i
+        assert Spec.of_reply(ask(4, "n4")).role == "drift"  # the last id is the adversary
+        auto = ask(None, "auto")
+        assert auto["id"] == 7 and Spec.of_reply(auto) == Spec.of_run(sc, cfg, 7)
+        ranged = Spec.of_reply(ask(8, "r8", 9.5))  # an agent's own range is the one sensed
+        assert ranged.params.r == 9.5
+        assert ranged.params.d_min == Spec.of_run(sc, cfg, 8).params.d_min

@@ -74,9 +74,10 @@ def test_export_round_trips(recorded: tuple, tmp_path: Path) -> None:
     assert review.main([str(path), "--no-figures", "--export", str(npz)]) == 0
     got = np.load(npz)
     want = export_arrays(cfg, res.t, res.x, res.v, res.pins, res.d, res.dhat)
-    for key in ("x", "v", "pins", "d", "dhat", "r", "d0", "d_min", "d_max", "k_d"):
+    for key in ("t", "x", "v", "pins", "d", "dhat", "r", "d0", "d_min", "d_max", "k_d"):
         assert np.array_equal(got[key], want[key], equal_nan=True), key
-    np.testing.assert_allclose(got["t"], want["t"], rtol=0, atol=1e-9)
+    assert got["t"][205] == 205 * cfg.world.ts  # k ts exactly, not the timeline's nanoseconds
+    assert got["k"].tolist() == list(range(251))
     assert json.loads(str(got["config"])) == cfg.to_dict()
     assert got["role"].tolist() == ["honest"] * (cfg.n - 1) + ["close"]
     assert got["x"].shape == (251, cfg.n, 2)

@@ -4,12 +4,12 @@ a tiny grid."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import tool
 
 from agent.adversary import make_agents
 from engine.runner import run
@@ -23,14 +23,7 @@ from study import honest, report, results, runs
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("trials", ROOT / "tools" / "trials.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-trials = _load()
+trials = tool("trials")
 TINY = ["--seeds", "0-1", "--adversaries", "0,1", "--kinds", "close", "--bump", "on,off"]
 
 

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -234,68 +235,40 @@ class SoakRow(Row):
     unit: str = ""
 
 
-def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
-    """``n`` agents in realtime for ``seconds`` of wall time via spawn.py; RSS at start and end.
+@dataclass
+class SoakRun:
+    """What a soak run left: RSS by role at the start and the end (KiB), spawn's table, the
+    run's log, and its steps."""
 
-    The run has exactly seconds / ts steps, so the world ends it itself; RSS is sampled once
-    every process is up and the run has gone ``settle`` s (start), and just before the end.
-    """
+    start: dict[str, list[int]]
+    end: dict[str, list[int]]
+    table: dict[str, str]
+    log: str
+    steps: int
+    ts: float
+
+
+def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
+    """``n`` agents in realtime for ``seconds`` of wall time via spawn.py, sampling every
+    process's RSS once the run has gone ``settle`` s (start) and until 5 s before its end."""
     import os
     import subprocess
     import tempfile
 
     cfg = config_for("heterogeneous", n, 1)
-    ts = cfg.world.ts
-    steps = int(round(seconds / ts))
+    steps = int(round(seconds / cfg.world.ts))
     spawn = Path(__file__).resolve().parent / "spawn.py"
     with tempfile.TemporaryDirectory() as tmp:
         run_id = f"soak-{n}-{os.getpid()}"
-        cmd = [
-            sys.executable,
-            str(spawn),
-            "--scenario",
-            "heterogeneous",
-            "--n",
-            str(n),
-            "--steps",
-            str(steps),
-            "--spread",
-            repr(cfg.spread),
-            "--realtime",
-            "--quiet",
-            "--record-dir",
-            tmp,
-            "--run-id",
-            run_id,
-        ]
+        cmd = [sys.executable, str(spawn), "--scenario", "heterogeneous", "--n", str(n),
+               "--steps", str(steps), "--spread", repr(cfg.spread), "--realtime", "--quiet",
+               "--record-dir", tmp, "--run-id", run_id]  # fmt: skip
         out_path = Path(tmp) / "spawn.out"
         with out_path.open("w") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
         log = Path(tmp) / f"{run_id}.log"
-        t0 = time.monotonic()
-        start: dict[str, list[int]] = {}
-        end: dict[str, list[int]] = {}
-        roles: dict[str, list[int]] = {}
-        t_start = None
         try:
-            while proc.poll() is None:
-                time.sleep(1.0)
-                if t_start is None:
-                    text = log.read_text(errors="replace") if log.exists() else ""
-                    if "started (realtime)" in text:  # the recorder saw lifecycle/start
-                        t_start = time.monotonic()
-                    continue
-                now = time.monotonic() - t_start
-                cur = run_processes(proc.pid)
-                sample = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
-                if not start and now >= settle and len(cur["agent"]) >= n:
-                    start, roles = sample, cur
-                if now < seconds - 5.0 and all(cur[r] for r in ("router", "world", "recorder")):
-                    end = sample
-                if time.monotonic() - t0 > seconds + 300:
-                    proc.kill()
-                    raise RuntimeError("the soak run did not end")
-            proc.wait()
+            start, end = _sample_rss(proc, log, n, seconds, settle)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -309,15 +282,55 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         parts = line.rsplit("  ", 1)
         if len(parts) == 2:
             table_vals[parts[0].strip()] = parts[1].strip()
+    return SoakRun(start, end, table_vals, log_text, steps, cfg.world.ts)
+
+
+def _sample_rss(
+    proc: Any, log: Path, n: int, seconds: float, settle: float
+) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """RSS by role at the start and near the end of the run ``proc`` (spawn.py) makes."""
+    t0 = time.monotonic()
+    start: dict[str, list[int]] = {}
+    end: dict[str, list[int]] = {}
+    t_start = None
+    while proc.poll() is None:
+        time.sleep(1.0)
+        if t_start is None:
+            text = log.read_text(errors="replace") if log.exists() else ""
+            if "started (realtime)" in text:  # the recorder saw lifecycle/start
+                t_start = time.monotonic()
+            continue
+        now = time.monotonic() - t_start
+        cur = run_processes(proc.pid)
+        sample = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
+        if not start and now >= settle and len(cur["agent"]) >= n:
+            start = sample
+        if now < seconds - 5.0 and all(cur[r] for r in ("router", "world", "recorder")):
+            end = sample
+        if time.monotonic() - t0 > seconds + 300:
+            proc.kill()
+            raise RuntimeError("the soak run did not end")
+    proc.wait()
+    return start, end
+
+
+def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
+    """``n`` agents in realtime for ``seconds`` of wall time: RSS at start and end per role,
+    missed steps, command age and the recorder's own account."""
+    r = soak_run(n, seconds, settle)
+    steps, ts = r.steps, r.ts
+    case = f"n={n}, {seconds:.0f} s realtime"
 
     def figure(label: str) -> float:
-        val = table_vals.get(label, "nan").split()[0]
+        val = r.table.get(label, "nan").split()[0]
         return float(val) if val not in ("n/a", "never") else math.nan
 
+    def row(what: str, value: float, unit: str = "") -> Row:
+        return SoakRow("soak", f"{case}, {what}", steps, value, None, unit)
+
     rows: list[Row] = []
-    case = f"n={n}, {seconds:.0f} s realtime"
     for role in ("router", "world", "recorder", "agent"):
-        a, b = start.get(role, []), end.get(role, [])
+        a, b = r.start.get(role, []), r.end.get(role, [])
         if not a or not b:
             continue
         if role == "agent":  # the largest agent at each end, and the mean
@@ -327,59 +340,29 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         else:
             a_v, b_v = sum(a) / 1024, sum(b) / 1024
             label = f"RSS {role}"
-        rows.append(SoakRow("soak", f"{case}, {label}, start", steps, a_v, None, "MiB"))
-        rows.append(SoakRow("soak", f"{case}, {label}, end", steps, b_v, None, "MiB"))
+        rows += [row(f"{label}, start", a_v, "MiB"), row(f"{label}, end", b_v, "MiB")]
     n_steps = figure("steps")
-    rows.append(SoakRow("soak", f"{case}, steps run", steps, n_steps, None, ""))
-    rows.append(
-        SoakRow(
-            "soak", f"{case}, steps/s (target {1 / ts:.0f})", steps, figure("steps/s"), None, ""
-        )
-    )
-    missed = figure("missed steps") if "missed steps" in table_vals else 0.0
-    rows.append(SoakRow("soak", f"{case}, missed agent-steps", steps, missed, None, ""))
-    rows.append(
-        SoakRow(
-            "soak",
-            f"{case}, missed per agent-step",
-            steps,
-            missed / max(1.0, n * n_steps),
-            None,
-            "",
-        )
-    )
-    rows.append(
-        SoakRow(
-            "soak",
-            f"{case}, command age median",
-            steps,
-            figure("command age median"),
-            None,
-            "steps",
-        )
-    )
-    rows.append(
-        SoakRow("soak", f"{case}, command age p99", steps, figure("command age p99"), None, "steps")
-    )
+    missed = figure("missed steps") if "missed steps" in r.table else 0.0
+    rows += [
+        row("steps run", n_steps),
+        row(f"steps/s (target {1 / ts:.0f})", figure("steps/s")),
+        row("missed agent-steps", missed),
+        row("missed per agent-step", missed / max(1.0, n * n_steps)),
+        row("command age median", figure("command age median"), "steps"),
+        row("command age p99", figure("command age p99"), "steps"),
+    ]
     # the recorder's own account (its last log line): did it keep up?
     wrote = re.search(
         r"wrote (\d+) steps .*; (\d+) refused, (\d+) dropped \(inbox full\), (\d+) states and "
         r"(\d+) telemetry missing",
-        log_text,
+        r.log,
     )
     if wrote:
+        labels = ("steps written", "messages dropped (inbox full)", "states missing")
         for label, val in zip(
-            (
-                "steps written",
-                "messages dropped (inbox full)",
-                "states missing",
-                "telemetry missing",
-            ),
-            (wrote[1], wrote[3], wrote[4], wrote[5]),
-            strict=True,
+            (*labels, "telemetry missing"), wrote.groups()[:1] + wrote.groups()[2:], strict=True
         ):
-            rows.append(SoakRow("soak", f"{case}, recorder {label}", steps, float(val), None, ""))
-    del roles
+            rows.append(row(f"recorder {label}", float(val)))
     return rows
 
 

@@ -16,12 +16,15 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from agent.law import bump, bump_gradient  # noqa: E402
 from recorder.readback import Recording, RecordingError, load  # noqa: E402
+from recorder.rrd import role_color  # noqa: E402
 from world.export import export_arrays, write_npz  # noqa: E402
 from world.metrics import settled_time  # noqa: E402
 from world.physics import sense  # noqa: E402
@@ -129,7 +132,9 @@ def summary_table(rec: Recording) -> str:
 
 
 def export(rec: Recording) -> dict[str, np.ndarray]:
-    """The export arrays (``world.export``) of the recorded steps, plus ``role`` (n,)."""
+    """The export arrays (``world.export``) of the recorded steps, plus ``role`` (n,) and ``k``
+    (the step of each row: 0..K for a complete recording; a recorder started late begins
+    later, and a state lost on the way is a missing row)."""
     return export_arrays(
         rec.config,
         rec.t,
@@ -165,6 +170,18 @@ def separation_error(rec: Recording) -> tuple[np.ndarray, list[tuple[int, int]]]
     return e[:, ii, jj].T, list(zip(ii.tolist(), jj.tolist(), strict=True))
 
 
+FIGURE_STYLE = {
+    "font.family": "serif",
+    "font.size": 9,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "axes.titlesize": 9,
+    "legend.fontsize": 7,
+    "figure.dpi": 150,
+    "savefig.bbox": "tight",
+}
+
+
 def write_figures(
     rec: Recording, out: Path, bounds: tuple[float, float] = (5.0, 15.0), p: float = 4.0
 ) -> list[Path]:
@@ -174,108 +191,109 @@ def write_figures(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from agent.law import bump, bump_gradient
-    from recorder.rrd import role_color
-
     out.mkdir(parents=True, exist_ok=True)
-    style = {
-        "font.family": "serif",
-        "font.size": 9,
-        "axes.grid": True,
-        "grid.alpha": 0.3,
-        "axes.titlesize": 9,
-        "legend.fontsize": 7,
-        "figure.dpi": 150,
-        "savefig.bbox": "tight",
-    }
-    written: list[Path] = []
+    with plt.rc_context(FIGURE_STYLE):
+        return [
+            _fig_flock(plt, rec, out / "flock.png"),
+            _fig_connectivity(plt, rec, out / "connectivity.png"),
+            _fig_violations(plt, rec, out / "violations.png"),
+            _fig_heatmap(plt, rec, out / "sep_error_heatmap.png"),
+            _fig_bump(plt, bounds, p, out / "bump.png"),
+        ]
+
+
+def _fig_flock(plt: Any, rec: Recording, path: Path) -> Path:
+    """Initial and final flock (paper Figs. 1, 4)."""
+    fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4))
+    for ax, a, title in ((axes[0], 0, "initial state"), (axes[1], rec.steps - 1, "final state")):
+        _draw_flock(ax, rec, a, role_color)
+        ax.set_title(f"{title} (t = {rec.t[a]:.1f} s)")
+    return _save(fig, path)
+
+
+def _fig_connectivity(plt: Any, rec: Recording, path: Path) -> Path:
+    """Connectivity and edge length (paper Figs. 2, 5)."""
     t = rec.t
-    with plt.rc_context(style):
-        # initial and final flock (paper Figs. 1, 4)
-        fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4))
-        for ax, a, title in (
-            (axes[0], 0, "initial state"),
-            (axes[1], rec.steps - 1, "final state"),
-        ):
-            _draw_flock(ax, rec, a, role_color)
-            ax.set_title(f"{title} (t = {t[a]:.1f} s)")
-        written.append(_save(fig, out / "flock.png"))
+    fig, ax = plt.subplots(figsize=(5.0, 3.0))
+    ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("edges", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.grid(False)
+    ax2.fill_between(
+        t,
+        rec.metric("edge_min"),
+        rec.metric("edge_max"),
+        color="tab:green",
+        alpha=0.25,
+        linewidth=0,
+        label="min-max edge length",
+    )
+    ax2.plot(t, rec.metric("edge_mean"), color="tab:green", label="mean edge length")
+    ax2.plot(t, rec.metric("pair_mean"), color="0.4", linestyle=":", label="all-pairs mean")
+    ax2.set_ylabel("distance (m)", color="tab:green")
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    fig.legend(
+        lines[0] + lines2[0],
+        lines[1] + lines2[1],
+        loc="upper center",
+        ncol=4,
+        bbox_to_anchor=(0.5, 0.0),
+        frameon=False,
+    )
+    ax.set_title("connectivity and edge length")
+    return _save(fig, path)
 
-        # connectivity and edge length (paper Figs. 2, 5)
-        fig, ax = plt.subplots(figsize=(5.0, 3.0))
-        ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("edges", color="tab:blue")
-        ax2 = ax.twinx()
-        ax2.grid(False)
-        ax2.fill_between(
-            t,
-            rec.metric("edge_min"),
-            rec.metric("edge_max"),
-            color="tab:green",
-            alpha=0.25,
-            linewidth=0,
-            label="min-max edge length",
+
+def _fig_violations(plt: Any, rec: Recording, path: Path) -> Path:
+    """Connections with a potential violation (paper Fig. 5, dashed)."""
+    fig, ax = plt.subplots(figsize=(5.0, 2.4))
+    ax.plot(rec.t, rec.metric("edges"), color="tab:blue", label="edges")
+    ax.plot(rec.t, rec.metric("violations"), "--", color="tab:blue", label="potential violations")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("count")
+    ax.legend(loc="upper right")
+    ax.set_title("connections with d_ji outside [d_i,min, d_i,max]")
+    return _save(fig, path)
+
+
+def _fig_heatmap(plt: Any, rec: Recording, path: Path) -> Path:
+    """Separation-error heatmap (paper Fig. 6)."""
+    t = rec.t
+    err, pairs = separation_error(rec)
+    fig, ax = plt.subplots(figsize=(5.0, 3.0))
+    cmap = plt.get_cmap("plasma").with_extremes(bad="white")
+    if err.size:
+        im = ax.imshow(
+            np.ma.masked_invalid(np.abs(err)),
+            aspect="auto",
+            interpolation="nearest",
+            cmap=cmap,
+            origin="lower",
+            extent=(t[0], t[-1], 0, len(pairs)),
         )
-        ax2.plot(t, rec.metric("edge_mean"), color="tab:green", label="mean edge length")
-        ax2.plot(t, rec.metric("pair_mean"), color="0.4", linestyle=":", label="all-pairs mean")
-        ax2.set_ylabel("distance (m)", color="tab:green")
-        lines = ax.get_legend_handles_labels()
-        lines2 = ax2.get_legend_handles_labels()
-        fig.legend(
-            lines[0] + lines2[0],
-            lines[1] + lines2[1],
-            loc="upper center",
-            ncol=4,
-            bbox_to_anchor=(0.5, 0.0),
-            frameon=False,
-        )
-        ax.set_title("connectivity and edge length")
-        written.append(_save(fig, out / "connectivity.png"))
+        fig.colorbar(im, ax=ax, label="|e_ij| (m)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("connection ij")
+    ax.grid(False)
+    ax.set_title("separation error |dhat_ji - d_ij|")
+    return _save(fig, path)
 
-        # violations (paper Fig. 5, dashed)
-        fig, ax = plt.subplots(figsize=(5.0, 2.4))
-        ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
-        ax.plot(t, rec.metric("violations"), "--", color="tab:blue", label="potential violations")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("count")
-        ax.legend(loc="upper right")
-        ax.set_title("connections with d_ji outside [d_i,min, d_i,max]")
-        written.append(_save(fig, out / "violations.png"))
 
-        # separation-error heatmap (paper Fig. 6)
-        err, pairs = separation_error(rec)
-        fig, ax = plt.subplots(figsize=(5.0, 3.0))
-        cmap = plt.get_cmap("plasma").with_extremes(bad="white")
-        if err.size:
-            im = ax.imshow(
-                np.ma.masked_invalid(np.abs(err)),
-                aspect="auto",
-                interpolation="nearest",
-                cmap=cmap,
-                origin="lower",
-                extent=(t[0], t[-1], 0, len(pairs)),
-            )
-            fig.colorbar(im, ax=ax, label="|e_ij| (m)")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("connection ij")
-        ax.grid(False)
-        ax.set_title("separation error |dhat_ji - d_ij|")
-        written.append(_save(fig, out / "sep_error_heatmap.png"))
-
-        # bump function and its gradient (paper Figs. 3, 3b)
-        d_min, d_max = bounds
-        span = d_max - d_min
-        s = np.linspace(d_min - 0.1 * span, d_max + 0.1 * span, 1001)
-        fig, axes = plt.subplots(2, 1, figsize=(4.5, 4.0), sharex=True)
-        axes[0].plot(s, bump(s, d_min, d_max, p), color="tab:blue")
-        axes[0].set_ylabel("V_b(s)")
-        axes[0].set_title(f"bump function, d_min = {d_min:g}, d_max = {d_max:g}, p = {p:g}")
-        axes[1].plot(s, bump_gradient(s, d_min, d_max, p), color="tab:red")
-        axes[1].set_ylabel("dV_b/ds")
-        axes[1].set_xlabel("s (m)")
-        written.append(_save(fig, out / "bump.png"))
-    return written
+def _fig_bump(plt: Any, bounds: tuple[float, float], p: float, path: Path) -> Path:
+    """The bump function and its gradient (paper Figs. 3, 3b)."""
+    d_min, d_max = bounds
+    span = d_max - d_min
+    s = np.linspace(d_min - 0.1 * span, d_max + 0.1 * span, 1001)
+    fig, axes = plt.subplots(2, 1, figsize=(4.5, 4.0), sharex=True)
+    axes[0].plot(s, bump(s, d_min, d_max, p), color="tab:blue")
+    axes[0].set_ylabel("V_b(s)")
+    axes[0].set_title(f"bump function, d_min = {d_min:g}, d_max = {d_max:g}, p = {p:g}")
+    axes[1].plot(s, bump_gradient(s, d_min, d_max, p), color="tab:red")
+    axes[1].set_ylabel("dV_b/ds")
+    axes[1].set_xlabel("s (m)")
+    return _save(fig, path)
 
 
 def _draw_flock(ax: object, rec: Recording, a: int, role_color: object) -> None:

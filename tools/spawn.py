@@ -292,39 +292,17 @@ class Spawner:
     # -- end of secure mode --
 
     def _run(self) -> int:
-        args, cfg = self.args, self.config
+        args = self.args
         transport: list[str] = []
         if args.zenoh_config:
             transport += ["--zenoh-config", args.zenoh_config]
-        if args.connect:
-            endpoint = args.connect
-        else:
-            router_flags = self._init_secure() if args.secure else transport
-            scheme = self.secure.scheme if self.secure else "tcp"
-            endpoint = f"{scheme}/127.0.0.1:{free_port()}"
-            self._python("router", "protocol.router", ["--listen", endpoint, *router_flags])
-            if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
-                print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
-                tail(self.log_path)
-                return 1
-        transport += ["--connect", endpoint]
-        common = ["--run-id", self.run_id, *transport, *self.scen_flags]
-        # agents first: forked from this process, before it opens any Zenoh session
-        if not args.no_agents:
-            for i in range(cfg.n):
-                self._fork_agent(i, common)
-        rec_path = self.record_dir / f"{self.run_id}.rrd"
-        if not args.no_record:
-            extra = ["--out", str(rec_path)] + (["--serve"] if args.serve else [])
-            self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
-        wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
-        if args.realtime:
-            wflags.append("--realtime")
-        if not args.no_record:
-            wflags.append("--wait-recorder")
-        self._python("world", "world", [*common, *wflags, *self.creds("world")])
+        endpoint = args.connect or self._start_router(transport)
+        if endpoint is None:
+            return 1
+        self._start_processes([*transport, "--connect", endpoint])
         print(
-            f"run {self.run_id}: {cfg.n} agent processes, router {endpoint}, log {self.log_path}",
+            f"run {self.run_id}: {self.config.n} agent processes, router {endpoint}, "
+            f"log {self.log_path}",
             file=sys.stderr,
         )
         import zenoh
@@ -340,17 +318,47 @@ class Spawner:
             code = self.supervise()
         if self.end is None:
             return code or 1
+        self._report()
+        return code
+
+    def _start_router(self, transport: list[str]) -> str | None:
+        """A router of this run's own on a free loopback port; its endpoint (None: it failed)."""
+        router_flags = self._init_secure() if self.args.secure else transport
+        scheme = self.secure.scheme if self.secure else "tcp"
+        endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+        self._python("router", "protocol.router", ["--listen", endpoint, *router_flags])
+        if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
+            print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
+            tail(self.log_path)
+            return None
+        return endpoint
+
+    def _start_processes(self, transport: list[str]) -> None:
+        """The agents (forked from this process, before it opens any Zenoh session), then the
+        recorder and the world."""
+        args = self.args
+        common = ["--run-id", self.run_id, *transport, *self.scen_flags]
+        if not args.no_agents:
+            for i in range(self.config.n):
+                self._fork_agent(i, common)
+        if not args.no_record:
+            rec_path = self.record_dir / f"{self.run_id}.rrd"
+            extra = ["--out", str(rec_path)] + (["--serve"] if args.serve else [])
+            self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
+        wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
+        if args.realtime:
+            wflags.append("--realtime")
+        if not args.no_record:
+            wflags.append("--wait-recorder")
+        self._python("world", "world", [*common, *wflags, *self.creds("world")])
+
+    def _report(self) -> None:
+        """The summary table, from the world's lifecycle end and the recorder's summary."""
         s = dict(self.end.get("stats", {}))
-        s.update(run=self.run_id, scenario=cfg.name, agents=cfg.n)
+        s.update(run=self.run_id, scenario=self.config.name, agents=self.config.n)
         if self.summary is not None:
-            for key in (
-                "violations",
-                "settled",
-                "edges",
-                "components",
-                "steps_missing",
-                "telemetry_missing",
-            ):
+            keys = ("violations", "settled", "edges", "components")
+            for key in (*keys, "steps_missing", "telemetry_missing"):
                 if key in self.summary:
                     s[key] = self.summary[key]
             s["recorder_dropped"] = self.summary.get("dropped")
@@ -359,7 +367,6 @@ class Spawner:
         print(table(s))
         if self.summary is not None and self.summary.get("path"):
             print(f"recording: {self.summary['path']}")
-        return code
 
     # -- supervision ---------------------------------------------------------------------
     def on_progress(self, sample: Any) -> None:

@@ -1,0 +1,106 @@
+"""The world's membership rules (world/membership.py), without processes: joins, tokens,
+departures, the router's outages and misses (docs/protocol.md, sections 5, 6, 7 and 12)."""
+
+from __future__ import annotations
+
+from world.membership import Membership
+
+
+def joined(m: Membership, *ids: int) -> None:
+    """Agents that joined with their own ids and showed their tokens."""
+    for i in ids:
+        assert m.join(i, f"n{i}", None, 0.0).ok
+        m.token_up(i)
+
+
+def test_auto_takes_the_lowest_free_id_and_a_retry_gets_the_same() -> None:
+    m = Membership()
+    joined(m, 0, 2)
+    a = m.join(None, "x", None, 1.0)
+    assert (a.ok, a.id, a.new) == (True, 1, True)
+    again = m.join(None, "x", None, 2.0)
+    assert (again.ok, again.id, again.new) == (True, 1, False)
+    assert m.join(None, "y", None, 2.0).id == 3
+    fixed = m.join(4, "z", 12.5, 2.0)
+    assert fixed.ok and m.join(4, "z", 12.5, 3.0).ok  # the same nonce again: idempotent
+    assert m.r_of == {4: 12.5}
+
+
+def test_a_taken_or_dropped_id_is_refused_and_the_end_refuses_all() -> None:
+    m = Membership()
+    joined(m, 3)
+    taken = m.join(3, "impostor", None, 0.0)
+    assert not taken.ok and taken.reason == "id 3 is already taken by a live agent"
+    m.drop(3)
+    m.vanish(3, in_flock=True)
+    again = m.join(3, "n3", None, 0.0)
+    assert not again.ok and again.reason == "id 3 was dropped from this run"
+    assert m.join(None, "x", None, 0.0).id == 0  # auto skips nothing but live and dropped
+    m.ended = True
+    assert m.join(None, "late", None, 0.0).reason == "the run is over"
+
+
+def test_limits_on_ids_and_on_joins_waiting_for_their_token() -> None:
+    m = Membership(max_pending=2, max_agents=3)
+    assert m.join(None, "a", None, 0.0).ok and m.join(None, "b", None, 0.0).ok
+    assert m.join(None, "c", None, 0.0).reason == "too many joins waiting for their token"
+    m.token_up(0)
+    m.token_up(1)
+    assert m.join(None, "c", None, 0.0).id == 2
+    m.token_up(2)
+    assert m.join(None, "d", None, 0.0).reason == "no free id"
+
+
+def test_ready_needs_join_and_token_and_an_unseen_token_expires() -> None:
+    m = Membership(join_grace=10.0)
+    assert m.join(0, "a", None, 0.0).ok and m.join(1, "b", None, 0.0).ok
+    m.token_up(0)
+    m.token_up(5)  # a token without a join is not enough
+    assert m.ready() == {0}
+    assert m.expire(5.0) == []
+    assert m.expire(10.5) == [1]
+    assert m.join(1, "c", None, 11.0).ok  # the id is free again
+
+
+def test_entering_and_leaving_between_steps() -> None:
+    m = Membership()
+    joined(m, 0, 1, 2)
+    leaving, entering = m.changes(set())
+    assert (leaving, entering) == ([], [0, 1, 2])
+    assert m.vanish(1, in_flock=True)
+    assert m.join(None, "x", None, 0.0).id == 1  # its id is free at once
+    leaving, entering = m.changes({0, 1, 2})
+    assert (leaving, entering) == ([1], [])
+    assert not m.vanish(7, in_flock=False)  # never in the flock: nothing to remove
+    assert m.to_remove == set()
+
+
+def test_misses_in_a_row_drop_and_an_answer_resets() -> None:
+    m = Membership(max_misses=3)
+    joined(m, 0)
+    m.changes(set())
+    assert not m.missed(0) and not m.missed(0)
+    m.answered(0)
+    assert not m.missed(0) and not m.missed(0)
+    assert m.missed(0)  # the third in a row
+    m.drop(0)
+    assert m.to_remove == {0} and m.dropped == {0}
+    assert m.changes({0}) == ([0], [])  # leaves, and is not admitted again
+    assert m.changes(set()) == ([], [])
+
+
+def test_the_router_going_suspends_instead_of_removing() -> None:
+    m = Membership()
+    joined(m, 0, 1)
+    gen = m.token_gen[0]
+    assert m.suspend(0) and not m.suspend(1)  # the first one is the one to log
+    assert m.link_epoch == 2
+    assert not m.still_gone(0, gen)  # taken for the router's: not a vanish
+    m.token_up(0)  # agent 0's token came back with the router
+    assert m.suspended == {1}
+    assert m.resume() == [1]  # agent 1's did not: gone for real
+    assert m.suspended == set()
+    gen0 = m.token_gen[0]
+    assert m.still_gone(0, gen0)
+    m.token_up(0)
+    assert not m.still_gone(0, gen0)  # a newer token is up
