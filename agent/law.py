@@ -19,9 +19,12 @@ import numpy as np
 from protocol.config import AgentParams
 from protocol.observation import Observation
 
-# The law's formulas, one scalar function each: the agent evaluates them per neighbour with
-# Python floats (a few neighbours make numpy's per-call overhead dominate), and the array
-# versions below apply the very same functions element-wise, for analysis and figures.
+# The law's formulas, in two forms: one scalar function each (``sigma1``, ...), which the agent
+# evaluates per neighbour with Python floats (a few neighbours make numpy's per-call overhead
+# dominate), and the array form of the same name without the 1 (``sigma``, ...), for the
+# batched engine (``engine.batch``), analysis and figures.  Both evaluate in the same order
+# ("Evaluation order" in docs/model.md); numpy's pow, exp and cos may differ from the C
+# library's in the last bit, so the two forms agree to ~1e-15 relative, not in every bit.
 
 
 def sigma1(z: float, eps: float) -> float:
@@ -66,25 +69,33 @@ def cohesion1(d: float, dist: float, k_c: float) -> float:
     return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
 
 
-_sigma_v = np.vectorize(sigma1, otypes=[float])
-_rho_v = np.vectorize(rho1, otypes=[float])
-_bump_v = np.vectorize(bump1, otypes=[float])
-_cohesion_v = np.vectorize(cohesion1, otypes=[float])
+def sigma(z: np.ndarray | float, eps: np.ndarray | float) -> np.ndarray:
+    """:func:`sigma1` on arrays (numpy broadcasting), in the same order of operations."""
+    z = np.asarray(z, dtype=float)
+    return (np.sqrt(1.0 + eps * (z * z)) - 1.0) / eps
 
 
-def sigma(z: np.ndarray | float, eps: float) -> np.ndarray:
-    """:func:`sigma1` element-wise."""
-    return _sigma_v(z, eps)
+def rho(a: np.ndarray | float, h: np.ndarray | float) -> np.ndarray:
+    """:func:`rho1` on arrays: rho_h(a) (paper eq:align1), the same three branches."""
+    a = np.asarray(a, dtype=float)
+    cos_branch = 0.5 * (1.0 + np.cos(np.pi * (a - h) / (1.0 - h)))
+    return np.where(a < h, 1.0, np.where(a <= 1.0, cos_branch, 0.0))
 
 
-def rho(a: np.ndarray | float, h: float) -> np.ndarray:
-    """:func:`rho1` element-wise."""
-    return _rho_v(a, h)
-
-
-def bump(s: np.ndarray | float, d_min: float, d_max: float, p: float) -> np.ndarray:
-    """:func:`bump1` element-wise: V_i^b."""
-    return _bump_v(s, d_min, d_max, p)
+def bump(
+    s: np.ndarray | float,
+    d_min: np.ndarray | float,
+    d_max: np.ndarray | float,
+    p: np.ndarray | float,
+) -> np.ndarray:
+    """:func:`bump1` on arrays: V_i^b(s) (paper eq:bump), 0 at and outside the bounds."""
+    s = np.asarray(s, dtype=float)
+    inside = (d_min < s) & (s < d_max)
+    lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
+    lam2 = lam * lam
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        val = np.exp(-((lam2 / (1.0 - lam2)) ** p))
+    return np.where(inside, val, 0.0)
 
 
 def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.ndarray:
@@ -97,9 +108,66 @@ def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.nda
     return np.where(inside, bump(s, d_min, d_max, p) * g, 0.0)
 
 
-def cohesion(d: np.ndarray, dist: np.ndarray, rel: np.ndarray, k_c: float) -> np.ndarray:
+def cohesion_factor(d: np.ndarray, dist: np.ndarray, k_c: np.ndarray | float) -> np.ndarray:
+    """:func:`cohesion1` on arrays: 6 k_c (d_ij^6 / D^13 - 1 / D^7) / D (eq:lj's gradient)."""
+    return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
+
+
+def cohesion(
+    d: np.ndarray, dist: np.ndarray, rel: np.ndarray, k_c: np.ndarray | float
+) -> np.ndarray:
     """Cohesion terms, one row per neighbour: :func:`cohesion1` times x_i - x_j."""
-    return _cohesion_v(d, dist, k_c)[:, None] * rel
+    return np.asarray(cohesion_factor(d, dist, k_c))[:, None] * rel
+
+
+def interaction_terms(
+    d: np.ndarray,
+    dist: np.ndarray,
+    rel: np.ndarray,
+    dv: np.ndarray,
+    k_c: np.ndarray | float,
+    k_a: np.ndarray | float,
+    eps: np.ndarray | float,
+    sigma_r: np.ndarray | float,
+    h: np.ndarray | float,
+) -> np.ndarray:
+    """Array form of the loop body of :meth:`Agent.interaction`, one row per pair (i, j):
+    cohesion1(d_ij, D) (x_i - x_j) + k_a rho_h(sigma(D) / sigma(r_i)) (v_j - v_i) (model
+    step 6; eq:lj, eq:Va, eq:align1), added per component as one term, as the scalar form.
+
+    ``rel`` = x_i - x_j and ``dv`` = v_j - v_i, (P, dim); the rest (P,) or scalars.  Pairs
+    at D = 0 must be left out by the caller (docs/model.md, "D = 0").  Further per-pair
+    terms (an obstacle term, a trust weight) are added to these rows by the caller.
+    """
+    f = cohesion_factor(d, dist, k_c)
+    w = k_a * rho(sigma(dist, eps) / sigma_r, h)
+    return f[:, None] * rel + w[:, None] * dv
+
+
+def navigation(
+    x: np.ndarray,
+    v: np.ndarray,
+    x_r: np.ndarray,
+    v_r: np.ndarray,
+    k_nx: np.ndarray | float,
+    k_nv: np.ndarray | float,
+) -> np.ndarray:
+    """Array form of the pinned agent's navigation (eq:dVn, model step 6), one row per agent:
+    k_nx (x_i - x_r) + k_nv (v_i - v_r), which a pinned agent subtracts from u_i."""
+    return k_nx * (x - x_r) + k_nv * (v - v_r)
+
+
+def filtered(dhat: np.ndarray, dist: np.ndarray, a: np.ndarray | float) -> np.ndarray:
+    """Array form of the filter eq:filter (model step 7): dhat_ji + (ts / tau)(D - dhat_ji)."""
+    return dhat + a * (dist - dhat)
+
+
+def negotiated(
+    d: np.ndarray, dh: np.ndarray, g: np.ndarray | float, vb: np.ndarray | float
+) -> np.ndarray:
+    """Array form of eq:dij_feedback (model step 7): d_ij - ts k_d V_b (d_ij - dhat_ji), with
+    the filtered dhat_ji ``dh`` and ``vb`` the bump of it (1 with the bump off)."""
+    return d - g * vb * (d - dh)
 
 
 class Agent:

@@ -178,18 +178,26 @@ class World:
         u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
         v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
         """
-        p = self.params
-        ts = p.ts
         u = np.zeros_like(self._v)
         for a, i in enumerate(self._ids):
             c = commands.get(i)
             if c is not None:
                 u[a] = c
-        if not math.isinf(p.u_max):
-            u = _limit_rows(u, p.u_max)
-        self._x = self._x + ts * self._v
-        self._v = _limit_rows(self._v + ts * u, p.v_max)
+        self._x, self._v = integrate_rows(self._x, self._v, u, self.params)
         self.k += 1
+
+
+def integrate_rows(
+    x: np.ndarray, v: np.ndarray, u: np.ndarray, p: WorldParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Model step 8 on rows (one per agent): the new (x, v).
+
+    u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
+    v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
+    """
+    if not math.isinf(p.u_max):
+        u = _limit_rows(u, p.u_max)
+    return x + p.ts * v, _limit_rows(v + p.ts * u, p.v_max)
 
 
 def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
@@ -200,3 +208,82 @@ def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
         vec = vec.copy()
         vec[over] = vec[over] * (bound / n[over])[:, None]
     return vec
+
+
+# -- the array form, for many agents (and many flocks) at once: engine.batch ---------------
+#
+# Agents are rows 0..N-1 in blocks of n, one block per flock (flock f holds rows f n ..
+# f n + n - 1, local ids 0..n-1); pairs never cross blocks, so flocks never sense each other.
+# A sensed pair (i, j) is a row of the arrays ``i``, ``j`` (global rows), sorted by (i, j): the
+# order in which agent i visits its neighbours (ascending id), so sums over j are in that order.
+
+DENSE_MAX_N = 48  # flocks up to this n test every pair; larger ones use a k-d tree (measured)
+
+
+def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x_i - x_j, D_ij) for the pairs (i, j): :func:`protocol.geometry.norm`, the same bits
+    as :func:`sense` and the agent's own distance."""
+    rel = x[i] - x[j]
+    return rel, norm(rel)
+
+
+def all_pairs(n: int, flocks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j), i != j, within each block of n rows, sorted by (i, j)."""
+    a, b = np.nonzero(~np.eye(n, dtype=bool))
+    off = (np.arange(flocks, dtype=np.int64) * n)[:, None]
+    return (off + a).ravel(), (off + b).ravel()
+
+
+def candidate_pairs(x: np.ndarray, r: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j) within each block with D_ij <= max r of the block (and some more),
+    sorted by (i, j): a superset of the sensed pairs, from one k-d tree per flock
+    (``scipy.spatial.cKDTree.query_pairs``).  The exact test D_ij < r_i is the caller's."""
+    from scipy.spatial import cKDTree
+
+    out_i, out_j = [], []
+    for f in range(x.shape[0] // n):
+        lo = f * n
+        xf = x[lo : lo + n]
+        reach = float(r[lo : lo + n].max())
+        reach = reach * (1.0 + 1e-9) + 1e-9  # the tree's own distance may round the other way
+        pr = cKDTree(xf).query_pairs(reach, output_type="ndarray").astype(np.int64)
+        a = np.concatenate([pr[:, 0], pr[:, 1]])
+        b = np.concatenate([pr[:, 1], pr[:, 0]])
+        order = np.argsort(a * n + b, kind="stable")
+        out_i.append(a[order] + lo)
+        out_j.append(b[order] + lo)
+    if not out_i:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def mutual(i: np.ndarray, j: np.ndarray, rows: int) -> np.ndarray:
+    """(P,) bool: the sensed pair (i, j) is a graph edge, j also senses i (model step 2).
+    ``i``, ``j`` sorted by (i, j), as from :func:`candidate_pairs`; ``rows`` the agents."""
+    keys = i * rows + j
+    rev = j * rows + i
+    pos = np.minimum(np.searchsorted(keys, rev), max(keys.size - 1, 0))
+    return keys[pos] == rev if keys.size else np.zeros(0, dtype=bool)
+
+
+def pair_components(i: np.ndarray, j: np.ndarray, rows: int) -> np.ndarray:
+    """(rows,) component label of every agent in the graph of the edges (i, j)
+    (``scipy.sparse.csgraph.connected_components``; labels are arbitrary integers)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(i.size, dtype=np.int8), (i, j)), shape=(rows, rows)).tocsr()
+    return connected_components(g, directed=False)[1]
+
+
+def select_pins_rows(deg: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Array form of :func:`select_pins` (paper section II.C, model step 3), from each agent's
+    degree and component label: in each component the largest degree (ties: the smallest row,
+    which is the smallest id), a lone agent included, plus every agent of degree exactly 1."""
+    rows = np.arange(deg.size)
+    order = np.lexsort((rows, -deg, labels))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = labels[order][1:] != labels[order][:-1]
+    pins = deg == 1
+    pins[order[first]] = True
+    return pins

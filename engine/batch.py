@@ -1,0 +1,485 @@
+"""The batched engine: B independent flocks of n agents each, stepped as arrays.
+
+The same model as the reference runner (``engine.runner``, ``docs/model.md`` steps 1-8), with
+the array form of the law (``agent.law``: ``interaction_terms``, ``navigation``, ``filtered``,
+``negotiated``, ``bump``) and of the world (``world.physics``: ``candidate_pairs``,
+``pair_geometry``, ``mutual``, ``pair_components``, ``select_pins_rows``, ``integrate_rows``).
+All B n agents are rows of one array, flock by flock; pairs never cross flocks.  Sensed pairs
+are rows sorted by (i, j), so every sum over neighbours runs in the reference's order.  The
+per-pair memory (d_ij, dhat_ji) is kept only for pairs ever seen (:class:`PairMemory`).
+
+The numbers are the reference's to ~1e-12 (numpy's pow, exp and cos may differ from the C
+library's in the last bit); ``tests/test_batch.py`` checks every step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent import law
+from engine.runner import RunResult, StepState
+from protocol.config import ConfigError
+from protocol.geometry import norm, pair_distances
+from runconfig.kinds import HONEST, kind_params
+from runconfig.run import RunConfig
+from world import physics
+from world.metrics import METRIC_NAMES
+
+DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
+PAIR_MEAN_MAX_N = 1_000  # pair_mean (all n(n-1)/2 pairs) is computed up to this n, else NaN
+PROGRESS_SECONDS = 1.0  # a progress callback at most this often
+
+
+class BatchTooLarge(ConfigError):
+    """A batch whose arrays would not fit in the memory available (the message says both)."""
+
+
+# -- per-pair memory ----------------------------------------------------------------------
+
+
+class PairMemory:
+    """Per-pair state (d_ij, dhat_ji; more named arrays may be added), only for pairs ever
+    seen, keyed by the pair's local key (f n + a) n + b for agent a seeing b in flock f.
+
+    Flat arrays over every possible key when B n^2 is small; otherwise sorted keys with their
+    values (``np.searchsorted``), so the memory grows with the pairs seen, not with n^2.
+    """
+
+    def __init__(self, size: int, names: Sequence[str] = ("d", "dhat")) -> None:
+        self.dense = size <= DENSE_MEMORY_MAX
+        self.size = size
+        if self.dense:
+            self.seen = np.zeros(size, dtype=bool)
+            self.state = {k: np.full(size, math.nan) for k in names}
+        else:
+            self.keys = np.zeros(0, dtype=np.int64)
+            self.state = {k: np.zeros(0) for k in names}
+
+    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(slots, found) of sorted ``keys``: where each is stored, and whether it is."""
+        if self.dense:
+            return keys, self.seen[keys]
+        if self.keys.size == 0:
+            return np.zeros(keys.size, dtype=np.int64), np.zeros(keys.size, dtype=bool)
+        pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+        return pos, self.keys[pos] == keys
+
+    def insert(self, keys: np.ndarray, values: dict[str, np.ndarray]) -> None:
+        """Add sorted, new ``keys`` with their initial ``values`` (first sight, model step 5)."""
+        if keys.size == 0:
+            return
+        if self.dense:
+            self.seen[keys] = True
+            for k, v in values.items():
+                self.state[k][keys] = v
+            return
+        pos = np.searchsorted(self.keys, keys)
+        self.keys = np.insert(self.keys, pos, keys)
+        for k, v in values.items():
+            self.state[k] = np.insert(self.state[k], pos, v)
+
+    def count(self) -> int:
+        """Pairs remembered."""
+        return int(self.seen.sum()) if self.dense else int(self.keys.size)
+
+    def rows(self, flock: int, n: int, name: str) -> np.ndarray:
+        """(n, n) of one flock, NaN where never seen (the export's d and dhat)."""
+        lo, hi = flock * n * n, (flock + 1) * n * n
+        if self.dense:
+            return self.state[name][lo:hi].reshape(n, n).copy()
+        a, b = np.searchsorted(self.keys, [lo, hi])
+        out = np.full(n * n, math.nan)
+        out[self.keys[a:b] - lo] = self.state[name][a:b]
+        return out.reshape(n, n)
+
+
+# -- the agents' parameters as columns ------------------------------------------------------
+
+
+@dataclass
+class Columns:
+    """Every agent's parameters as (N,) arrays (rows flock by flock); x_r, v_r (N, dim)."""
+
+    r: np.ndarray
+    d0: np.ndarray
+    d_min: np.ndarray
+    d_max: np.ndarray
+    k_c: np.ndarray
+    k_a: np.ndarray
+    eps: np.ndarray
+    h: np.ndarray
+    sigma_r: np.ndarray
+    k_nx: np.ndarray
+    k_nv: np.ndarray
+    x_r: np.ndarray
+    v_r: np.ndarray
+    a: np.ndarray  # ts / tau
+    g: np.ndarray  # ts k_d
+    p: np.ndarray
+    negotiate: np.ndarray  # bool
+    bump: np.ndarray  # bool
+    honest: np.ndarray  # bool
+
+    @classmethod
+    def of(cls, configs: Sequence[RunConfig]) -> Columns:
+        ts = configs[0].world.ts
+        agents = [a for c in configs for a in c.agents]
+        roles = [c.role(i) for c in configs for i in range(c.n)]
+
+        def col(f: Callable[..., float], dtype: type = float) -> np.ndarray:
+            return np.array([f(a) for a in agents], dtype=dtype)
+
+        return cls(
+            r=col(lambda a: a.r),
+            d0=col(lambda a: a.d0),
+            d_min=col(lambda a: a.d_min),
+            d_max=col(lambda a: a.d_max),
+            k_c=col(lambda a: a.k_c),
+            k_a=col(lambda a: a.k_a),
+            eps=col(lambda a: a.eps),
+            h=col(lambda a: a.h),
+            sigma_r=col(lambda a: law.sigma1(a.r, a.eps)),  # the scalar form: the agent's bits
+            k_nx=col(lambda a: a.k_nx)[:, None],
+            k_nv=col(lambda a: a.k_nv)[:, None],
+            x_r=np.array([a.x_r for a in agents], dtype=float),
+            v_r=np.array([a.v_r for a in agents], dtype=float),
+            a=col(lambda a: ts / a.tau),
+            g=col(lambda a: ts * a.k_d),
+            p=col(lambda a: a.p),
+            negotiate=col(lambda a: a.negotiate, bool),
+            bump=col(lambda a: a.bump, bool),
+            honest=np.array([r == HONEST for r in roles], dtype=bool),
+        )
+
+
+# -- the batch --------------------------------------------------------------------------
+
+
+@dataclass
+class Pairs:
+    """The sensed pairs of one step (model step 1), sorted by (i, j), and their geometry."""
+
+    i: np.ndarray
+    j: np.ndarray
+    keys: np.ndarray  # PairMemory keys
+    rel: np.ndarray  # x_i - x_j
+    dist: np.ndarray  # D_ij
+    edge: np.ndarray  # bool: j senses i too (model step 2)
+
+
+class Batch:
+    """B flocks of n agents (``configs``, one per flock: the same n, world and steps) and
+    their state at step k; :meth:`sense` then :meth:`advance` run one step."""
+
+    def __init__(self, configs: Sequence[RunConfig], index: str = "auto") -> None:
+        check_batch(configs)
+        self.configs = list(configs)
+        c0 = configs[0]
+        self.B, self.n, self.dim, self.world = len(configs), c0.n, c0.dim, c0.world
+        self.N = self.B * self.n
+        self.k = 0
+        self.x = np.array([r for c in configs for r in c.x0], dtype=float).reshape(self.N, -1)
+        self.v = np.array([r for c in configs for r in c.v0], dtype=float).reshape(self.N, -1)
+        self.cols = Columns.of(configs)
+        self.memory = PairMemory(self.B * self.n * self.n)
+        self.pins = np.zeros(self.N, dtype=bool)
+        self.labels = np.arange(self.N)
+        if index not in ("auto", "dense", "kdtree"):
+            raise ConfigError(f"index must be auto, dense or kdtree, got {index!r}")
+        self.index = (
+            index if index != "auto" else ("dense" if c0.n <= physics.DENSE_MAX_N else "kdtree")
+        )
+        if self.index == "dense":
+            self._all = physics.all_pairs(self.n, self.B)
+        self._adversaries = self._adversary_rows()
+        self.x_r0 = self.cols.x_r[:: self.n] if self.n else np.zeros((self.B, self.dim))
+
+    def _adversary_rows(self) -> list[tuple[int, object, int, int]]:
+        """(row, kind's parameters, seed, id) of every adversary."""
+        out = []
+        for f, c in enumerate(self.configs):
+            for i in range(c.n):
+                if c.role(i) != HONEST:
+                    out.append(
+                        (f * self.n + i, kind_params(c.role(i), c.adversary_params(i)), c.seed, i)
+                    )
+        return out
+
+    def sense(self) -> Pairs:
+        """Model steps 1-3 at step k: the sensed pairs and edges; pins when k % period == 0."""
+        x, r, n = self.x, self.cols.r, self.n
+        if self.index == "dense":
+            i, j = self._all
+        else:
+            i, j = physics.candidate_pairs(x, r, n)
+        rel, dist = physics.pair_geometry(x, i, j)
+        keep = dist < r[i]
+        i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
+        keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
+        edge = physics.mutual(i, j, self.N)
+        self.deg = np.bincount(i[edge], minlength=self.N)
+        self.labels = physics.pair_components(i[edge], j[edge], self.N)
+        if self.k % self.world.pin_period == 0:
+            self.pins = physics.select_pins_rows(self.deg, self.labels)
+        return Pairs(i, j, keys, rel, dist, edge)
+
+    def separations(self) -> np.ndarray:
+        """(N,) s(k ts) of every adversary (NaN for honest agents)."""
+        s = np.full(self.N, math.nan)
+        t = self.k * self.world.ts
+        for row, kind, seed, i in self._adversaries:
+            s[row] = kind.at(t, seed, i)
+        return s
+
+    def advance(self, pr: Pairs) -> None:
+        """Model steps 5-8 from the pairs of :meth:`sense`: memory, command, negotiation,
+        integration; then k += 1."""
+        c, mem = self.cols, self.memory
+        i = pr.i
+        slot, found = mem.find(pr.keys)
+        s = self.separations() if self._adversaries else None
+        new = ~found
+        if new.any():  # model step 5: first sight, d_ij = dhat_ji = d0_i (s(t) if adversary)
+            init = (
+                c.d0[i[new]] if s is None else np.where(c.honest[i[new]], c.d0[i[new]], s[i[new]])
+            )
+            mem.insert(pr.keys[new], {"d": init, "dhat": init})
+            if not mem.dense:
+                slot, _ = mem.find(pr.keys)
+        d_all = mem.state["d"]
+        if s is not None:  # an adversary keeps d_ij := s(t) for every neighbour
+            adv = ~c.honest[i]
+            d_all[slot[adv]] = s[i[adv]]
+        u = self.command(pr, slot)
+        self.negotiate(pr, slot)
+        self.x, self.v = physics.integrate_rows(self.x, self.v, u, self.world)
+        self.k += 1
+
+    def command(self, pr: Pairs, slot: np.ndarray) -> np.ndarray:
+        """Model step 6: u (N, dim), summed over the neighbours in id order, then navigation."""
+        c, x, v = self.cols, self.x, self.v
+        nz = pr.dist != 0.0  # a neighbour at D = 0 adds nothing (docs/model.md)
+        i, j = pr.i[nz], pr.j[nz]
+        d = self.memory.state["d"][slot[nz]]
+        terms = law.interaction_terms(
+            d, pr.dist[nz], pr.rel[nz], v[j] - v[i],
+            c.k_c[i], c.k_a[i], c.eps[i], c.sigma_r[i], c.h[i],
+        )  # fmt: skip
+        u = np.empty_like(v)
+        for col in range(self.dim):  # bincount adds in input order: the neighbours' order
+            u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
+        p = self.pins
+        if p.any():
+            u[p] = u[p] - law.navigation(x[p], v[p], c.x_r[p], c.v_r[p], c.k_nx[p], c.k_nv[p])
+        return u
+
+    def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
+        """Model step 7 for the pairs with D != 0: the filter for honest agents negotiating
+        and for adversaries; the bump-weighted d_ij update for honest agents negotiating."""
+        c = self.cols
+        honest_neg = c.honest & c.negotiate
+        rows = honest_neg | ~c.honest
+        sel = (pr.dist != 0.0) & rows[pr.i]
+        if not sel.any():
+            return
+        i, sl, dist = pr.i[sel], slot[sel], pr.dist[sel]
+        d_all, dh_all = self.memory.state["d"], self.memory.state["dhat"]
+        dh = law.filtered(dh_all[sl], dist, c.a[i])
+        move = honest_neg[i]
+        if move.any():
+            im, dhm = i[move], dh[move]
+            vb = np.where(c.bump[im], law.bump(dhm, c.d_min[im], c.d_max[im], c.p[im]), 1.0)
+            d_all[sl[move]] = law.negotiated(d_all[sl[move]], dhm, c.g[im], vb)
+        dh_all[sl] = dh
+
+    # -- metrics (world.metrics.step_metrics, per flock) ------------------------------------
+
+    def metrics(self, pr: Pairs) -> np.ndarray:
+        """(B, len(METRIC_NAMES)): :func:`world.metrics.step_metrics` of every flock, on the
+        state at the start of step k with the memories before its first sightings."""
+        B, n, mem, c = self.B, self.n, self.memory, self.cols
+        fi = pr.i // n
+        out = np.full((B, len(METRIC_NAMES)), math.nan)
+        e = pr.edge & (pr.i < pr.j)
+        ef, ed = fi[e], pr.dist[e]
+        ne = np.bincount(ef, minlength=B)
+        esum = np.bincount(ef, weights=ed, minlength=B)
+        emin, emax = np.full(B, math.inf), np.full(B, -math.inf)
+        np.minimum.at(emin, ef, ed)
+        np.maximum.at(emax, ef, ed)
+        has = ne > 0
+        _, first = np.unique(self.labels, return_index=True)
+        slot, found = mem.find(pr.keys)
+        err = np.abs(mem.state["dhat"][slot[found]] - mem.state["d"][slot[found]])
+        nerr = np.bincount(fi[found], minlength=B)
+        serr = np.bincount(fi[found], weights=err, minlength=B)
+        rslot, rfound = mem.find(pr.j * n + (pr.i - fi * n))
+        d_ji = np.where(rfound, mem.state["d"][rslot], math.nan)
+        with np.errstate(invalid="ignore"):
+            outside = (d_ji < c.d_min[pr.i]) | (d_ji > c.d_max[pr.i])
+        col = METRIC_NAMES.index
+        out[:, col("edges")] = ne
+        out[:, col("components")] = np.bincount(first // n, minlength=B)
+        out[:, col("pins")] = self.pins.reshape(B, n).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, col("edge_mean")] = np.where(has, esum / ne, math.nan)
+            out[:, col("sep_error")] = np.where(nerr > 0, serr / nerr, math.nan)
+        out[:, col("edge_min")] = np.where(has, emin, math.nan)
+        out[:, col("edge_max")] = np.where(has, emax, math.nan)
+        out[:, col("pair_mean")] = self.pair_mean()
+        out[:, col("violations")] = np.bincount(fi[outside], minlength=B)
+        out[:, col("max_speed")] = norm(self.v).reshape(B, n).max(axis=1)
+        xs = self.x.reshape(B, n, self.dim).sum(axis=1)
+        out[:, col("centroid_dist")] = norm(xs / n - self.x_r0)
+        return out
+
+    def pair_mean(self) -> np.ndarray:
+        """(B,) mean of D over all unordered pairs of each flock (the metric ``pair_mean``);
+        NaN for n = 1 and for n > PAIR_MEAN_MAX_N (n^2 per step: left out of large flocks)."""
+        B, n = self.B, self.n
+        if n < 2 or n > PAIR_MEAN_MAX_N:
+            return np.full(B, math.nan)
+        if self.index == "dense":
+            if not hasattr(self, "_upper"):
+                i, j = self._all
+                self._upper = (i[i < j], j[i < j])
+            _, dist = physics.pair_geometry(self.x, *self._upper)
+            return dist.reshape(B, -1).sum(axis=1) / (n * (n - 1) // 2)
+        iu = np.triu_indices(n, k=1)
+        x = self.x.reshape(B, n, self.dim)
+        return np.array([pair_distances(x[f])[iu].sum() / iu[0].size for f in range(B)])
+
+    # -- one flock's state, as the reference's StepState --------------------------------
+
+    def flock_state(self, f: int, pr: Pairs, mets: np.ndarray) -> StepState:
+        """Flock f's state at the start of step k as :class:`engine.runner.StepState` (dense
+        (n, n) arrays: for recording and checks, not for large n)."""
+        n, lo = self.n, f * self.n
+        x, v = self.x[lo : lo + n].copy(), self.v[lo : lo + n].copy()
+        s = np.zeros((n, n), dtype=bool)
+        sel = (pr.i >= lo) & (pr.i < lo + n)
+        s[pr.i[sel] - lo, pr.j[sel] - lo] = True
+        d, dh = self.memory.rows(f, n, "d"), self.memory.rows(f, n, "dhat")
+        return StepState(
+            self.k, self.k * self.world.ts, x, v, self.pins[lo : lo + n].copy(), s,
+            pair_distances(x), d, dh, tuple(float(m) for m in mets[f]),
+        )  # fmt: skip
+
+
+def check_batch(configs: Sequence[RunConfig]) -> None:
+    """Refuse a batch that is empty or whose flocks differ in n, world or steps."""
+    if not configs:
+        raise ConfigError("a batch needs at least one run")
+    c0 = configs[0]
+    if c0.n < 1:
+        raise ConfigError("a batch needs n >= 1")
+    for c in configs[1:]:
+        if c.n != c0.n or c.world != c0.world or c.steps != c0.steps:
+            raise ConfigError(
+                "every run of a batch must have the same n, world parameters and steps "
+                f"(got n {c.n} vs {c0.n}, steps {c.steps} vs {c0.steps})"
+            )
+
+
+def needed_bytes(flocks: int, n: int, dim: int, steps: int, record: bool) -> int:
+    """Estimated peak memory of :func:`run_batch`, bytes: the state, the candidate pairs and
+    the memory (about 20 neighbours per agent at most), plus the recorded arrays."""
+    rows = flocks * n
+    cand = flocks * n * (n - 1) if n <= physics.DENSE_MAX_N else rows * 40
+    work = rows * dim * 8 * 8 + cand * (dim + 6) * 8 * 3
+    mem = flocks * n * n * 17 if flocks * n * n <= DENSE_MEMORY_MAX else rows * 40 * 24
+    rec = flocks * (steps + 1) * (n * n * 16 + n * dim * 16 + n) if record else 0
+    return int(work + mem + rec + flocks * (steps + 1) * len(METRIC_NAMES) * 8)
+
+
+@dataclass
+class Progress:
+    """What a progress callback gets: steps done of ``steps``, flocks, steps per second."""
+
+    k: int
+    steps: int
+    flocks: int
+    rate: float
+
+
+def run_batch(
+    configs: Sequence[RunConfig],
+    record: bool = True,
+    on_step: Callable[[int, Batch, Pairs, np.ndarray], None] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    index: str = "auto",
+    memory_limit: int | None = None,
+) -> list[RunResult]:
+    """Run B flocks (one ``RunConfig`` each) ``steps`` steps together; one RunResult each.
+
+    ``record=False`` keeps only the metrics; ``on_step(k, batch, pairs, metrics)`` sees every
+    step (``batch.flock_state(f, pairs, metrics)`` gives a flock's StepState); ``progress``
+    is called about every second; ``memory_limit`` (bytes) refuses a batch whose estimate is
+    above it with :class:`BatchTooLarge`, before any step.
+    """
+    check_batch(configs)
+    c0 = configs[0]
+    B, n, dim, steps = len(configs), c0.n, c0.dim, c0.steps
+    need = needed_bytes(B, n, dim, steps, record)
+    if memory_limit is not None and need > memory_limit:
+        raise BatchTooLarge(
+            f"a batch of {B} flock(s) of n = {n}, {steps} steps{' recorded' if record else ''} "
+            f"needs about {need / 2**30:.1f} GiB; {memory_limit / 2**30:.1f} GiB available "
+            "(fewer flocks or steps, or record=False / no export)"
+        )
+    batch = Batch(configs, index=index)
+    shape = (steps + 1) if record else 0
+    xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))
+    pins = np.zeros((B, shape, n), dtype=bool)
+    ds, dhs = np.zeros((B, shape, n, n)), np.zeros((B, shape, n, n))
+    mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
+    t0 = last = time.perf_counter()
+    for k in range(steps + 1):
+        pr = batch.sense()
+        mets[:, k] = m = batch.metrics(pr)
+        if record:
+            xs[:, k] = batch.x.reshape(B, n, dim)
+            vs[:, k] = batch.v.reshape(B, n, dim)
+            pins[:, k] = batch.pins.reshape(B, n)
+            for f in range(B):
+                ds[f, k] = batch.memory.rows(f, n, "d")
+                dhs[f, k] = batch.memory.rows(f, n, "dhat")
+        if on_step is not None:
+            on_step(k, batch, pr, m)
+        if k == steps:
+            break
+        batch.advance(pr)
+        now = time.perf_counter()
+        if progress is not None and now - last >= PROGRESS_SECONDS:
+            progress(Progress(k + 1, steps, B, (k + 1) / (now - t0)))
+            last = now
+    if progress is not None:
+        progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
+    t = np.arange(steps + 1) * c0.world.ts
+    return [
+        RunResult(c, t, xs[f], vs[f], pins[f], ds[f], dhs[f], mets[f])
+        for f, c in enumerate(configs)
+    ]
+
+
+def run(
+    config: RunConfig,
+    record: bool = True,
+    on_step: Callable[[StepState], None] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    index: str = "auto",
+    memory_limit: int | None = None,
+) -> RunResult:
+    """One flock with the batched engine: the interface of :func:`engine.runner.run`."""
+
+    def each(k: int, batch: Batch, pr: Pairs, m: np.ndarray) -> None:
+        if on_step is not None:
+            on_step(batch.flock_state(0, pr, m))
+
+    hook = each if on_step is not None else None
+    return run_batch([config], record, hook, progress, index, memory_limit)[0]
