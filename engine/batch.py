@@ -319,7 +319,8 @@ class Batch:
         nerr = np.bincount(fi[found], minlength=B)
         serr = np.bincount(fi[found], weights=err, minlength=B)
         rslot, rfound = mem.find(pr.j * n + (pr.i - fi * n))
-        d_ji = np.where(rfound, mem.state["d"][rslot], math.nan)
+        d_ji = np.full(rfound.size, math.nan)
+        d_ji[rfound] = mem.state["d"][rslot[rfound]]
         with np.errstate(invalid="ignore"):
             outside = (d_ji < c.d_min[pr.i]) | (d_ji > c.d_max[pr.i])
         col = METRIC_NAMES.index

@@ -1,0 +1,127 @@
+"""The batched engine (engine/batch.py) gives the reference runner's numbers.
+
+Every step's positions and velocities within 1e-9 of ``engine.runner.run``, pins identical,
+d and dhat within 1e-9 (NaN in the same places), integer metrics equal and the others within
+1e-9; over 500 steps (the homogeneous and 3D cases over 300, to keep the suite fast).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from engine import batch, runner
+from protocol.config import ConfigError
+from runconfig import roles, scenario
+from runconfig.kinds import KINDS
+from runconfig.run import RunConfig
+from world.metrics import METRIC_NAMES
+
+TOL = 1e-9
+STEPS = 500
+COUNTS = ("edges", "components", "pins", "violations")
+
+
+@functools.cache
+def config(name: str, seed: int, steps: int = STEPS, **kw: object) -> RunConfig:
+    sc = scenario.override(scenario.load(name), {"seed": seed, "steps": steps, **kw})
+    return scenario.resolve(sc)
+
+
+def assert_same(got: runner.RunResult, ref: runner.RunResult) -> None:
+    """The batch result ``got`` is the reference ``ref`` at every step."""
+    assert got.x.shape == ref.x.shape
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=TOL)
+    np.testing.assert_allclose(got.v, ref.v, rtol=0, atol=TOL)
+    assert np.array_equal(got.pins, ref.pins)
+    for name in ("d", "dhat"):
+        a, b = getattr(got, name), getattr(ref, name)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        np.testing.assert_allclose(a, b, rtol=0, atol=TOL, equal_nan=True)
+    for c, name in enumerate(METRIC_NAMES):
+        a, b = got.metrics[:, c], ref.metrics[:, c]
+        if name in COUNTS:
+            assert np.array_equal(a, b), name
+        else:
+            np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL, equal_nan=True, err_msg=name)
+
+
+def check(cfg: RunConfig, **kw: object) -> None:
+    assert_same(batch.run(cfg, **kw), runner.run(cfg))
+
+
+def test_heterogeneous_seeds_as_one_batch_equal_the_reference() -> None:
+    """Seeds 0-9 of the heterogeneous scenario, stepped as one batch of 10 flocks."""
+    cfgs = [config("heterogeneous", s) for s in range(10)]
+    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
+        assert_same(got, runner.run(cfg))
+
+
+def test_a_batch_is_its_single_runs_bit_for_bit() -> None:
+    """Flocks in a batch never meet: each is, in every bit, the same flock run alone."""
+    cfgs = [config("heterogeneous", s, 200) for s in (3, 4, 5)]
+    together = batch.run_batch(cfgs)
+    for got, cfg in zip(together, cfgs, strict=True):
+        alone = batch.run(cfg)
+        for name in ("x", "v", "pins", "d", "dhat", "metrics"):
+            assert np.array_equal(getattr(got, name), getattr(alone, name), equal_nan=True)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fixed_heterogeneous(seed: int) -> None:
+    check(config("fixed-heterogeneous", seed))
+
+
+def test_homogeneous_seeds() -> None:
+    """Homogeneous (n = 30) seeds 0-4, one batch, 300 steps."""
+    cfgs = [config("homogeneous", s, 300) for s in range(5)]
+    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
+        assert_same(got, runner.run(cfg))
+
+
+def test_three_dimensions() -> None:
+    check(config("heterogeneous", 1, 300, dim=3))
+
+
+@pytest.mark.parametrize("kind", sorted(KINDS))
+@pytest.mark.parametrize("negotiate", [True, False])
+@pytest.mark.parametrize("bump", [True, False])
+def test_adversary_kinds_and_switches(kind: str, negotiate: bool, bump: bool) -> None:
+    cfg = config("heterogeneous", 2, 300, negotiate=negotiate, bump=bump)
+    check(roles.assign(cfg, 2, kind))
+
+
+def test_kdtree_index_and_sparse_memory(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The large-flock paths (k-d tree neighbours, sorted-key memory) on a small flock."""
+    monkeypatch.setattr(batch, "DENSE_MEMORY_MAX", 0)
+    check(config("heterogeneous", 6, 300), index="kdtree")
+
+
+def test_actuator_limit_and_pin_period() -> None:
+    check(config("heterogeneous", 7, 300, u_max=3.0, pin_period=7))
+
+
+def test_coincident_neighbours_add_nothing() -> None:
+    """D = 0 (docs/model.md): agents 0 and 1 at the same place; memory made, no term."""
+    cfg = config("heterogeneous", 8, 100)
+    x0 = list(cfg.x0)
+    x0[1] = x0[0]
+    check(replace(cfg, x0=tuple(x0)))
+
+
+def test_refuses_mixed_batches_and_batches_too_large() -> None:
+    with pytest.raises(ConfigError, match="same n"):
+        batch.run_batch([config("heterogeneous", 0), config("homogeneous", 0)])
+    with pytest.raises(batch.BatchTooLarge, match="GiB"):
+        batch.run_batch([config("heterogeneous", 0)] * 100, memory_limit=10_000_000)
+    with pytest.raises(ConfigError, match="index"):
+        batch.run(config("heterogeneous", 0), index="octree")
+
+
+def test_progress_reports_steps_and_flocks() -> None:
+    seen: list[batch.Progress] = []
+    batch.run_batch([config("heterogeneous", 0, 50)] * 2, record=False, progress=seen.append)
+    assert seen[-1].k == 50 and seen[-1].flocks == 2 and seen[-1].rate > 0
