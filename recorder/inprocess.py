@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import engine.runner as runner
+from engine import run_function
 from engine.runner import RunResult
 from recorder.rrd import RunRecorder
 from runconfig.run import RunConfig
@@ -18,17 +19,22 @@ def record_run(
     *,
     serve: bool = False,
     record: bool = True,
+    engine: str = "reference",
+    run_options: dict[str, Any] | None = None,
     **recorder_options: Any,
 ) -> tuple[RunResult, Path]:
     """Run ``config`` in-process while recording it; returns (result, recording path).
 
     ``path`` defaults to ``runs/<run_id>.rrd``; ``serve`` also streams to a live viewer;
-    ``recorder_options`` go to :class:`recorder.rrd.RunRecorder`.  The file is closed cleanly
-    (footer written) even if the run raises.
+    ``recorder_options`` go to :class:`recorder.rrd.RunRecorder`; ``engine`` is one of
+    ``engine.ENGINES`` (``batch``: the batched engine, the same numbers) and ``run_options``
+    more keywords for its ``run`` (the batch engine's ``progress``, ``memory_limit``).
+    The file is closed cleanly (footer written) even if the run raises.
     """
     recorder = RunRecorder(config, path, run_id=run_id, serve=serve, **recorder_options)
     try:
-        result = runner.run(config, record=record, on_step=recorder.on_step)
+        run = runner.run if engine == "reference" else run_function(engine)
+        result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))
     finally:
         recorder.close()
     return result, recorder.path

@@ -63,6 +63,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
     p.add_argument("--export", metavar="NPZ", help="--in-process: write the run's arrays here")
     p.add_argument(
+        "--engine",
+        choices=("reference", "batch"),
+        default="reference",
+        help="--in-process: the per-agent reference runner (default) or the batched array "
+        "engine (engine/batch.py: the same numbers to 1e-9, much faster for large n)",
+    )
+    p.add_argument(
         "--no-agents",
         action="store_true",
         help="start no agent processes (they join from elsewhere)",
@@ -98,17 +105,28 @@ def main(argv: list[str] | None = None) -> int:
 def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> int:
     # imported here, not at the top: the multi-process path forks every agent from this
     # process, and they should not carry Rerun and the engine with them
-    from engine.runner import run
+    from engine import run_function
     from recorder.inprocess import record_run
     from world.export import export_arrays, write_npz
     from world.metrics import settled_time
 
     t0 = time.perf_counter()
     path = None
-    if args.no_record:
-        res = run(config)
-    else:
-        res, path = record_run(config, Path(args.record_dir) / f"{run_id}.rrd", run_id)
+    keep = args.export is not None  # the arrays of every step, only for the export
+    try:
+        opts = batch_options(args, config) if args.engine == "batch" else {}
+        if args.no_record:
+            res = run_function(args.engine)(config, record=keep, **opts)
+        else:
+            rrd = Path(args.record_dir) / f"{run_id}.rrd"
+            res, path = record_run(
+                config, rrd, run_id, record=keep, engine=args.engine, run_options=opts
+            )
+    except ConfigError as e:
+        print(f"spawn: {e}", file=sys.stderr)
+        return 2
+    if opts.get("progress") and sys.stderr.isatty():
+        print(file=sys.stderr)
     wall = time.perf_counter() - t0
     settled = settled_time(res.t, res.metric("max_speed"), res.metric("components"))
     print(
@@ -134,6 +152,44 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
     if path is not None:
         print(f"recording: {path}")
     return 0
+
+
+RECORD_MAX_BYTES_SHARE = 0.5  # a recording's (n, n) buffers may take this much of the memory
+
+
+def available_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo, bytes (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def batch_options(args: argparse.Namespace, config: RunConfig) -> dict[str, Any]:
+    """The batch engine's progress line and memory limit; refuses a recording whose (n, n)
+    buffers (the recorder's heatmap and every step's d, dhat) would not fit in memory."""
+    from recorder.rrd import HEATMAP_COLUMNS
+
+    avail = available_bytes()
+    n = config.n
+    if not args.no_record and avail is not None:
+        need = (min(HEATMAP_COLUMNS, config.steps + 1) * 12 + 64) * n * n
+        if need > RECORD_MAX_BYTES_SHARE * avail:
+            raise ConfigError(
+                f"recording n = {n} keeps (n, n) arrays per step (the separation heatmap, d, "
+                f"dhat): about {need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available; "
+                "run with --no-record (the summary is still printed)"
+            )
+
+    def progress(p: Any) -> None:
+        line = f"step {p.k}/{p.steps}  flocks {p.flocks}  {p.rate:,.0f} steps/s"
+        end = "\r" if sys.stderr.isatty() else "\n"
+        print(line.ljust(60), end=end, file=sys.stderr, flush=True)
+
+    return {"progress": None if args.quiet else progress, "memory_limit": avail}
 
 
 def table(s: dict[str, Any]) -> str:
