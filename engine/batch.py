@@ -363,8 +363,8 @@ class Batch:
         n, lo = self.n, f * self.n
         x, v = self.x[lo : lo + n].copy(), self.v[lo : lo + n].copy()
         s = np.zeros((n, n), dtype=bool)
-        sel = (pr.i >= lo) & (pr.i < lo + n)
-        s[pr.i[sel] - lo, pr.j[sel] - lo] = True
+        a, b = np.searchsorted(pr.i, [lo, lo + n])  # the pairs are sorted by i
+        s[pr.i[a:b] - lo, pr.j[a:b] - lo] = True
         d, dh = self.memory.rows(f, n, "d"), self.memory.rows(f, n, "dhat")
         return StepState(
             self.k, self.k * self.world.ts, x, v, self.pins[lo : lo + n].copy(), s,

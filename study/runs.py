@@ -16,7 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from engine.runner import StepState, run
+from engine import run_function
+from engine.batch import Batch, Pairs, run_batch
+from engine.runner import StepState
 from recorder.inprocess import record_run
 from recorder.readback import load
 from runconfig.roles import role_array
@@ -29,15 +31,18 @@ from world.export import export_arrays, write_npz
 RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
 
 
-def run_inprocess(config: RunConfig, record: str | None = None) -> dict[str, Any]:
-    """One trial in this process (``engine.runner.run``; every agent by its role).
+def run_inprocess(
+    config: RunConfig, record: str | None = None, engine: str = "reference"
+) -> dict[str, Any]:
+    """One trial in this process (``engine.runner.run``, or the batch engine's ``run`` with
+    ``engine="batch"``; every agent by its role).
 
     ``record``: a path stem; keeps ``STEM.rrd`` (``recorder.inprocess.record_run``) and
     ``STEM.npz`` (the export, with ``role``); the metrics then come from the recorded arrays,
     the same numbers as the live tracker's.
     """
     if record is not None:
-        res, _ = record_run(config, record + ".rrd", Path(record).name, record=True)
+        res, _ = record_run(config, record + ".rrd", Path(record).name, record=True, engine=engine)
         out = metrics_from_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat)
         extra = {**res.extra, "role": role_array(config)}
         write_npz(
@@ -50,8 +55,25 @@ def run_inprocess(config: RunConfig, record: str | None = None) -> dict[str, Any
     def on_step(st: StepState) -> None:
         tracker.update(st.s, st.dist, st.d, st.dhat)
 
-    res = run(config, record=False, on_step=on_step)
+    res = run_function(engine)(config, record=False, on_step=on_step)
     return {**flock_metrics(res.t, res.metrics), **tracker.result()}
+
+
+def run_batch_inprocess(configs: list[RunConfig]) -> list[dict[str, Any]]:
+    """Many trials (the seeds of one grid cell) as one batch of the batch engine: the
+    metrics of :func:`run_inprocess` for each, in order."""
+    trackers = [HonestTracker(c) for c in configs]
+
+    def on_step(k: int, b: Batch, pr: Pairs, mets: Any) -> None:
+        for f, tracker in enumerate(trackers):
+            st = b.flock_state(f, pr, mets)
+            tracker.update(st.s, st.dist, st.d, st.dhat)
+
+    results = run_batch(configs, record=False, on_step=on_step)
+    return [
+        {**flock_metrics(r.t, r.metrics), **tr.result()}
+        for r, tr in zip(results, trackers, strict=True)
+    ]
 
 
 def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any]:
@@ -85,7 +107,16 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
     return metrics_from_arrays(config, rec.t, x, v, pins, d, dhat)
 
 
-RUNNERS: dict[str, RunFn] = {"inprocess": run_inprocess, "processes": run_processes}
+def run_batch_single(config: RunConfig, record: str | None = None) -> dict[str, Any]:
+    """:func:`run_inprocess` with the batch engine (one flock: a recorded trial)."""
+    return run_inprocess(config, record, engine="batch")
+
+
+RUNNERS: dict[str, RunFn] = {
+    "inprocess": run_inprocess,
+    "batch": run_batch_single,
+    "processes": run_processes,
+}
 
 
 def execute(args: tuple[str, Task]) -> dict[str, Any]:
@@ -93,6 +124,20 @@ def execute(args: tuple[str, Task]) -> dict[str, Any]:
     runner, task = args
     t0 = time.perf_counter()
     metrics = RUNNERS[runner](task.config, task.record)
+    return task_row(task, metrics, time.perf_counter() - t0)
+
+
+def execute_batch(tasks: list[Task]) -> list[dict[str, Any]]:
+    """Run tasks (one cell's seeds, unrecorded) as one batch; their CSV rows (each row's
+    ``wall_s`` is the batch's wall time shared out equally)."""
+    t0 = time.perf_counter()
+    metrics = run_batch_inprocess([t.config for t in tasks])
+    wall = (time.perf_counter() - t0) / len(tasks)
+    return [task_row(t, m, wall) for t, m in zip(tasks, metrics, strict=True)]
+
+
+def task_row(task: Task, metrics: dict[str, Any], wall: float) -> dict[str, Any]:
+    """The CSV row of one finished task."""
     cell = task.cell
     row = {
         "key": task.key,
@@ -104,7 +149,7 @@ def execute(args: tuple[str, Task]) -> dict[str, Any]:
         "seed": task.seed,
         "steps": task.config.steps,
         **metrics,
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": wall,
     }
     return row
 
@@ -166,18 +211,10 @@ def run_grid(
     todo = list({t.key: t for t in todo}.values())
     progress = Progress(len(todo), len(tasks) - len(todo), stream)
     try:
-        work = [(runner, t) for t in todo]
-        if jobs <= 1 or len(todo) <= 1:
-            for w in work:
-                row = execute(w)
-                results.append(row)
-                progress.step(_what(row))
+        if runner == "batch":
+            _run_batches(todo, jobs, results, progress)
         else:
-            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-            with ctx.Pool(min(jobs, len(todo))) as pool:
-                for row in pool.imap_unordered(execute, work):
-                    results.append(row)
-                    progress.step(_what(row))
+            _run_each(runner, todo, jobs, results, progress)
     finally:
         progress.close()
         results.close()
@@ -185,6 +222,55 @@ def run_grid(
     rows = [r for r in read_rows(out / "results.csv") if r["key"] in keys]
     rows = list({r["key"]: r for r in rows}.values())
     return GridResult(len(todo), len(tasks) - len(todo), rows)
+
+
+def _pool(jobs: int, work: int) -> Any:
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    return ctx.Pool(min(jobs, work))
+
+
+def _run_each(
+    runner: str, todo: list[Task], jobs: int, results: ResultsFile, progress: Progress
+) -> None:
+    """One task at a time, ``jobs`` in parallel."""
+    work = [(runner, t) for t in todo]
+    if jobs <= 1 or len(todo) <= 1:
+        rows = map(execute, work)
+    else:
+        pool = _pool(jobs, len(todo))
+        rows = pool.imap_unordered(execute, work)
+    for row in rows:
+        results.append(row)
+        progress.step(_what(row))
+    if jobs > 1 and len(todo) > 1:
+        pool.close()
+        pool.join()
+
+
+def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Progress) -> None:
+    """The unrecorded tasks of each cell (same n, world and steps) as one batch (split in
+    up to ``jobs`` batches, so every core works), ``jobs`` batches in parallel; recorded
+    tasks one at a time with the batch engine."""
+    groups: dict[tuple[Any, ...], list[Task]] = {}
+    for t in todo:
+        if t.record is None:
+            c = t.config
+            groups.setdefault((t.cell, c.n, c.steps, c.world), []).append(t)
+    per = max(1, -(-sum(len(g) for g in groups.values()) // max(jobs, 1)))
+    batches = [g[a : a + per] for g in groups.values() for a in range(0, len(g), per)]
+    _run_each("batch", [t for t in todo if t.record is not None], jobs, results, progress)
+    if jobs <= 1 or len(batches) <= 1:
+        done = map(execute_batch, batches)
+    else:
+        pool = _pool(jobs, len(batches))
+        done = pool.imap_unordered(execute_batch, batches)
+    for rows in done:
+        for row in rows:
+            results.append(row)
+            progress.step(_what(row))
+    if jobs > 1 and len(batches) > 1:
+        pool.close()
+        pool.join()
 
 
 def _what(row: dict[str, Any]) -> str:

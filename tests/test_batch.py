@@ -125,3 +125,15 @@ def test_progress_reports_steps_and_flocks() -> None:
     seen: list[batch.Progress] = []
     batch.run_batch([config("heterogeneous", 0, 50)] * 2, record=False, progress=seen.append)
     assert seen[-1].k == 50 and seen[-1].flocks == 2 and seen[-1].rate > 0
+
+
+def test_trials_batch_rows_are_the_reference_rows() -> None:
+    """study.runs: one cell's seeds as one batch give each seed's in-process metrics."""
+    from study import runs
+
+    cfgs = [roles.assign(config("heterogeneous", s, 300), 1, "far") for s in (0, 1)]
+    for got, cfg in zip(runs.run_batch_inprocess(cfgs), cfgs, strict=True):
+        ref = runs.run_inprocess(cfg)
+        assert got.keys() == ref.keys()
+        for key, val in ref.items():
+            assert got[key] == pytest.approx(val, rel=1e-9, abs=1e-9, nan_ok=True), key

@@ -87,6 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
         "process per agent over Zenoh); one trial at a time unless --jobs is given",
     )
     r.add_argument(
+        "--engine",
+        choices=("batch", "reference"),
+        default="batch",
+        help="in-process engine: batch (default; engine/batch.py, all seeds of a grid cell as "
+        "one batch, the reference's numbers to 1e-9) or reference (engine/runner.py, one "
+        "Agent object per agent); ignored with --processes",
+    )
+    r.add_argument(
         "--record",
         action="store_true",
         help="keep each trial's recording (OUT/runs/*.rrd) and export (*.npz, with role)",
@@ -128,7 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"trials: {e}", file=sys.stderr)
         return 2
-    runner = "processes" if args.processes else "inprocess"
+    runner = (
+        "processes" if args.processes else {"batch": "batch", "reference": "inprocess"}[args.engine]
+    )
     warned = [(t, w) for t in tasks for w in bounds_warnings(t.config)[:1]]
     if warned:
         t, w = warned[0]
