@@ -7,6 +7,7 @@ agent in another language needs none of this; :func:`params_for` is the one sour
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
@@ -33,6 +34,35 @@ def place(rng: np.random.Generator, others: np.ndarray, spread: float, dim: int)
         f"scenario: spread {spread} is too small to place {len(others) + 1} agents "
         f"at least {MIN_GAP} m apart"
     )
+
+
+def place_all(rng: np.random.Generator, n: int, spread: float, dim: int) -> np.ndarray:
+    """(n, dim) initial positions: :func:`place` for each agent in id order against the
+    earlier ones (the same draws, the same numbers), with a grid of MIN_GAP cells so each
+    check measures only the agents in the neighbouring cells (any other is at least MIN_GAP
+    away): about n checks of a few agents, not n^2 / 2, for flocks of 100,000."""
+    x0 = np.zeros((n, dim))
+    cells: dict[tuple[int, ...], list[int]] = {}
+    offsets = list(itertools.product((-1, 0, 1), repeat=dim))
+    for a in range(n):
+        for _ in range(MAX_TRIES):
+            x = rng.uniform(-spread / 2, spread / 2, size=dim)
+            key = tuple(int(c) for c in np.floor(x / MIN_GAP).tolist())
+            near = [
+                b
+                for o in offsets
+                for b in cells.get(tuple(k + d for k, d in zip(key, o, strict=True)), ())
+            ]
+            if not near or float(np.min(norm(x0[near] - x))) >= MIN_GAP:
+                break
+        else:
+            raise ConfigError(
+                f"scenario: spread {spread} is too small to place {a + 1} agents "
+                f"at least {MIN_GAP} m apart"
+            )
+        x0[a] = x
+        cells.setdefault(key, []).append(a)
+    return x0
 
 
 def rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:

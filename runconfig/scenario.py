@@ -16,15 +16,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
 from runconfig import roles
-from runconfig.draws import draw_params, place, rngs
+from runconfig.draws import draw_params, place_all, rngs
 from runconfig.run import RunConfig
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
+FILE_ONLY = ("spread_for_n",)  # top-level keys of a file that are not overrides
 AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
 WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
 
@@ -40,6 +39,9 @@ class Scenario:
     spread: float = 20.0
     seed: int = 0
     steps: int | None = None  # overrides duration when set
+    # the n the spread is meant for: another n scales the side by (n / spread_for_n)^(1/dim),
+    # keeping the density (an explicit spread override is taken as it is)
+    spread_for_n: int | None = None
     agent: dict[str, Any] = field(default_factory=dict)
     world: dict[str, Any] = field(default_factory=dict)
     draw: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -69,7 +71,7 @@ def load(name_or_path: str) -> Scenario:
 
 def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     """Build a Scenario from a parsed TOML map, refusing unknown keys."""
-    known = set(TOP_FIELDS) | {"name", "agent", "world", "draw", "adversaries"}
+    known = set(TOP_FIELDS) | set(FILE_ONLY) | {"name", "agent", "world", "draw", "adversaries"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
@@ -102,7 +104,13 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         draw=dict(data.get("draw", {})),
         adversaries=dict(data.get("adversaries", {})),
     )
-    return override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
+    sc = override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
+    if "spread_for_n" in data:
+        val = data["spread_for_n"]
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ConfigError(f"scenario: spread_for_n must be an integer >= 1, got {val!r}")
+        sc.spread_for_n = val
+    return sc
 
 
 def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
@@ -130,6 +138,8 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
                 raise ConfigError(f"scenario: {key} must be an integer, got {val!r}") from None
             setattr(sc, key, iv)
         elif key in ("duration", "spread"):
+            if key == "spread":
+                sc.spread_for_n = None  # an explicit side is taken as it is
             try:
                 setattr(sc, key, float(val))
             except (TypeError, ValueError):
@@ -166,15 +176,16 @@ def resolve(sc: Scenario) -> RunConfig:
     steps = sc.steps if sc.steps is not None else int(round(sc.duration / world.ts))
     base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
     rng_pos, rng_par = rngs(sc.seed)
-    x0 = np.zeros((0, sc.dim))
-    for _ in range(sc.n):
-        x0 = np.vstack([x0, place(rng_pos, x0, sc.spread, sc.dim)])
+    spread = sc.spread
+    if sc.spread_for_n is not None:  # keep the file's density at another n
+        spread = sc.spread * (sc.n / sc.spread_for_n) ** (1.0 / sc.dim)
+    x0 = place_all(rng_pos, sc.n, spread, sc.dim)
     agents = [draw_params(sc, base, rng_par) for _ in range(sc.n)]
     run = RunConfig(
         name=sc.name,
         seed=sc.seed,
         steps=steps,
-        spread=sc.spread,
+        spread=spread,
         world=world,
         agents=tuple(agents),
         x0=tuple(tuple(r) for r in x0.tolist()),

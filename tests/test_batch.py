@@ -137,3 +137,25 @@ def test_trials_batch_rows_are_the_reference_rows() -> None:
         assert got.keys() == ref.keys()
         for key, val in ref.items():
             assert got[key] == pytest.approx(val, rel=1e-9, abs=1e-9, nan_ok=True), key
+
+
+def test_grid_placement_is_the_one_by_one_placement() -> None:
+    """runconfig.draws.place_all: the positions of place() agent by agent, in a tight box."""
+    from runconfig import draws
+
+    for dim in (2, 3):
+        rng_a, rng_b = np.random.default_rng([5, 0]), np.random.default_rng([5, 0])
+        want = np.zeros((0, dim))
+        for _ in range(150):
+            want = np.vstack([want, draws.place(rng_a, want, 30.0, dim)])
+        assert np.array_equal(draws.place_all(rng_b, 150, 30.0, dim), want)
+
+
+def test_large_scenario_keeps_the_paper_density() -> None:
+    """large: the homogeneous law, n from --n, the side as sqrt(n / 30) times 80 m."""
+    for n in (30, 120, 3000):
+        cfg = scenario.resolve(scenario.override(scenario.load("large"), {"n": n, "steps": 1}))
+        assert cfg.n == n and cfg.spread == pytest.approx(80.0 * (n / 30) ** 0.5)
+        assert all(a.d0 == 10.0 and not a.negotiate for a in cfg.agents)
+    explicit = scenario.override(scenario.load("large"), {"n": 120, "spread": 90.0})
+    assert scenario.resolve(explicit).spread == 90.0
