@@ -170,6 +170,8 @@ class Pairs:
     rel: np.ndarray  # x_i - x_j
     dist: np.ndarray  # D_ij
     edge: np.ndarray  # bool: j senses i too (model step 2)
+    slot: np.ndarray  # where each pair's memory is (PairMemory.find), before this step
+    found: np.ndarray  # bool: remembered (seen before this step)
 
 
 class Batch:
@@ -221,12 +223,14 @@ class Batch:
         keep = dist < r[i]
         i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
         keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
-        edge = physics.mutual(i, j, self.N)
+        edge = physics.mutual(dist, r[j])
         self.deg = np.bincount(i[edge], minlength=self.N)
-        self.labels = physics.pair_components(i[edge], j[edge], self.N)
+        small = self.index == "dense"
+        self.labels = physics.pair_components(i[edge], j[edge], self.N, small)
         if self.k % self.world.pin_period == 0:
             self.pins = physics.select_pins_rows(self.deg, self.labels)
-        return Pairs(i, j, keys, rel, dist, edge)
+        slot, found = self.memory.find(keys)
+        return Pairs(i, j, keys, rel, dist, edge, slot, found)
 
     def separations(self) -> np.ndarray:
         """(N,) s(k ts) of every adversary (NaN for honest agents)."""
@@ -240,8 +244,7 @@ class Batch:
         """Model steps 5-8 from the pairs of :meth:`sense`: memory, command, negotiation,
         integration; then k += 1."""
         c, mem = self.cols, self.memory
-        i = pr.i
-        slot, found = mem.find(pr.keys)
+        i, slot, found = pr.i, pr.slot, pr.found
         s = self.separations() if self._adversaries else None
         new = ~found
         if new.any():  # model step 5: first sight, d_ij = dhat_ji = d0_i (s(t) if adversary)
@@ -313,8 +316,7 @@ class Batch:
         np.minimum.at(emin, ef, ed)
         np.maximum.at(emax, ef, ed)
         has = ne > 0
-        _, first = np.unique(self.labels, return_index=True)
-        slot, found = mem.find(pr.keys)
+        slot, found = pr.slot, pr.found
         err = np.abs(mem.state["dhat"][slot[found]] - mem.state["d"][slot[found]])
         nerr = np.bincount(fi[found], minlength=B)
         serr = np.bincount(fi[found], weights=err, minlength=B)
@@ -325,7 +327,8 @@ class Batch:
             outside = (d_ji < c.d_min[pr.i]) | (d_ji > c.d_max[pr.i])
         col = METRIC_NAMES.index
         out[:, col("edges")] = ne
-        out[:, col("components")] = np.bincount(first // n, minlength=B)
+        roots = np.flatnonzero(self.labels == np.arange(self.N))  # one per component
+        out[:, col("components")] = np.bincount(roots // n, minlength=B)
         out[:, col("pins")] = self.pins.reshape(B, n).sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             out[:, col("edge_mean")] = np.where(has, esum / ne, math.nan)

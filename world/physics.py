@@ -247,33 +247,43 @@ def candidate_pairs(x: np.ndarray, r: np.ndarray, n: int) -> tuple[np.ndarray, n
         reach = float(r[lo : lo + n].max())
         reach = reach * (1.0 + 1e-9) + 1e-9  # the tree's own distance may round the other way
         pr = cKDTree(xf).query_pairs(reach, output_type="ndarray").astype(np.int64)
-        a = np.concatenate([pr[:, 0], pr[:, 1]])
-        b = np.concatenate([pr[:, 1], pr[:, 0]])
-        order = np.argsort(a * n + b, kind="stable")
-        out_i.append(a[order] + lo)
-        out_j.append(b[order] + lo)
+        keys = np.sort(np.concatenate([pr[:, 0] * n + pr[:, 1], pr[:, 1] * n + pr[:, 0]]))
+        out_i.append(keys // n + lo)
+        out_j.append(keys % n + lo)
     if not out_i:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(out_i), np.concatenate(out_j)
 
 
-def mutual(i: np.ndarray, j: np.ndarray, rows: int) -> np.ndarray:
-    """(P,) bool: the sensed pair (i, j) is a graph edge, j also senses i (model step 2).
-    ``i``, ``j`` sorted by (i, j), as from :func:`candidate_pairs`; ``rows`` the agents."""
-    keys = i * rows + j
-    rev = j * rows + i
-    pos = np.minimum(np.searchsorted(keys, rev), max(keys.size - 1, 0))
-    return keys[pos] == rev if keys.size else np.zeros(0, dtype=bool)
+def mutual(dist: np.ndarray, r_j: np.ndarray) -> np.ndarray:
+    """(P,) bool: the sensed pair (i, j) is a graph edge, j also senses i (model step 2):
+    D_ji < r_j, and D_ji is D_ij in every bit (x_j - x_i is -(x_i - x_j) exactly)."""
+    return dist < r_j
 
 
-def pair_components(i: np.ndarray, j: np.ndarray, rows: int) -> np.ndarray:
-    """(rows,) component label of every agent in the graph of the edges (i, j)
-    (``scipy.sparse.csgraph.connected_components``; labels are arbitrary integers)."""
+def pair_components(i: np.ndarray, j: np.ndarray, rows: int, small: bool) -> np.ndarray:
+    """(rows,) the smallest row of every agent's component in the graph of the edges (i, j)
+    (both directions listed).  ``small`` (flocks of a few agents, short paths): min-label
+    propagation with pointer jumping in numpy; otherwise
+    ``scipy.sparse.csgraph.connected_components`` (a few ms for 10,000 agents)."""
+    rows_ = np.arange(rows)
+    if small:
+        lab = rows_.copy()
+        while True:
+            new = lab.copy()
+            np.minimum.at(new, i, lab[j])
+            new = new[new]
+            if np.array_equal(new, lab):
+                return lab
+            lab = new
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     g = coo_matrix((np.ones(i.size, dtype=np.int8), (i, j)), shape=(rows, rows)).tocsr()
-    return connected_components(g, directed=False)[1]
+    ncomp, lab = connected_components(g, directed=False)
+    low = np.full(ncomp, rows)
+    np.minimum.at(low, lab, rows_)
+    return low[lab]
 
 
 def select_pins_rows(deg: np.ndarray, labels: np.ndarray) -> np.ndarray:
