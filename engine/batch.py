@@ -31,7 +31,7 @@ from world import physics
 from world.metrics import METRIC_NAMES
 
 DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
-PAIR_MEAN_MAX_N = 1_000  # pair_mean (all n(n-1)/2 pairs) is computed up to this n, else NaN
+PAIR_MEAN_MAX_N = 256  # pair_mean (all n(n-1)/2 pairs, n^2 per step) up to this n, else NaN
 PROGRESS_SECONDS = 1.0  # a progress callback at most this often
 
 

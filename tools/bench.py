@@ -14,7 +14,7 @@ import re
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,10 @@ class Row:
         if self.target is None:
             return "-"
         return "pass" if self.value >= self.target else "FAIL"
+
+    @property
+    def target_text(self) -> str:
+        return "-" if self.target is None else f">= {self.target:.0f}"
 
 
 @dataclass(frozen=True)
@@ -374,12 +378,90 @@ def bench_soak(opts: Options) -> list[Row]:
     return soak(30, 60.0 if opts.quick else 600.0, settle=10.0 if opts.quick else 20.0)
 
 
+@dataclass
+class CeilingRow(SoakRow):
+    """A figure that must stay at or below its target (wall time, memory)."""
+
+    @property
+    def mark(self) -> str:
+        if self.target is None:
+            return "-"
+        return "pass" if self.value <= self.target else "FAIL"
+
+    @property
+    def target_text(self) -> str:
+        return "-" if self.target is None else f"<= {self.target:.4g}"
+
+
+def batch_case(name: str, n: int, steps: int, flocks: int) -> tuple[float, float, float]:
+    """(steps/s, wall s, peak RSS MiB) of ``engine.batch.run_batch`` over ``flocks`` seeds of
+    ``name`` at n agents, unrecorded; run in a fresh process so the peak RSS is its own."""
+    import resource
+
+    from engine.batch import run_batch
+
+    if name == "large":
+        sc = scenario.load(name)
+        configs = [
+            scenario.resolve(scenario.override(sc, {"n": n, "steps": steps, "seed": s}))
+            for s in range(flocks)
+        ]
+    else:
+        configs = [config_for(name, n, steps, seed=s) for s in range(flocks)]
+    run_batch([replace(c, steps=1) for c in configs[:1]], record=False)  # imports, caches
+    t0 = time.perf_counter()
+    run_batch(configs, record=False)
+    wall = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return steps / wall, wall, rss
+
+
+def _in_child(name: str, n: int, steps: int, flocks: int) -> tuple[float, float, float]:
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1) as pool:
+        return pool.apply(batch_case, (name, n, steps, flocks))
+
+
+def bench_batch(opts: Options) -> list[Row]:
+    """The batched engine (issue 12): one flock of 30 beside the reference, 1,000 flocks of 7,
+    n = 10,000 (``large``), and a scaling table n = 1,000 ... 100,000 with peak RSS."""
+    q = 10 if opts.quick else 1
+    cfg = config_for("heterogeneous", 30, 1000 // q)
+    rows = [Row("batch", "reference, n=30", cfg.steps, best_rate(cfg, opts.repeats))]
+    rows.append(Row("batch", "batch, n=30", cfg.steps, best_batch(cfg, opts.repeats), 10_000))
+    rate, wall, rss = _in_child("heterogeneous", 7, 3000 // q, 1000)
+    rows.append(CeilingRow("batch", "1000 flocks n=7, wall", 3000 // q, wall, 10.0 / q, "s"))
+    rate, wall, rss = _in_child("large", 10_000, 200 // q, 1)
+    rows.append(Row("batch", "large n=10000", 200 // q, rate, 50.0))
+    rows.append(CeilingRow("batch", "large n=10000, peak RSS", 200 // q, rss, 2048, "MiB"))
+    for n in (1_000, 3_000, 10_000, 30_000, 100_000):
+        steps = max(3, 30_000 // n) if opts.quick else max(20, 300_000 // n)
+        rate, wall, rss = _in_child("large", n, steps, 1)
+        rows.append(Row("batch", f"scaling n={n}", steps, rate))
+        rows.append(SoakRow("batch", f"scaling n={n}, peak RSS", steps, rss, None, "MiB"))
+    return rows
+
+
+def best_batch(config: RunConfig, repeats: int) -> float:
+    """Best steps per second of the batch engine (one flock, record=False)."""
+    from engine.batch import run as batch_run
+
+    best = 0.0
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        batch_run(config, record=False)
+        best = max(best, config.steps / (time.perf_counter() - t0))
+    return best
+
+
 # name -> function(options) -> rows; the lead adds benchmarks here
 BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "in-process": bench_in_process,
     "lockstep": bench_lockstep,
     "recording": bench_recording,
     "soak": bench_soak,
+    "batch": bench_batch,
 }
 OPT_IN = {"soak"}  # long benchmarks run only when named with --only
 
@@ -403,7 +485,7 @@ def table(rows: list[Row]) -> str:
             r.case,
             str(r.steps),
             _value(r),
-            "-" if r.target is None else f">= {r.target:.0f}",
+            r.target_text,
             r.mark,
         )
         for r in rows
