@@ -217,7 +217,7 @@ def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
 # A sensed pair (i, j) is a row of the arrays ``i``, ``j`` (global rows), sorted by (i, j): the
 # order in which agent i visits its neighbours (ascending id), so sums over j are in that order.
 
-DENSE_MAX_N = 48  # flocks up to this n test every pair; larger ones use a k-d tree (measured)
+DENSE_MAX_N = 40  # flocks up to this n test every pair; larger ones a k-d tree (measured)
 
 
 def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
