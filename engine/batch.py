@@ -32,6 +32,7 @@ from world.metrics import METRIC_NAMES
 
 DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
 PAIR_MEAN_MAX_N = 256  # pair_mean (all n(n-1)/2 pairs, n^2 per step) up to this n, else NaN
+BLOCK_MIN_FLOCKS = 8  # small flocks: from this many flocks, broadcast instead of gather (CPU time)
 PROGRESS_SECONDS = 1.0  # a progress callback at most this often
 
 
@@ -125,6 +126,20 @@ class Columns:
     bump: np.ndarray  # bool
     honest: np.ndarray  # bool
 
+    def __post_init__(self) -> None:
+        self._uniform = {
+            name: val[0].item()
+            for name, val in vars(self).items()
+            if isinstance(val, np.ndarray) and val.ndim == 1 and val.size and (val == val[0]).all()
+        }
+
+    def at(self, name: str, rows: np.ndarray) -> np.ndarray | float | bool:
+        """Column ``name`` at ``rows``, or its one value when every agent has the same (a
+        Python scalar: the same arithmetic, without a gather per pair)."""
+        if name in self._uniform:
+            return self._uniform[name]
+        return getattr(self, name)[rows]
+
     @classmethod
     def of(cls, configs: Sequence[RunConfig]) -> Columns:
         ts = configs[0].world.ts
@@ -197,6 +212,7 @@ class Batch:
             index if index != "auto" else ("dense" if c0.n <= physics.DENSE_MAX_N else "kdtree")
         )
         if self.index == "dense":
+            self._off_diagonal = ~np.eye(self.n, dtype=bool)
             self._all = physics.all_pairs(self.n, self.B)
         self._adversaries = self._adversary_rows()
         self.x_r0 = self.cols.x_r[:: self.n] if self.n else np.zeros((self.B, self.dim))
@@ -215,15 +231,24 @@ class Batch:
     def sense(self) -> Pairs:
         """Model steps 1-3 at step k: the sensed pairs and edges; pins when k % period == 0."""
         x, r, n = self.x, self.cols.r, self.n
-        if self.index == "dense":
+        if self.index == "dense" and self.B < BLOCK_MIN_FLOCKS:
             i, j = self._all
+            rel, dist = physics.pair_geometry(x, i, j)
+            keep = dist < self.cols.at("r", i)
+            i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
+        elif self.index == "dense":  # every pair of each flock, at once
+            rel_all, self._dist_all = physics.block_geometry(x, n)
+            keep = (self._dist_all < r.reshape(self.B, n, 1)) & self._off_diagonal
+            f, a, b = np.nonzero(keep)
+            i, j = f * n + a, f * n + b
+            rel, dist = rel_all[keep], self._dist_all[keep]
         else:
             i, j = physics.candidate_pairs(x, r, n)
-        rel, dist = physics.pair_geometry(x, i, j)
-        keep = dist < r[i]
-        i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
+            rel, dist = physics.pair_geometry(x, i, j)
+            keep = dist < self.cols.at("r", i)
+            i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
         keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
-        edge = physics.mutual(dist, r[j])
+        edge = physics.mutual(dist, self.cols.at("r", j))
         self.deg = np.bincount(i[edge], minlength=self.N)
         small = self.index == "dense"
         self.labels = physics.pair_components(i[edge], j[edge], self.N, small)
@@ -271,7 +296,7 @@ class Batch:
         d = self.memory.state["d"][slot[nz]]
         terms = law.interaction_terms(
             d, pr.dist[nz], pr.rel[nz], v[j] - v[i],
-            c.k_c[i], c.k_a[i], c.eps[i], c.sigma_r[i], c.h[i],
+            c.at("k_c", i), c.at("k_a", i), c.at("eps", i), c.at("sigma_r", i), c.at("h", i),
         )  # fmt: skip
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
@@ -292,12 +317,16 @@ class Batch:
             return
         i, sl, dist = pr.i[sel], slot[sel], pr.dist[sel]
         d_all, dh_all = self.memory.state["d"], self.memory.state["dhat"]
-        dh = law.filtered(dh_all[sl], dist, c.a[i])
+        dh = law.filtered(dh_all[sl], dist, c.at("a", i))
         move = honest_neg[i]
         if move.any():
             im, dhm = i[move], dh[move]
-            vb = np.where(c.bump[im], law.bump(dhm, c.d_min[im], c.d_max[im], c.p[im]), 1.0)
-            d_all[sl[move]] = law.negotiated(d_all[sl[move]], dhm, c.g[im], vb)
+            use = c.at("bump", im)
+            vb: np.ndarray | float = 1.0
+            if use is not False:
+                bump = law.bump(dhm, c.at("d_min", im), c.at("d_max", im), c.at("p", im))
+                vb = bump if use is True else np.where(use, bump, 1.0)
+            d_all[sl[move]] = law.negotiated(d_all[sl[move]], dhm, c.at("g", im), vb)
         dh_all[sl] = dh
 
     # -- metrics (world.metrics.step_metrics, per flock) ------------------------------------
@@ -324,7 +353,7 @@ class Batch:
         d_ji = np.full(rfound.size, math.nan)
         d_ji[rfound] = mem.state["d"][rslot[rfound]]
         with np.errstate(invalid="ignore"):
-            outside = (d_ji < c.d_min[pr.i]) | (d_ji > c.d_max[pr.i])
+            outside = (d_ji < c.at("d_min", pr.i)) | (d_ji > c.at("d_max", pr.i))
         col = METRIC_NAMES.index
         out[:, col("edges")] = ne
         roots = np.flatnonzero(self.labels == np.arange(self.N))  # one per component
@@ -348,13 +377,9 @@ class Batch:
         B, n = self.B, self.n
         if n < 2 or n > PAIR_MEAN_MAX_N:
             return np.full(B, math.nan)
-        if self.index == "dense":
-            if not hasattr(self, "_upper"):
-                i, j = self._all
-                self._upper = (i[i < j], j[i < j])
-            _, dist = physics.pair_geometry(self.x, *self._upper)
-            return dist.reshape(B, -1).sum(axis=1) / (n * (n - 1) // 2)
-        iu = np.triu_indices(n, k=1)
+        iu = np.triu_indices(n, k=1)  # row-major, as world.metrics
+        if self.index == "dense" and self.B >= BLOCK_MIN_FLOCKS:
+            return self._dist_all[:, iu[0], iu[1]].sum(axis=1) / iu[0].size
         x = self.x.reshape(B, n, self.dim)
         return np.array([pair_distances(x[f])[iu].sum() / iu[0].size for f in range(B)])
 

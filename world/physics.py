@@ -227,6 +227,15 @@ def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarr
     return rel, norm(rel)
 
 
+def block_geometry(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rel, D) of every ordered pair within each block of n rows: rel[f, a, b] = x_a - x_b
+    (B, n, n, dim) and D (B, n, n) by :func:`protocol.geometry.norm` (the same bits as
+    :func:`pair_geometry`), by broadcasting instead of a gather per pair."""
+    xb = x.reshape(-1, n, x.shape[1])
+    rel = xb[:, :, None, :] - xb[:, None, :, :]
+    return rel, norm(rel)
+
+
 def all_pairs(n: int, flocks: int) -> tuple[np.ndarray, np.ndarray]:
     """Every ordered pair (i, j), i != j, within each block of n rows, sorted by (i, j)."""
     a, b = np.nonzero(~np.eye(n, dtype=bool))
