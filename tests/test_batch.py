@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -159,3 +161,41 @@ def test_large_scenario_keeps_the_paper_density() -> None:
         assert all(a.d0 == 10.0 and not a.negotiate for a in cfg.agents)
     explicit = scenario.override(scenario.load("large"), {"n": 120, "spread": 90.0})
     assert scenario.resolve(explicit).spread == 90.0
+
+
+def test_spawn_in_process_engine_batch_exports_the_reference_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``tools/spawn.py --in-process --engine batch``: the export of the reference run."""
+    spawn = _spawn()
+    base = ["--in-process", "--steps", "60", "--seed", "4", "--no-record", "--quiet"]
+    assert spawn.main([*base, "--engine", "batch", "--export", str(tmp_path / "b.npz")]) == 0
+    assert spawn.main([*base, "--export", str(tmp_path / "r.npz")]) == 0
+    b, r = np.load(tmp_path / "b.npz"), np.load(tmp_path / "r.npz")
+    assert b.files == r.files and str(b["config"]) == str(r["config"])
+    for key in ("x", "v", "d", "dhat"):
+        np.testing.assert_allclose(b[key], r[key], rtol=0, atol=TOL, equal_nan=True)
+    assert np.array_equal(b["pins"], r["pins"])
+    assert "agents        7" in capsys.readouterr().out
+
+
+def test_spawn_refuses_a_recording_that_would_not_fit(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    spawn = _spawn()
+    monkeypatch.setattr(spawn, "available_bytes", lambda: 1_000_000)
+    args = ["--in-process", "--engine", "batch", "--scenario", "large", "--n", "300"]
+    assert spawn.main([*args, "--steps", "2", "--record-dir", "/nonexistent"]) == 2
+    err = capsys.readouterr().err
+    assert "GiB" in err and "--no-record" in err
+
+
+def _spawn() -> Any:
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "spawn.py"
+    spec = importlib.util.spec_from_file_location("spawn_under_test", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

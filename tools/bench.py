@@ -393,7 +393,9 @@ class CeilingRow(SoakRow):
         return "-" if self.target is None else f"<= {self.target:.4g}"
 
 
-def batch_case(name: str, n: int, steps: int, flocks: int) -> tuple[float, float, float]:
+def batch_case(
+    name: str, n: int, steps: int, flocks: int, first_seed: int = 0
+) -> tuple[float, float, float]:
     """(steps/s, wall s, peak RSS MiB) of ``engine.batch.run_batch`` over ``flocks`` seeds of
     ``name`` at n agents, unrecorded; run in a fresh process so the peak RSS is its own."""
     import resource
@@ -404,10 +406,11 @@ def batch_case(name: str, n: int, steps: int, flocks: int) -> tuple[float, float
         sc = scenario.load(name)
         configs = [
             scenario.resolve(scenario.override(sc, {"n": n, "steps": steps, "seed": s}))
-            for s in range(flocks)
+            for s in range(first_seed, first_seed + flocks)
         ]
     else:
-        configs = [config_for(name, n, steps, seed=s) for s in range(flocks)]
+        seeds = range(first_seed, first_seed + flocks)
+        configs = [config_for(name, n, steps, seed=s) for s in seeds]
     run_batch([replace(c, steps=1) for c in configs[:1]], record=False)  # imports, caches
     t0 = time.perf_counter()
     run_batch(configs, record=False)
@@ -423,6 +426,18 @@ def _in_child(name: str, n: int, steps: int, flocks: int) -> tuple[float, float,
         return pool.apply(batch_case, (name, n, steps, flocks))
 
 
+def _in_children(name: str, n: int, steps: int, flocks: int, jobs: int) -> float:
+    """Wall time of ``flocks`` seeds split over ``jobs`` fresh processes running at once (as
+    trials.py splits a cell over --jobs): the longest part's run, configurations aside."""
+    import multiprocessing as mp
+
+    per = -(-flocks // jobs)
+    parts = [(name, n, steps, min(per, flocks - a), a) for a in range(0, flocks, per)]
+    with mp.get_context("spawn").Pool(len(parts)) as pool:
+        pool.apply(batch_case, (name, n, 1, 1))  # start the processes, import everything
+        return max(wall for _, wall, _ in pool.starmap(batch_case, parts))
+
+
 def bench_batch(opts: Options) -> list[Row]:
     """The batched engine (issue 12): one flock of 30 beside the reference, 1,000 flocks of 7,
     n = 10,000 (``large``), and a scaling table n = 1,000 ... 100,000 with peak RSS."""
@@ -432,6 +447,9 @@ def bench_batch(opts: Options) -> list[Row]:
     rows.append(Row("batch", "batch, n=30", cfg.steps, best_batch(cfg, opts.repeats), 10_000))
     rate, wall, rss = _in_child("heterogeneous", 7, 3000 // q, 1000)
     rows.append(CeilingRow("batch", "1000 flocks n=7, wall", 3000 // q, wall, 10.0 / q, "s"))
+    wall = _in_children("heterogeneous", 7, 3000 // q, 1000, 2)
+    case = "1000 flocks n=7, 2 processes, wall"
+    rows.append(CeilingRow("batch", case, 3000 // q, wall, 10.0 / q, "s"))
     rate, wall, rss = _in_child("large", 10_000, 200 // q, 1)
     rows.append(Row("batch", "large n=10000", 200 // q, rate, 50.0))
     rows.append(CeilingRow("batch", "large n=10000, peak RSS", 200 // q, rss, 2048, "MiB"))
