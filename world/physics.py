@@ -178,18 +178,26 @@ class World:
         u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
         v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
         """
-        p = self.params
-        ts = p.ts
         u = np.zeros_like(self._v)
         for a, i in enumerate(self._ids):
             c = commands.get(i)
             if c is not None:
                 u[a] = c
-        if not math.isinf(p.u_max):
-            u = _limit_rows(u, p.u_max)
-        self._x = self._x + ts * self._v
-        self._v = _limit_rows(self._v + ts * u, p.v_max)
+        self._x, self._v = integrate_rows(self._x, self._v, u, self.params)
         self.k += 1
+
+
+def integrate_rows(
+    x: np.ndarray, v: np.ndarray, u: np.ndarray, p: WorldParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Model step 8 on rows (one per agent): the new (x, v).
+
+    u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
+    v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
+    """
+    if not math.isinf(p.u_max):
+        u = _limit_rows(u, p.u_max)
+    return x + p.ts * v, _limit_rows(v + p.ts * u, p.v_max)
 
 
 def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
@@ -200,3 +208,101 @@ def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
         vec = vec.copy()
         vec[over] = vec[over] * (bound / n[over])[:, None]
     return vec
+
+
+# -- the array form, for many agents (and many flocks) at once: engine.batch ---------------
+#
+# Agents are rows 0..N-1 in blocks of n, one block per flock (flock f holds rows f n ..
+# f n + n - 1, local ids 0..n-1); pairs never cross blocks, so flocks never sense each other.
+# A sensed pair (i, j) is a row of the arrays ``i``, ``j`` (global rows), sorted by (i, j): the
+# order in which agent i visits its neighbours (ascending id), so sums over j are in that order.
+
+DENSE_MAX_N = 40  # flocks up to this n test every pair; larger ones a k-d tree (measured)
+
+
+def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x_i - x_j, D_ij) for the pairs (i, j): :func:`protocol.geometry.norm`, the same bits
+    as :func:`sense` and the agent's own distance."""
+    rel = x[i] - x[j]
+    return rel, norm(rel)
+
+
+def block_geometry(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rel, D) of every ordered pair within each block of n rows: rel[f, a, b] = x_a - x_b
+    (B, n, n, dim) and D (B, n, n) by :func:`protocol.geometry.norm` (the same bits as
+    :func:`pair_geometry`), by broadcasting instead of a gather per pair."""
+    xb = x.reshape(-1, n, x.shape[1])
+    rel = xb[:, :, None, :] - xb[:, None, :, :]
+    return rel, norm(rel)
+
+
+def all_pairs(n: int, flocks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j), i != j, within each block of n rows, sorted by (i, j)."""
+    a, b = np.nonzero(~np.eye(n, dtype=bool))
+    off = (np.arange(flocks, dtype=np.int64) * n)[:, None]
+    return (off + a).ravel(), (off + b).ravel()
+
+
+def candidate_pairs(x: np.ndarray, r: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j) within each block with D_ij <= max r of the block (and some more),
+    sorted by (i, j): a superset of the sensed pairs, from one k-d tree per flock
+    (``scipy.spatial.cKDTree.query_pairs``).  The exact test D_ij < r_i is the caller's."""
+    from scipy.spatial import cKDTree
+
+    out_i, out_j = [], []
+    for f in range(x.shape[0] // n):
+        lo = f * n
+        xf = x[lo : lo + n]
+        reach = float(r[lo : lo + n].max())
+        reach = reach * (1.0 + 1e-9) + 1e-9  # the tree's own distance may round the other way
+        pr = cKDTree(xf).query_pairs(reach, output_type="ndarray").astype(np.int64)
+        keys = np.sort(np.concatenate([pr[:, 0] * n + pr[:, 1], pr[:, 1] * n + pr[:, 0]]))
+        out_i.append(keys // n + lo)
+        out_j.append(keys % n + lo)
+    if not out_i:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def mutual(dist: np.ndarray, r_j: np.ndarray) -> np.ndarray:
+    """(P,) bool: the sensed pair (i, j) is a graph edge, j also senses i (model step 2):
+    D_ji < r_j, and D_ji is D_ij in every bit (x_j - x_i is -(x_i - x_j) exactly)."""
+    return dist < r_j
+
+
+def pair_components(i: np.ndarray, j: np.ndarray, rows: int, small: bool) -> np.ndarray:
+    """(rows,) the smallest row of every agent's component in the graph of the edges (i, j)
+    (both directions listed).  ``small`` (flocks of a few agents, short paths): min-label
+    propagation with pointer jumping in numpy; otherwise
+    ``scipy.sparse.csgraph.connected_components`` (a few ms for 10,000 agents)."""
+    rows_ = np.arange(rows)
+    if small:
+        lab = rows_.copy()
+        while True:
+            new = lab.copy()
+            np.minimum.at(new, i, lab[j])
+            new = new[new]
+            if np.array_equal(new, lab):
+                return lab
+            lab = new
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(i.size, dtype=np.int8), (i, j)), shape=(rows, rows)).tocsr()
+    ncomp, lab = connected_components(g, directed=False)
+    low = np.full(ncomp, rows)
+    np.minimum.at(low, lab, rows_)
+    return low[lab]
+
+
+def select_pins_rows(deg: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Array form of :func:`select_pins` (paper section II.C, model step 3), from each agent's
+    degree and component label: in each component the largest degree (ties: the smallest row,
+    which is the smallest id), a lone agent included, plus every agent of degree exactly 1."""
+    rows = np.arange(deg.size)
+    order = np.lexsort((rows, -deg, labels))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = labels[order][1:] != labels[order][:-1]
+    pins = deg == 1
+    pins[order[first]] = True
+    return pins

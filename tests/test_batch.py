@@ -1,0 +1,201 @@
+"""The batched engine (engine/batch.py) gives the reference runner's numbers.
+
+Every step's positions and velocities within 1e-9 of ``engine.runner.run``, pins identical,
+d and dhat within 1e-9 (NaN in the same places), integer metrics equal and the others within
+1e-9; over 500 steps (the homogeneous and 3D cases over 300, to keep the suite fast).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from engine import batch, runner
+from protocol.config import ConfigError
+from runconfig import roles, scenario
+from runconfig.kinds import KINDS
+from runconfig.run import RunConfig
+from world.metrics import METRIC_NAMES
+
+TOL = 1e-9
+STEPS = 500
+COUNTS = ("edges", "components", "pins", "violations")
+
+
+@functools.cache
+def config(name: str, seed: int, steps: int = STEPS, **kw: object) -> RunConfig:
+    sc = scenario.override(scenario.load(name), {"seed": seed, "steps": steps, **kw})
+    return scenario.resolve(sc)
+
+
+def assert_same(got: runner.RunResult, ref: runner.RunResult) -> None:
+    """The batch result ``got`` is the reference ``ref`` at every step."""
+    assert got.x.shape == ref.x.shape
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=TOL)
+    np.testing.assert_allclose(got.v, ref.v, rtol=0, atol=TOL)
+    assert np.array_equal(got.pins, ref.pins)
+    for name in ("d", "dhat"):
+        a, b = getattr(got, name), getattr(ref, name)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        np.testing.assert_allclose(a, b, rtol=0, atol=TOL, equal_nan=True)
+    for c, name in enumerate(METRIC_NAMES):
+        a, b = got.metrics[:, c], ref.metrics[:, c]
+        if name in COUNTS:
+            assert np.array_equal(a, b), name
+        else:
+            np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL, equal_nan=True, err_msg=name)
+
+
+def check(cfg: RunConfig, **kw: object) -> None:
+    assert_same(batch.run(cfg, **kw), runner.run(cfg))
+
+
+def test_heterogeneous_seeds_as_one_batch_equal_the_reference() -> None:
+    """Seeds 0-9 of the heterogeneous scenario, stepped as one batch of 10 flocks."""
+    cfgs = [config("heterogeneous", s) for s in range(10)]
+    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
+        assert_same(got, runner.run(cfg))
+
+
+def test_a_batch_is_its_single_runs_bit_for_bit() -> None:
+    """Flocks in a batch never meet: each is, in every bit, the same flock run alone."""
+    cfgs = [config("heterogeneous", s, 200) for s in (3, 4, 5)]
+    together = batch.run_batch(cfgs)
+    for got, cfg in zip(together, cfgs, strict=True):
+        alone = batch.run(cfg)
+        for name in ("x", "v", "pins", "d", "dhat", "metrics"):
+            assert np.array_equal(getattr(got, name), getattr(alone, name), equal_nan=True)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fixed_heterogeneous(seed: int) -> None:
+    check(config("fixed-heterogeneous", seed))
+
+
+def test_homogeneous_seeds() -> None:
+    """Homogeneous (n = 30) seeds 0-4, one batch, 300 steps."""
+    cfgs = [config("homogeneous", s, 300) for s in range(5)]
+    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
+        assert_same(got, runner.run(cfg))
+
+
+def test_three_dimensions() -> None:
+    check(config("heterogeneous", 1, 300, dim=3))
+
+
+@pytest.mark.parametrize("kind", sorted(KINDS))
+@pytest.mark.parametrize("negotiate", [True, False])
+@pytest.mark.parametrize("bump", [True, False])
+def test_adversary_kinds_and_switches(kind: str, negotiate: bool, bump: bool) -> None:
+    cfg = config("heterogeneous", 2, 300, negotiate=negotiate, bump=bump)
+    check(roles.assign(cfg, 2, kind))
+
+
+def test_kdtree_index_and_sparse_memory(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The large-flock paths (k-d tree neighbours, sorted-key memory) on a small flock."""
+    monkeypatch.setattr(batch, "DENSE_MEMORY_MAX", 0)
+    check(config("heterogeneous", 6, 300), index="kdtree")
+
+
+def test_actuator_limit_and_pin_period() -> None:
+    check(config("heterogeneous", 7, 300, u_max=3.0, pin_period=7))
+
+
+def test_coincident_neighbours_add_nothing() -> None:
+    """D = 0 (docs/model.md): agents 0 and 1 at the same place; memory made, no term."""
+    cfg = config("heterogeneous", 8, 100)
+    x0 = list(cfg.x0)
+    x0[1] = x0[0]
+    check(replace(cfg, x0=tuple(x0)))
+
+
+def test_refuses_mixed_batches_and_batches_too_large() -> None:
+    with pytest.raises(ConfigError, match="same n"):
+        batch.run_batch([config("heterogeneous", 0), config("homogeneous", 0)])
+    with pytest.raises(batch.BatchTooLarge, match="GiB"):
+        batch.run_batch([config("heterogeneous", 0)] * 100, memory_limit=10_000_000)
+    with pytest.raises(ConfigError, match="index"):
+        batch.run(config("heterogeneous", 0), index="octree")
+
+
+def test_progress_reports_steps_and_flocks() -> None:
+    seen: list[batch.Progress] = []
+    batch.run_batch([config("heterogeneous", 0, 50)] * 2, record=False, progress=seen.append)
+    assert seen[-1].k == 50 and seen[-1].flocks == 2 and seen[-1].rate > 0
+
+
+def test_trials_batch_rows_are_the_reference_rows() -> None:
+    """study.runs: one cell's seeds as one batch give each seed's in-process metrics."""
+    from study import runs
+
+    cfgs = [roles.assign(config("heterogeneous", s, 300), 1, "far") for s in (0, 1)]
+    for got, cfg in zip(runs.run_batch_inprocess(cfgs), cfgs, strict=True):
+        ref = runs.run_inprocess(cfg)
+        assert got.keys() == ref.keys()
+        for key, val in ref.items():
+            assert got[key] == pytest.approx(val, rel=1e-9, abs=1e-9, nan_ok=True), key
+
+
+def test_grid_placement_is_the_one_by_one_placement() -> None:
+    """runconfig.draws.place_all: the positions of place() agent by agent, in a tight box."""
+    from runconfig import draws
+
+    for dim in (2, 3):
+        rng_a, rng_b = np.random.default_rng([5, 0]), np.random.default_rng([5, 0])
+        want = np.zeros((0, dim))
+        for _ in range(150):
+            want = np.vstack([want, draws.place(rng_a, want, 30.0, dim)])
+        assert np.array_equal(draws.place_all(rng_b, 150, 30.0, dim), want)
+
+
+def test_large_scenario_keeps_the_paper_density() -> None:
+    """large: the homogeneous law, n from --n, the side as sqrt(n / 30) times 80 m."""
+    for n in (30, 120, 3000):
+        cfg = scenario.resolve(scenario.override(scenario.load("large"), {"n": n, "steps": 1}))
+        assert cfg.n == n and cfg.spread == pytest.approx(80.0 * (n / 30) ** 0.5)
+        assert all(a.d0 == 10.0 and not a.negotiate for a in cfg.agents)
+    explicit = scenario.override(scenario.load("large"), {"n": 120, "spread": 90.0})
+    assert scenario.resolve(explicit).spread == 90.0
+
+
+def test_spawn_in_process_engine_batch_exports_the_reference_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``tools/spawn.py --in-process --engine batch``: the export of the reference run."""
+    spawn = _spawn()
+    base = ["--in-process", "--steps", "60", "--seed", "4", "--no-record", "--quiet"]
+    assert spawn.main([*base, "--engine", "batch", "--export", str(tmp_path / "b.npz")]) == 0
+    assert spawn.main([*base, "--export", str(tmp_path / "r.npz")]) == 0
+    b, r = np.load(tmp_path / "b.npz"), np.load(tmp_path / "r.npz")
+    assert b.files == r.files and str(b["config"]) == str(r["config"])
+    for key in ("x", "v", "d", "dhat"):
+        np.testing.assert_allclose(b[key], r[key], rtol=0, atol=TOL, equal_nan=True)
+    assert np.array_equal(b["pins"], r["pins"])
+    assert "agents        7" in capsys.readouterr().out
+
+
+def test_spawn_refuses_a_recording_that_would_not_fit(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    spawn = _spawn()
+    monkeypatch.setattr(spawn, "available_bytes", lambda: 1_000_000)
+    args = ["--in-process", "--engine", "batch", "--scenario", "large", "--n", "300"]
+    assert spawn.main([*args, "--steps", "2", "--record-dir", "/nonexistent"]) == 2
+    err = capsys.readouterr().err
+    assert "GiB" in err and "--no-record" in err
+
+
+def _spawn() -> Any:
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "spawn.py"
+    spec = importlib.util.spec_from_file_location("spawn_under_test", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
