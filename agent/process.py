@@ -29,6 +29,7 @@ from protocol.transport import (
     add_transport_args,
     lean_runtime,
     process_main,
+    publisher,
     serve,
 )
 from runconfig import cli, draws
@@ -274,15 +275,16 @@ class AgentProcess:
         if want is not None and self.config is not None:
             r = draws.params_for(self.sc, self.config, want).r
         payload = m.join(want, r, nonce)
+        key = self.keys.join(want)  # join/<id>, or join/auto: the ACL allows us only ours
         deadline = time.monotonic() + self.args.join_timeout
         while not self.stop.is_set():
             if time.monotonic() > deadline:
                 raise SystemExit(
-                    f"agent: no world answered on {self.keys.join} within "
+                    f"agent: no world answered on {key} within "
                     f"{self.args.join_timeout} s (is the world running with --run-id "
                     f"{self.args.run_id}?)"
                 )
-            for reply in session.get(self.keys.join, payload=payload, timeout=1.0):
+            for reply in session.get(key, payload=payload, timeout=1.0):
                 if reply.ok is None:
                     continue
                 try:
@@ -383,8 +385,8 @@ class AgentProcess:
         """Publishers and our one subscription, before joining so no beacon is missed."""
         with self.lock:
             self.id = i
-        self.cmd_pub = session.declare_publisher(self.keys.command(i))
-        self.tel_pub = session.declare_publisher(self.keys.telemetry(i))
+        self.cmd_pub = publisher(session, self.keys.command(i), "command")
+        self.tel_pub = publisher(session, self.keys.telemetry(i), "telemetry")
         self.beacon_sub = session.declare_subscriber(self.keys.beacon(i), self.on_beacon)
 
 

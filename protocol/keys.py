@@ -2,15 +2,16 @@
 
 | key | publisher | subscribers |
 |---|---|---|
-| ``flock/<run>/beacon/<id>`` | world | agent ``id`` (and the recorder, to count them) |
-| ``flock/<run>/command/<id>`` | agent ``id`` | world, recorder |
+| ``flock/<run>/beacon/<id>`` | world | agent ``id`` only |
+| ``flock/<run>/command/<id>`` | agent ``id`` | world only |
 | ``flock/<run>/telemetry/<id>`` | agent ``id`` | recorder (never an agent) |
 | ``flock/<run>/state`` | world | recorder (the true state: positions, velocities) |
 | ``flock/<run>/progress`` | world | spawn (step and graph statistics, ~10 Hz) |
 | ``flock/<run>/lifecycle/start`` | world | recorder |
 | ``flock/<run>/lifecycle/end`` | world | recorder, spawn |
 | ``flock/<run>/summary`` | recorder | spawn |
-| ``flock/<run>/join`` | world (queryable) | agents (get) |
+| ``flock/<run>/join/<id>`` | world (queryable on ``join/*``) | agent ``id`` (get) |
+| ``flock/<run>/join/auto`` | world (queryable on ``join/*``) | agents with ``--id auto`` (get) |
 | ``flock/<run>/presence/agent/<id>`` | agent ``id`` (liveliness token) | world |
 | ``flock/<run>/presence/world`` | world (liveliness token) | agents, recorder |
 | ``flock/<run>/presence/recorder`` | recorder (liveliness token) | world |
@@ -43,12 +44,18 @@ class Keys:
         self.end = f"{self.root}/lifecycle/end"
         self.lifecycle_all = f"{self.root}/lifecycle/*"
         self.summary = f"{self.root}/summary"
-        self.join = f"{self.root}/join"
+        self.join_all = f"{self.root}/join/*"  # the world's queryable
+        self.join_auto = f"{self.root}/join/auto"  # --id auto: the lowest free id
         self.command_all = f"{self.root}/command/*"
         self.telemetry_all = f"{self.root}/telemetry/*"
         self.agent_presence_all = f"{self.root}/presence/agent/*"
         self.world_presence = f"{self.root}/presence/world"
         self.recorder_presence = f"{self.root}/presence/recorder"
+
+    def join(self, i: int | None) -> str:
+        """Where agent ``i`` asks to join (``join/<i>``, so the router's ACL can refuse
+        another agent's query for it); None: ``join/auto``."""
+        return self.join_auto if i is None else f"{self.root}/join/{i}"
 
     def beacon(self, i: int) -> str:
         return f"{self.root}/beacon/{i}"

@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -90,6 +91,60 @@ def make_config(
     return conf
 
 
+@dataclass(frozen=True)
+class Qos:
+    """How one kind of message travels: Zenoh congestion control, priority, express."""
+
+    congestion: zenoh.CongestionControl
+    priority: zenoh.Priority
+    express: bool = False
+
+    def kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``declare_publisher``, ``put`` and ``reply``."""
+        return {
+            "congestion_control": self.congestion,
+            "priority": self.priority,
+            "express": self.express,
+        }
+
+
+_CC, _P = zenoh.CongestionControl, zenoh.Priority
+
+# Every publisher, put and reply of the project takes its QoS from this one table
+# (docs/protocol.md, section 1, says why for each row).  BLOCK: a full queue waits for room
+# (never dropped; Zenoh closes a link blocked for 5 s); DROP: a full queue drops the message
+# (Zenoh's default).  Priorities are separate queues: the lockstep's messages never wait
+# behind a burst of state or telemetry.
+QOS: dict[str, Qos] = {
+    # lockstep: a lost beacon or command is a missed step (the run is no longer the
+    # in-process run); one of each per agent per step, so a blocked queue drains at once
+    "beacon": Qos(_CC.BLOCK, _P.INTERACTIVE_HIGH),
+    "command": Qos(_CC.BLOCK, _P.INTERACTIVE_HIGH),
+    "join": Qos(_CC.BLOCK, _P.INTERACTIVE_HIGH),  # join replies
+    # realtime: the world never waits; an agent that does not read gets the newest
+    "beacon_realtime": Qos(_CC.DROP, _P.INTERACTIVE_HIGH),
+    # once per run, and read by every peer: never dropped
+    "lifecycle": Qos(_CC.BLOCK, _P.DATA_HIGH),
+    "summary": Qos(_CC.BLOCK, _P.DATA_HIGH),
+    # for the recorder: it must never slow the world nor the agents; what is dropped is
+    # counted (states_missing, telemetry_missing in its summary)
+    "state": Qos(_CC.DROP, _P.DATA_LOW),
+    "telemetry": Qos(_CC.DROP, _P.DATA_LOW),
+    # spawn's progress bar, ~10 Hz: the next one replaces a lost one
+    "progress": Qos(_CC.DROP, _P.BACKGROUND),
+}
+
+
+def qos(kind: str) -> dict[str, Any]:
+    """The QoS keyword arguments of one message kind (a key of :data:`QOS`)."""
+    return QOS[kind].kwargs()
+
+
+def publisher(session: zenoh.Session, key: str, kind: str) -> zenoh.Publisher:
+    """A publisher on ``key`` for messages of ``kind``, with that kind's QoS."""
+    return session.declare_publisher(key, **qos(kind))
+
+
 def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
     extra = {}
     user, pw_file = getattr(args, "user", None), getattr(args, "password_file", None)
@@ -100,7 +155,11 @@ def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Co
             password = open(pw_file).readline().rstrip("\r\n")
         except OSError as e:
             raise SystemExit(f"cannot read --password-file: {e}") from None
+        from protocol.security.names import pinned, session_zid
+
         extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
+        if pinned(user):  # the one session the ACL allows this user (protocol.security)
+            extra["id"] = session_zid(user, password)
     return make_config(
         mode=mode,
         connect=getattr(args, "connect", None),

@@ -29,6 +29,7 @@ from protocol.transport import (
     add_transport_args,
     lean_runtime,
     process_main,
+    qos,
     serve,
 )
 from recorder.rrd import RunRecorder
@@ -120,7 +121,7 @@ class RecorderProcess:
         self.next_k = 0
         self.series: list[tuple[float, ...]] = []
         self.t: list[float] = []
-        self.counts = {"beacons": 0, "commands": 0, "telemetry_missing": 0, "steps_missing": 0}
+        self.counts = {"telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
@@ -176,12 +177,6 @@ class RecorderProcess:
             self._queue("lifecycle", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
-
-    def on_beacon(self, _sample: zenoh.Sample) -> None:
-        self.counts["beacons"] += 1
-
-    def on_command(self, _sample: zenoh.Sample) -> None:
-        self.counts["commands"] += 1
 
     def on_world(self, sample: zenoh.Sample) -> None:
         self.world_gone_at = None if sample.kind == zenoh.SampleKind.PUT else time.monotonic()
@@ -315,13 +310,12 @@ class RecorderProcess:
         keys = self.keys
         self._open_recording()
         live = session.liveliness()
-        root = keys.root
         self._keep = [
             session.declare_subscriber(keys.state, self.on_state),
             session.declare_subscriber(keys.telemetry_all, self.on_telemetry),
             session.declare_subscriber(keys.lifecycle_all, self.on_lifecycle),
-            session.declare_subscriber(f"{root}/beacon/*", self.on_beacon),
-            session.declare_subscriber(keys.command_all, self.on_command),
+            # not beacons nor commands: the lockstep's messages never wait for the recorder
+            # (they are never dropped, docs/protocol.md 1): a stalled recorder would stall them
             live.declare_subscriber(keys.world_presence, self.on_world, history=True),
         ]
         self._keep.append(live.declare_token(keys.recorder_presence))
@@ -357,7 +351,7 @@ class RecorderProcess:
         summary = self.summary(reason)
         if self.rec is not None:
             self.rec.close()
-        session.put(keys.summary, m.summary(summary))
+        session.put(keys.summary, m.summary(summary), **qos("summary"))
         self.log.info(
             "wrote %d steps to %s (%s); %d refused, %d dropped (inbox full), %d states and "
             "%d telemetry missing",

@@ -257,7 +257,8 @@ class ForeignAgent:
         )
         deadline = time.monotonic() + self.args.join_timeout
         while time.monotonic() < deadline:
-            for reply in session.get(f"{self.root}/join", payload=payload, timeout=1.0):
+            key = f"{self.root}/join/{'auto' if want is None else want}"  # protocol.md 5
+            for reply in session.get(key, payload=payload, timeout=1.0):
                 if reply.ok is None:
                     continue
                 try:

@@ -1,19 +1,20 @@
 """A hostile process for the security tests: only zenoh and msgpack, no project code.
 
     python tests/hostile.py --connect EP --run-id R [--zenoh-config F] --steps N --victim 3
-        --claim 3 --out RESULT.json
+        --claim 3 [--squat 8] --out RESULT.json
 
 Connects (with whatever credentials --zenoh-config holds, or none), then tries, in turn, and
 repeats (--rounds times, or until the world's presence token is gone, or --duration):
 
 1. to put forged beacons to the victim (valid messages for every step 0..N);
 2. to put forged commands for the victim (valid, for every step 0..N);
-3. to subscribe to all beacons (``beacon/*``);
+3. to subscribe to all beacons (``beacon/*``), and to the victim's (``beacon/<victim>``);
 4. to subscribe to telemetry (``telemetry/*``), and to the world's state;
-5. to claim an existing id: a join query for --claim, and the presence token of that id.
+5. to claim an existing id: a join query for --claim, and the presence token of that id;
+6. to squat a free id (--squat): a join query for an id nobody holds yet.
 
 It writes what it got back: samples per subscription (from others only), the join replies,
-and whether the connection opened at all (exit 3 if not).
+the replies to the squat, and whether the connection opened at all (exit 3 if not).
 """
 
 from __future__ import annotations
@@ -42,7 +43,11 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--victim", type=int, default=3)
     p.add_argument("--claim", type=int, default=3)
+    p.add_argument("--squat", type=int, help="a free id to ask for")
     p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument(
+        "--world-wait", type=float, help="attack after this long without the world's token"
+    )
     p.add_argument("--rounds", type=int, default=0, help="attack rounds (0: until the end)")
     p.add_argument("--connect-timeout-ms", type=int, default=3000)
     p.add_argument("--out", required=True)
@@ -58,7 +63,13 @@ def main() -> int:
         "transport/shared_memory/enabled": False,
     }.items():
         conf.insert_json5(key, json.dumps(val))
-    result: dict = {"opened": False, "received": {}, "join_replies": [], "rounds": 0}
+    result: dict = {
+        "opened": False,
+        "received": {},
+        "join_replies": [],
+        "squat_replies": [],
+        "rounds": 0,
+    }
     try:
         session = zenoh.open(conf)
     except Exception as e:
@@ -90,7 +101,8 @@ def main() -> int:
         session.liveliness().declare_subscriber(f"{root}/presence/world", on_world, history=True)
     ]
     t_end = time.monotonic() + a.duration
-    world_up.wait(max(0.0, t_end - time.monotonic()))
+    wait = t_end - time.monotonic() if a.world_wait is None else a.world_wait
+    world_up.wait(max(0.0, wait))
     v = a.victim
     # session.put, not a declared publisher: a publisher sends nothing until the router tells
     # it of a matching subscriber, which it does not for keys we may not put on
@@ -134,16 +146,22 @@ def main() -> int:
                 ),
                 session.declare_subscriber(f"{root}/state", count("state"), allowed_origin=remote),
                 session.declare_subscriber(
+                    beacon_key, count("victim_beacons"), allowed_origin=remote
+                ),
+                session.declare_subscriber(
                     f"{root}/command/*", count("commands"), allowed_origin=remote
                 ),
             ]
-            # 5. claim the id of a live agent
-            nonce = uuid.uuid4().hex
-            payload = pack({"type": "join", "id": a.claim, "r": None, "nonce": nonce})
-            for reply in session.get(f"{root}/join", payload=payload, timeout=2.0):
-                if reply.ok is not None:
-                    msg = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-                    result["join_replies"].append(msg)
+            # 5. claim the id of a live agent, 6. squat a free one (docs/protocol.md 5)
+            for want, into in ((a.claim, "join_replies"), (a.squat, "squat_replies")):
+                if want is None:
+                    continue
+                nonce = uuid.uuid4().hex
+                payload = pack({"type": "join", "id": want, "r": None, "nonce": nonce})
+                for reply in session.get(f"{root}/join/{want}", payload=payload, timeout=2.0):
+                    if reply.ok is not None:
+                        msg = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                        result[into].append(msg)
             keep.append(session.liveliness().declare_token(f"{root}/presence/agent/{a.claim}"))
             print("hostile: eavesdropping and claiming", flush=True)
         result["rounds"] += 1

@@ -257,16 +257,19 @@ class Fuzzer:
         self.sent["world"] += 1
         return key, data
 
-    def join(self) -> bytes:
+    def join(self) -> tuple[str, bytes]:
+        """A join query on ``join/<i>`` (or ``join/auto``), its payload mangled: refused when
+        it does not decode or its id is not the key's."""
         i = self.pick([None, 0, 1, self.n + 1, 9999, 10_000])
         base = msgpack.unpackb(m.join(i, self.pick([None, 20.0, -1.0]), "fz" + str(i)))
         data = self.payload(base)
         try:
-            m.decode_join(data)
+            if m.decode_join(data).get("id") != i:
+                raise m.ProtocolError("id is not the key's")
         except m.ProtocolError:
             self.expect["world"] += 1
         self.sent["world"] += 1
-        return data
+        return self.keys.join(i), data
 
     def beacon(self, victim: int) -> bytes | None:
         base = msgpack.unpackb(m.beacon(0, victim, [0.0, 0.0], [0.0, 0.0], False, [], [], []))
@@ -429,9 +432,9 @@ def test_ten_thousand_hostile_messages_during_a_run(procs: Procs, router: str) -
                     key, data = fuzz.command()
                     session.put(key, data, congestion_control=block)
                 elif r < 0.5:
+                    key, data = fuzz.join()
                     session.get(
-                        fuzz.keys.join, on_reply, payload=fuzz.join(), timeout=2.0,
-                        congestion_control=block,
+                        key, on_reply, payload=data, timeout=2.0, congestion_control=block
                     )  # fmt: skip
                 elif r < 0.75:
                     data = fuzz.beacon(1)

@@ -66,6 +66,28 @@ def test_lockstep_equals_in_process_bit_for_bit(procs: Procs, router: str) -> No
     assert np.array_equal(got["pins"], ref.pins)
 
 
+def test_lockstep_of_100_processes_loses_nothing_and_equals_in_process(tmp_path: Path) -> None:
+    """n = 100 (the suite's budget; tools/bench.py measures 300 and 1,000): every beacon and
+    command arrives (no missed step, docs/protocol.md 1: QoS), so the run is bit for bit."""
+    n, steps = 100, 60
+    trace = tmp_path / "n100.npz"
+    scen = ("--n", str(n), "--steps", str(steps), "--spread", "60")
+    flags = (*scen, "--no-record", "--quiet", "--run-id", "n100")
+    out = run_spawn(tmp_path, *flags, "--trace", str(trace), timeout=240)
+    assert out.returncode == 0, out.stdout + out.stderr
+    pairs = [re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in out.stdout.splitlines()]
+    table = {p[0]: p[1] for p in pairs if len(p) == 2}
+    assert table["missed steps"] == "0", out.stdout
+    got = np.load(trace)
+    cfg = scenario.resolve(
+        scenario.override(scenario.load("heterogeneous"), {"steps": steps, "n": n, "spread": 60.0})
+    )
+    ref = run(cfg)
+    assert got["x"].shape == ref.x.shape == (steps + 1, n, 2)
+    assert np.array_equal(got["x"], ref.x) and np.array_equal(got["v"], ref.v)
+    assert np.array_equal(got["pins"], ref.pins)
+
+
 def test_kill_9_of_one_agent_leaves_the_others_flocking(procs: Procs, router: str) -> None:
     steps = 1500
     watch = Watch(router, "kill9")
@@ -355,7 +377,7 @@ def test_the_join_reply_carries_each_ids_parameters(procs: Procs, router: str) -
     with zenoh.open(make_config("client", connect=[router])) as session:
 
         def ask(want: int | None, nonce: str, r: float | None = None) -> dict:
-            for reply in session.get(keys.join, payload=m.join(want, r, nonce), timeout=5.0):
+            for reply in session.get(keys.join(want), payload=m.join(want, r, nonce), timeout=5.0):
                 if reply.ok is not None:
                     msg = m.decode_join_reply(reply.ok.payload.to_bytes())
                     if msg["nonce"] == nonce:

@@ -2,7 +2,8 @@
 
 A hostile process (tests/hostile.py: only zenoh and msgpack) with its own valid credentials
 tries to forge beacons and commands for agent 3, to eavesdrop on beacons, telemetry and the
-world's state, and to claim agent 3's id, while a 7-agent run goes on; others try to connect
+world's state, to claim agent 3's id and to squat id 8 (free, with its own user), while a
+7-agent run goes on; others try to connect
 without credentials or with a wrong password.  Everything is refused by the router: the run
 is the in-process run bit for bit, the world rejects nothing (nothing forged reaches it), the
 hostile receives nothing, and the router logs every refusal.  A control run shows the same
@@ -98,7 +99,8 @@ def flock(procs: Procs, endpoint: str, run_id: str, sec: security.Secure | None)
 def hostile(procs: Procs, name: str, endpoint: str, run_id: str, config: Path | None, *extra: str):
     out = procs.tmp / f"{name}.json"
     args = [str(ROOT / "tests" / "hostile.py"), "--connect", endpoint, "--run-id", run_id, *extra]
-    args += ["--steps", str(STEPS), "--victim", "3", "--claim", "3", "--out", str(out)]
+    args += ["--steps", str(STEPS), "--victim", "3", "--claim", "3", "--squat", "8"]
+    args += ["--out", str(out)]
     if config is not None:
         args += ["--zenoh-config", str(config)]
     return procs.start(name, args), out
@@ -116,10 +118,19 @@ def wrong_password(sec: security.Secure, path: Path) -> Path:
     return path
 
 
+def other_session(sec: security.Secure, user: str, path: Path) -> Path:
+    """``user``'s credentials in a config of another Zenoh id (a second session of it)."""
+    conf = json.loads(sec.config(user).read_text())
+    del conf["id"]
+    path.write_text(json.dumps(conf))
+    return path
+
+
 def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
     run_id = "sec"
-    # credentials for ids 0..7: the run has agents 0..6, the hostile holds agent-7's
-    sec = security.init(procs.tmp / "secure", run_id, N + 1)
+    # credentials for ids 0..8: the run has agents 0..6, the hostile holds agent-7's, and
+    # agent-8's owner has not joined yet (the hostile tries to squat id 8)
+    sec = security.init(procs.tmp / "secure", run_id, N + 2)
     endpoint, router = start_router(procs, "--secure", str(sec.dir))
     watch = SecureWatch(endpoint, run_id, sec.config(security.SPAWN))
     try:
@@ -130,10 +141,20 @@ def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
         wrong, wrong_out = hostile(
             procs, "wrong-password", endpoint, run_id, wrong_password(sec, procs.tmp / "w.json5")
         )
+        # agent 3's own credentials, twice more while agent 3 is connected: with its
+        # session's id (the router refuses a second session of a live id), and with another
+        # id (the session opens, but the ACL's subject is username *and* id: no policy)
+        twin, twin_out = hostile(procs, "twin", endpoint, run_id, sec.config("agent-3"))
+        clone_conf = other_session(sec, "agent-3", procs.tmp / "clone.json5")
+        # (it may not see the world's token either: it attacks after 2 s, listens for 8)
+        clone_flags = ("--world-wait", "2", "--duration", "8", "--rounds", "1")
+        clone, clone_out = hostile(procs, "clone", endpoint, run_id, clone_conf, *clone_flags)
         assert anon.wait(30) == 3, anon.text()
         assert wrong.wait(30) == 3, wrong.text()
+        assert twin.wait(30) == 3, twin.text()
         assert w.wait(180) == 0, w.text()[-3000:]
         assert bad.wait(30) == 0, bad.text()[-3000:]
+        assert clone.wait(30) == 0, clone.text()[-3000:]
         for a in agents.values():
             assert a.wait(10) == 0, a.text()[-2000:]
         end = watch.end
@@ -149,17 +170,22 @@ def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
     assert "rejected" not in agents[3].text()
     # nothing it asked for arrived: no beacon, telemetry, state or command of anyone
     assert got["received"] == {}, got["received"]
-    # its claim of id 3 was refused by the world (which cannot tell who asks) ...
-    assert [r["ok"] for r in got["join_replies"]] == [False]
-    assert "id 3 is already taken" in got["join_replies"][0]["reason"]
-    assert "refused a join: id 3 is already taken" in w.text()
-    # ... and its presence token for id 3 was refused by the router (log below): the world
+    # its queries for id 3 (live) and id 8 (free) never reached the world: the router
+    # refused them (join/<id> is agent <id>'s key only, log below), so nothing was squatted
+    assert got["join_replies"] == [] and got["squat_replies"] == [], got
+    assert "refused a join" not in w.text()
+    # ... as was its presence token for id 3 (log below): the world
     # saw each agent join once, at step 0, and nobody leave before the end
     assert end["stats"]["joined"] == [[i, 0] for i in range(N)]
     assert end["stats"]["left"] == [] and end["stats"]["dropped"] == []
-    # no credentials, or a wrong password: no session at all
-    for out in (anon_out, wrong_out):
+    # no credentials, or a wrong password, or agent 3's session again: no session at all
+    for out in (anon_out, wrong_out, twin_out):
         assert json.loads(out.read_text())["opened"] is False
+    # agent 3's credentials with another id: nothing of agent 3's (its beacons) arrives,
+    # and nothing it put as agent 3 (commands on command/3) changed the run (checked above)
+    cloned = json.loads(clone_out.read_text())
+    assert cloned["opened"] and cloned["rounds"] >= 1, cloned
+    assert cloned["received"] == {} and cloned["join_replies"] == [], cloned
     # every attempt is in the router's log, by user, message and key
     log = router.text()
     root = f"flock/{run_id}"
@@ -170,6 +196,8 @@ def test_hostile_process_is_blocked_and_the_run_goes_on(procs: Procs) -> None:
         f"denied: {HOSTILE} may not declare subscriber on {root}/telemetry/*",
         f"denied: {HOSTILE} may not declare subscriber on {root}/state",
         f"denied: {HOSTILE} may not declare liveliness token on {root}/presence/agent/3",
+        f"denied: {HOSTILE} may not query on {root}/join/3",
+        f"denied: {HOSTILE} may not query on {root}/join/8",
         "refused a connection: authentication failed (Expected extension",
         "refused a connection: authentication failed (Invalid password",
     ):
@@ -194,6 +222,11 @@ def test_the_same_attack_changes_a_run_without_secure_mode(procs: Procs) -> None
         watch.close()
     got = json.loads(bad_out.read_text())
     assert got["received"].get("beacons", 0) > 0 and got["received"].get("telemetry", 0) > 0
+    assert got["received"].get("victim_beacons", 0) > 0
+    # without the ACL the world cannot tell who asks: a live id is refused, a free one taken
+    assert [r["ok"] for r in got["join_replies"]] == [False]
+    assert "id 3 is already taken" in got["join_replies"][0]["reason"]
+    assert [(r["ok"], r["id"]) for r in got["squat_replies"]] == [(True, 8)]
     assert not np.array_equal(np.load(trace)["x"], reference(), equal_nan=True)
 
 

@@ -8,7 +8,8 @@ are what Zenoh and n + 2 processes cost on this machine before any of the projec
 ``tools/bench.py`` prints them beside the lockstep figures ("where the time goes").
 
 Same transport settings as the run (``protocol.transport.make_config``, a router on loopback,
-agents with ``lean_runtime``); echo processes are forked, and every child dies with the driver.
+agents with ``lean_runtime``, the lockstep's QoS ``protocol.transport.QOS`` for beacons and
+commands: nothing is dropped); echo processes are forked, and every child dies with the driver.
 
     python tools/floor.py --n 30 --rounds 1000
 """
@@ -28,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import zenoh  # noqa: E402  (imported once, then forked, as spawn does)
 
 from protocol import messages as m  # noqa: E402
-from protocol.transport import lean_runtime, make_config  # noqa: E402
+from protocol.transport import lean_runtime, make_config, publisher  # noqa: E402
 from tools.spawn import die_with_parent, free_port, wait_port  # noqa: E402
 
 KEY = "floor/{pid}/{kind}/{i}"
@@ -57,7 +58,7 @@ def _echo(endpoint: str, root: int, i: int) -> None:
     lean_runtime()
     answer = m.command(0, i, [0.1, -0.2])
     with zenoh.open(make_config("client", connect=[endpoint])) as s:
-        pub = s.declare_publisher(KEY.format(pid=root, kind="c", i=i))
+        pub = publisher(s, KEY.format(pid=root, kind="c", i=i), "command")
         s.declare_subscriber(KEY.format(pid=root, kind="b", i=i), lambda sample: pub.put(answer))
         signal.pause()
 
@@ -89,7 +90,7 @@ def measure(n: int, rounds: int, timeout: float = 60.0) -> float:
 
         with zenoh.open(make_config("client", connect=[endpoint])) as s:
             s.declare_subscriber(KEY.format(pid=root, kind="c", i="*"), on_answer)
-            pubs = [s.declare_publisher(KEY.format(pid=root, kind="b", i=i)) for i in range(n)]
+            pubs = [publisher(s, KEY.format(pid=root, kind="b", i=i), "beacon") for i in range(n)]
 
             def one_round(wait: float) -> bool:
                 with lock:

@@ -62,6 +62,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
     p.add_argument("--export", metavar="NPZ", help="--in-process: write the run's arrays here")
+    p.add_argument("--trace", metavar="NPZ", help="the world writes t, x, v, pins of every step")
     p.add_argument(
         "--no-agents",
         action="store_true",
@@ -348,6 +349,8 @@ class Spawner:
         wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
         if args.realtime:
             wflags.append("--realtime")
+        if args.trace:
+            wflags += ["--trace", str(Path(args.trace).resolve())]
         if not args.no_record:
             wflags.append("--wait-recorder")
         self._python("world", "world", [*common, *wflags, *self.creds("world")])

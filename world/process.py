@@ -23,6 +23,8 @@ from protocol.transport import (
     Stopper,
     add_transport_args,
     process_main,
+    publisher,
+    qos,
     serve,
 )
 from runconfig import cli, draws
@@ -122,13 +124,22 @@ class WorldProcess:
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
     def on_join(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        tail = key.rsplit("/", 1)[-1]
+        key_id = Keys.last_id(key)
+        if key_id is None and tail != "auto":  # a wildcard or junk: no key to reply on
+            self.rejects.reject("join", f"not a join key: {key}")
+            return
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             msg = m.decode_join(payload)
+            if msg.get("id") != key_id:  # the key says who asks (the router's ACL checks it)
+                raise m.ProtocolError(f"id {msg.get('id')} does not match the key's {tail}")
         except m.ProtocolError as e:
             self.rejects.reject("join", str(e))
             nonce = m.nonce_of(payload)  # echoed when readable, so the asker learns why
-            query.reply(self.keys.join, m.join_reply(False, None, nonce, 0, f"bad join: {e}"))
+            reply = m.join_reply(False, None, nonce, 0, f"bad join: {e}")
+            query.reply(key, reply, **qos("join"))
             return
         nonce = msg["nonce"]
         with self.lock:
@@ -137,7 +148,8 @@ class WorldProcess:
             if ans.new:
                 self.log.info("agent %d joined (step %d)", ans.id, k)
         agent = self.agent_spec(ans.id, msg.get("r")) if ans.ok else None
-        query.reply(self.keys.join, m.join_reply(ans.ok, ans.id, nonce, k, ans.reason, agent))
+        reply = m.join_reply(ans.ok, ans.id, nonce, k, ans.reason, agent)
+        query.reply(key, reply, **qos("join"))
         if not ans.ok:
             self.log.warning("refused a join: %s", ans.reason)
 
@@ -269,17 +281,18 @@ class WorldProcess:
 
     def _run(self, session: zenoh.Session) -> int:
         keys, args = self.keys, self.args
-        self.state_pub = session.declare_publisher(keys.state)
-        self.progress_pub = session.declare_publisher(keys.progress)
+        self.state_pub = publisher(session, keys.state, "state")
+        self.progress_pub = publisher(session, keys.progress, "progress")
         self.progress_at = 0.0
-        self.life_pub = session.declare_publisher(keys.start)
-        self.end_pub = session.declare_publisher(keys.end)
+        self.life_pub = publisher(session, keys.start, "lifecycle")
+        self.end_pub = publisher(session, keys.end, "lifecycle")
+        self.beacon_kind = "beacon_realtime" if args.realtime else "beacon"
         self.beacon_pub: dict[int, zenoh.Publisher] = {}
         live = session.liveliness()
         self.session = session
         self._keep = [  # declarations live as long as these references
             session.declare_subscriber(keys.command_all, self.on_command),
-            session.declare_queryable(keys.join, self.on_join),
+            session.declare_queryable(keys.join_all, self.on_join),
             live.declare_subscriber(keys.agent_presence_all, self.on_presence, history=True),
             live.declare_subscriber(keys.recorder_presence, self.on_recorder, history=True),
             live.declare_token(keys.world_presence),
@@ -351,7 +364,7 @@ class WorldProcess:
                 x, v = draws.joiner_position(cfg, i, xs), (0.0,) * self.dim
                 self.log.info("agent %d enters at step %d", i, k)
             w.add(i, x, v, r)
-            self.beacon_pub[i] = self.session.declare_publisher(self.keys.beacon(i))
+            self.beacon_pub[i] = publisher(self.session, self.keys.beacon(i), self.beacon_kind)
             self.stats["joined"].append([i, k])
 
     def loop(self) -> str:
@@ -555,7 +568,8 @@ class WorldProcess:
             for i in left:
                 pub = self.beacon_pub.get(i)
                 if pub is None:
-                    pub = self.beacon_pub[i] = self.session.declare_publisher(self.keys.beacon(i))
+                    pub = publisher(self.session, self.keys.beacon(i), self.beacon_kind)
+                    self.beacon_pub[i] = pub
                 pub.put(m.end_beacon(max(k, 0), i, reason))
             self.gone.wait(0.25)
 

@@ -38,9 +38,9 @@ def grants(keys: Keys, user: str) -> list[_Grant]:
 
 
 def _widen(key: str) -> str:
-    """``a/b/3`` -> ``a/b/*``: the key with a trailing id made a wildcard."""
+    """``a/b/3`` -> ``a/b/*``: the key with a trailing id (or ``auto``) made a wildcard."""
     head, _, tail = key.rpartition("/")
-    return f"{head}/*" if tail.isdigit() else key
+    return f"{head}/*" if tail.isdigit() or tail == "auto" else key
 
 
 def _grants(keys: Keys, user: str) -> list[_Grant]:
@@ -51,8 +51,8 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
         return [
             _Grant(["put"], [beacon_all, k.state, k.progress, k.lifecycle_all], ing),
             _Grant(["declare_subscriber"], [k.command_all], ing),
-            _Grant(["declare_queryable"], [k.join], ing),
-            _Grant(["reply"], [k.join], ing),
+            _Grant(["declare_queryable"], [k.join_all], ing),
+            _Grant(["reply"], [k.join_all], ing),
             _Grant(["liveliness_token"], [k.world_presence], ing),
             _Grant(
                 ["declare_liveliness_subscriber", "liveliness_query"],
@@ -60,11 +60,11 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
                 ing,
             ),
             _Grant(["put"], [k.command_all], egr),
-            _Grant(["query"], [k.join], egr),
+            _Grant(["query"], [k.join_all], egr),
             _Grant(["liveliness_token"], [k.agent_presence_all, k.recorder_presence], egr),
         ]
     if user == RECORDER:
-        subs = [k.state, k.telemetry_all, k.lifecycle_all, beacon_all, k.command_all]
+        subs = [k.state, k.telemetry_all, k.lifecycle_all]
         return [
             _Grant(["put"], [k.summary], ing),
             _Grant(["declare_subscriber"], subs, ing),
@@ -76,33 +76,40 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
     if user == SPAWN:
         subs = [k.progress, k.lifecycle_all, k.summary]
         return [_Grant(["declare_subscriber"], subs, ing), _Grant(["put"], subs, egr)]
-    if user == AUTO_AGENT:
-        return _agent_grants(keys, "*")
+    if user == AUTO_AGENT:  # any agent key, but it may only ask for the lowest free id
+        return _agent_grants(keys, "*", keys.join_auto)
     if user.startswith("agent-") and user[6:].isdigit():
-        return _agent_grants(keys, user[6:])
+        return _agent_grants(keys, user[6:], keys.join(int(user[6:])))
     raise ValueError(f"unknown user {user!r}")
 
 
-def _agent_grants(k: Keys, i: str) -> list[_Grant]:
+def _agent_grants(k: Keys, i: str, join: str) -> list[_Grant]:
     root = k.root
     ing, egr = "ingress", "egress"
     return [
         _Grant(["put"], [f"{root}/command/{i}", f"{root}/telemetry/{i}"], ing),
         _Grant(["declare_subscriber"], [f"{root}/beacon/{i}"], ing),
         _Grant(["liveliness_token"], [f"{root}/presence/agent/{i}"], ing),
-        _Grant(["query"], [k.join], ing),
+        _Grant(["query"], [join], ing),
         _Grant(["declare_liveliness_subscriber", "liveliness_query"], [k.world_presence], ing),
         _Grant(["put"], [f"{root}/beacon/{i}"], egr),
-        _Grant(["reply"], [k.join], egr),
+        _Grant(["reply"], [join], egr),
         _Grant(["liveliness_token"], [k.world_presence], egr),
     ]
 
 
-def acl(run_id: str, n: int, auto_agents: bool = False, by_cert: bool = False) -> dict[str, Any]:
+def acl(
+    run_id: str,
+    n: int,
+    auto_agents: bool = False,
+    by_cert: bool = False,
+    zids: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """The router's ``access_control`` section for a run: default deny, one policy per user.
 
     Subjects match by username; with ``by_cert`` by the TLS certificate's common name (which
-    :func:`make_certs` sets to the user name) instead.
+    :func:`make_certs` sets to the user name) instead; and, for a user in ``zids``, also by
+    that Zenoh id (both must match: a second session of the same user gets nothing).
     """
     keys = Keys(run_id)
     rules, subjects, policies = [], [], []
@@ -120,7 +127,9 @@ def acl(run_id: str, n: int, auto_agents: bool = False, by_cert: bool = False) -
                 }
             )
             ids.append(rid)
-        match = {"cert_common_names": [user]} if by_cert else {"usernames": [user]}
+        match: dict[str, Any] = {"cert_common_names": [user]} if by_cert else {"usernames": [user]}
+        if zids and user in zids:
+            match["zids"] = [zids[user]]
         subjects.append({"id": user, **match})
         policies.append({"id": user, "rules": ids, "subjects": [user]})
     return {

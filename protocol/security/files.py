@@ -10,7 +10,16 @@ from typing import Any
 
 from protocol.security.acl import acl
 from protocol.security.certs import have_cryptography, make_certs
-from protocol.security.names import ACL_FILE, CA_CERT, ROUTER_CN, ROUTER_FILE, USERS_FILE, users_of
+from protocol.security.names import (
+    ACL_FILE,
+    CA_CERT,
+    ROUTER_CN,
+    ROUTER_FILE,
+    USERS_FILE,
+    pinned,
+    session_zid,
+    users_of,
+)
 
 
 def client_settings(user: str, password: str, certs: Path | None = None) -> dict[str, Any]:
@@ -19,6 +28,8 @@ def client_settings(user: str, password: str, certs: Path | None = None) -> dict
         "transport/auth/usrpwd/user": user,
         "transport/auth/usrpwd/password": password,
     }
+    if pinned(user):
+        out["id"] = session_zid(user, password)  # the ACL allows this session only
     if certs is not None:
         out.update(
             {
@@ -143,7 +154,8 @@ def init(
         if not have_cryptography():
             raise SystemExit("--tls needs the cryptography package: pip install cryptography")
         certs = make_certs(out / "certs", [ROUTER_CN, *users], router_hosts=router_hosts)
-    acl_conf = acl(run_id, n, auto_agents, by_cert=acl_by_cert)
+    zids = {u: session_zid(u, pw[u]) for u in users if pinned(u)}
+    acl_conf = acl(run_id, n, auto_agents, by_cert=acl_by_cert, zids=zids)
     (out / ACL_FILE).write_text(json.dumps({"access_control": acl_conf}, indent=1) + "\n")
     router = router_settings(out / USERS_FILE, acl_conf, certs)
     if listen:

@@ -2,10 +2,29 @@
 
 from __future__ import annotations
 
+import hashlib
+
 WORLD, RECORDER, SPAWN, AUTO_AGENT = "world", "recorder", "spawn", "agent"
 ROUTER_CN = "router"
 USERS_FILE, ACL_FILE, ROUTER_FILE = "users.txt", "acl.json5", "router.json5"
 CA_CERT, CA_KEY = "ca.pem", "ca-key.pem"
+
+
+def session_zid(user: str, password: str) -> str:
+    """The Zenoh id (``id`` in a client's config) of the one session ``user`` may have.
+
+    Derived from the credentials, so a process given only ``--user`` and ``--password-file``
+    has it too.  The ACL matches a user's policy on username *and* this id: a second session
+    with the same credentials but another id matches no policy (refused everything), and one
+    with the same id is refused by the router while the first is connected.
+    """
+    digest = hashlib.sha256(f"flock-zid\0{user}\0{password}".encode()).hexdigest()
+    return "a" + digest[:31]  # 16 bytes, never a leading zero
+
+
+def pinned(user: str) -> bool:
+    """Users with one session each (not the shared ``agent`` user of ``--id auto``)."""
+    return user != AUTO_AGENT
 
 
 def agent_user(i: int) -> str:
