@@ -34,7 +34,7 @@ from protocol.transport import (
 )
 from recorder.rrd import RunRecorder
 from runconfig import cli, draws
-from world.metrics import METRIC_NAMES, Bounds, settled_time, step_metrics
+from world.metrics import Bounds, RunSummary, step_metrics
 from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
@@ -119,8 +119,8 @@ class RecorderProcess:
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
         self.next_k = 0
-        self.series: list[tuple[float, ...]] = []
-        self.t: list[float] = []
+        # the summary's figures, in constant memory (the steps themselves go to the file)
+        self.totals = RunSummary()
         self.counts = {"telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
         self.world_gone_at: float | None = None
@@ -281,8 +281,7 @@ class RecorderProcess:
         r, d_min, d_max = self.bounds(tuple(ids))
         s, dist = sense(x, r)
         met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
-        self.series.append(met)
-        self.t.append(float(st["t"]))
+        self.totals.add(float(st["t"]), met)
         if self.rec is not None:
             self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met)
 
@@ -355,7 +354,7 @@ class RecorderProcess:
         self.log.info(
             "wrote %d steps to %s (%s); %d refused, %d dropped (inbox full), %d states and "
             "%d telemetry missing",
-            len(self.series),
+            self.totals.steps,
             self.path,
             reason,
             self.rejects.count,
@@ -366,26 +365,22 @@ class RecorderProcess:
         return 0
 
     def summary(self, reason: str) -> dict[str, Any]:
-        arr = np.array(self.series) if self.series else np.zeros((0, len(METRIC_NAMES)))
-
-        def col(name: str) -> np.ndarray:
-            return arr[:, METRIC_NAMES.index(name)]
-
+        run = self.totals
         out: dict[str, Any] = {
             "reason": reason,
-            "steps": len(self.series) - 1,
+            "steps": run.steps - 1,
             "path": str(self.path) if self.rec is not None else None,
             "rejected": self.rejects.count,
             "dropped": self.dropped,
             "first_step": self.first_k,
             **self.counts,
         }
-        if len(self.series):
-            out["settled"] = settled_time(np.array(self.t), col("max_speed"), col("components"))
+        if run.steps:
+            out["settled"] = run.settled
             for name in ("edges", "components", "violations", "edge_mean", "sep_error"):
-                val = float(col(name)[-1])
+                val = run.metric(name)
                 out[name] = None if np.isnan(val) else val
-            out["violations_max"] = float(col("violations").max())
+            out["violations_max"] = run.violations_max
         return out
 
 

@@ -362,7 +362,7 @@ def test_the_recorder_skips_a_lost_state_instead_of_waiting_forever(tmp_path: Pa
         proc.came[k] -= rp.GRACE  # as if they came a while ago
     proc.write_ready()
     assert proc.next_k >= 20 - rp.LAG and proc.counts["steps_missing"] == 1
-    assert len(proc.t) == proc.next_k - 1  # every step but 3 written
+    assert proc.totals.steps == proc.next_k - 1  # every step but 3 written
     # and what is written is never buffered again: old states and telemetry are ignored
     proc.handle("state", state(1, [0, 1]))
     proc.handle("telemetry", {"step": 2, "id": 0, "nb": [], "d": [], "dhat": []})
@@ -379,5 +379,5 @@ def test_a_late_recorder_records_from_the_step_it_joins(tmp_path: Path) -> None:
         proc.handle("state", state(k, [0, 1]))
     assert sorted(proc.tel) == [501]  # before the first step recorded: forgotten
     proc.write_ready(final=True)
-    assert proc.first_k == 500 and proc.t[0] == 500 * TS and len(proc.t) == 10
+    assert proc.first_k == 500 and proc.totals.first_t == 500 * TS and proc.totals.steps == 10
     assert proc.summary("done")["first_step"] == 500

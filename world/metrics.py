@@ -143,3 +143,45 @@ def settled_time(t: np.ndarray, max_speed: np.ndarray, comps: np.ndarray) -> flo
     bad = np.flatnonzero(~ok)
     first = 0 if bad.size == 0 else int(bad[-1]) + 1
     return float(t[first])
+
+
+class RunSummary:
+    """What a run's summary needs of its metrics, kept in constant memory as steps come.
+
+    Equal to :func:`settled_time` over the whole series, the last step's metrics and the
+    maximum of ``violations``, without keeping one row per step (a long run would grow).
+    """
+
+    def __init__(self) -> None:
+        self.steps = 0  # rows seen
+        self.first_t: float | None = None  # t of the first row
+        self.last: tuple[float, ...] | None = None
+        self.violations_max = -math.inf
+        self._settled_from: float | None = None  # t of the first row of the current ok run
+        self._ok = False
+        self._speed = METRIC_NAMES.index("max_speed")
+        self._comps = METRIC_NAMES.index("components")
+        self._viol = METRIC_NAMES.index("violations")
+
+    def add(self, t: float, metrics: tuple[float, ...]) -> None:
+        """One step's metrics (``StepMetrics.as_tuple()``) at time t."""
+        ok = bool(metrics[self._speed] < SETTLE_SPEED and metrics[self._comps] == 1)
+        if ok and not self._ok:
+            self._settled_from = float(t)
+        self._ok = ok
+        v = float(metrics[self._viol])
+        if math.isnan(v) or v > self.violations_max:  # a NaN stays, as in np.max
+            self.violations_max = v
+        self.last = tuple(metrics)
+        if self.first_t is None:
+            self.first_t = float(t)
+        self.steps += 1
+
+    @property
+    def settled(self) -> float | None:
+        """:func:`settled_time` of every row added."""
+        return self._settled_from if self._ok else None
+
+    def metric(self, name: str) -> float:
+        """The last row's value of metric ``name`` (NaN before any row)."""
+        return math.nan if self.last is None else float(self.last[METRIC_NAMES.index(name)])

@@ -1,0 +1,97 @@
+"""Issue 15: long runs stay in constant memory.
+
+Every per-step structure of the recorder process (its inbox's assembly of steps, the
+summary's figures, :class:`recorder.rrd.RunRecorder`'s buffers) has the same size after 400
+steps as after 200: what must grow with time goes to the file.  ``tools/bench.py`` measures
+the processes' RSS over long runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.process import RecorderProcess
+from recorder.process import parse_args as recorder_args
+from recorder.rrd import RunRecorder
+from world.metrics import METRIC_NAMES, RunSummary, settled_time
+
+N = 4
+TS = 0.02
+
+
+def sizes(obj: Any) -> dict[str, int]:
+    """The length of every container attribute of ``obj`` (arrays: their size)."""
+    out = {}
+    for name, val in vars(obj).items():
+        if isinstance(val, list | dict | set | deque | tuple):
+            out[name] = len(val)
+        elif isinstance(val, np.ndarray):
+            out[name] = val.size
+    return out
+
+
+def feed(proc: RecorderProcess, k0: int, k1: int) -> None:
+    """Steps k0..k1-1 as the wire brings them: a state, then every agent's telemetry."""
+    ids = list(range(N))
+    for k in range(k0, k1):
+        xs = [[float(3 * i) + 0.01 * k, 0.0] for i in ids]
+        vel = [[0.01, 0.0] for _ in ids]
+        state = {"step": k, "t": k * TS, "ids": ids, "x": xs, "vel": vel, "pins": [k % N]}
+        proc.handle("state", {**state, "stats": {}})
+        for i in ids:
+            nb = [j for j in ids if j != i]
+            tel = {"step": k, "id": i, "nb": nb, "d": [10.0] * len(nb), "dhat": [9.0] * len(nb)}
+            proc.handle("telemetry", tel)
+        proc.write_ready()
+
+
+def test_no_structure_of_the_recorder_grows_with_the_steps(tmp_path: Path) -> None:
+    args = recorder_args(["--run-id", "mem", "--record-dir", str(tmp_path), "--n", str(N)])
+    proc = RecorderProcess(args, logging.getLogger("mem"))
+    # flushed every 100 steps, never by the clock: the checkpoints below see the same buffers
+    proc.rec = RunRecorder(
+        proc.config,
+        tmp_path / "mem.rrd",
+        run_id="mem",
+        flush_steps=100,
+        flush_seconds=1e9,
+        params=proc.params,
+    )
+    try:
+        feed(proc, 0, 200)
+        first = (sizes(proc), sizes(proc.rec))
+        feed(proc, 200, 400)
+        second = (sizes(proc), sizes(proc.rec))
+        assert proc.next_k == 400 and proc.rec.steps_logged == 400  # all were written
+        summary = proc.summary("done")
+    finally:
+        proc.rec.close()
+    assert first == second, {"after 200": first, "after 400": second}
+    assert summary["steps"] == 399 and summary["edges"] is not None
+
+
+def test_run_summary_equals_the_whole_series() -> None:
+    rng = np.random.default_rng(5)
+    for case in range(200):
+        k = int(rng.integers(1, 60))
+        rows = np.zeros((k, len(METRIC_NAMES)))
+        speed, comps = METRIC_NAMES.index("max_speed"), METRIC_NAMES.index("components")
+        viol = METRIC_NAMES.index("violations")
+        rows[:, speed] = rng.choice([0.01, 0.2], size=k, p=[0.8, 0.2])
+        rows[:, comps] = rng.choice([1, 2], size=k, p=[0.85, 0.15])
+        rows[:, viol] = rng.integers(0, 5, size=k)
+        t = np.arange(k) * TS
+        acc = RunSummary()
+        for row, tk in zip(rows, t, strict=True):
+            acc.add(float(tk), tuple(row))
+        assert acc.settled == settled_time(t, rows[:, speed], rows[:, comps]), case
+        assert acc.violations_max == rows[:, viol].max()
+        assert acc.last == tuple(rows[-1]) and acc.steps == k
+    empty = RunSummary()
+    assert empty.settled is None and math.isnan(empty.metric("edges"))
