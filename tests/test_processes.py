@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from protocol import messages as m
 from runconfig import scenario
 
 N = 7
+STOP_LIMIT = 2.5  # s: spawn's STOP_BUDGET (2 s) and slack for a loaded machine
 
 
 def world_args(run_id: str, endpoint: str, *extra: str) -> list[str]:
@@ -250,18 +252,23 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     try:
         log = tmp_path / f"stop{sig}.log"
         wait_for(
-            lambda: log.exists() and log.read_text().count("joined run") >= N,
+            lambda: log.exists()
+            and log.read_text().count("joined run") >= N
+            and "started (lockstep)" in log.read_text(),  # the recorder saw the start
             60,
-            "every agent to join",
+            "every agent to join and the run to start",
         )
         kids = descendants(spawn.pid)
         assert len(kids) >= N + 3  # router, world, recorder and the agents
+        t0 = time.monotonic()
         if sig == signal.SIGINT:
             os.killpg(spawn.pid, sig)  # as a terminal does: the whole foreground group
         else:
             spawn.send_signal(sig)
-        spawn.wait(5)
-        wait_for(lambda: not any(alive(p) for p in kids), 2.5, "every child to exit")
+        out, _ = spawn.communicate(timeout=10)
+        # the README's 2 s for every process, plus scheduling slack on a loaded machine
+        wait_for(lambda: not any(alive(p) for p in kids), STOP_LIMIT, "every child to exit")
+        took = time.monotonic() - t0
     finally:
         if spawn.poll() is None:
             os.killpg(spawn.pid, signal.SIGKILL)
@@ -269,6 +276,12 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
             os.kill(p, signal.SIGKILL)
         spawn.wait(5)
     assert spawn.returncode != 0
+    assert took <= STOP_LIMIT, took
+    # and it still says what was done: the steps, and where the recording is
+    text = out.decode(errors="replace")
+    assert "interrupted" in text and re.search(r"^steps\s+\d+", text, re.M), text
+    assert f"recording: {tmp_path / f'stop{sig}.rrd'}" in text, text
+    assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:

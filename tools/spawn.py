@@ -34,7 +34,15 @@ from runconfig import cli  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 
-STOP_GRACE = 1.5  # s: children get SIGTERM, then SIGKILL after this (all gone within 2 s)
+STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
+# Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
+# world and the recorder stop cleanly first (the world's end, the recorder's summary and a
+# complete file), then whatever is left is killed; the router goes last (it carries the end
+# and the summary)
+STOP_BUDGET = 2.0
+STOP_END = 0.8  # s after the signal: the world's lifecycle end has come by then ...
+STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
+STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
 PR_SET_PDEATHSIG = 1
 
 
@@ -214,6 +222,7 @@ class Spawner:
         self.keys = Keys(run_id)
         self.children: dict[str, subprocess.Popen | int] = {}
         self.stop = threading.Event()
+        self.stop_at: float | None = None  # when the signal came
         self.end: dict[str, Any] | None = None
         self.summary: dict[str, Any] | None = None
         self.state: dict[str, Any] | None = None
@@ -228,7 +237,14 @@ class Spawner:
             self.scen_flags = ["--scenario", args.scenario, *cli.flags(cli.overrides(args))]
 
     def _signal(self, signum: int, _frame: Any) -> None:
+        if self.stop_at is None:
+            self.stop_at = time.monotonic()
         self.stop.set()
+
+    def _until(self, after_signal: float) -> float:
+        """Seconds left until ``after_signal`` s after the stop signal (0 when past)."""
+        start = self.stop_at if self.stop_at is not None else time.monotonic()
+        return max(0.0, start + after_signal - time.monotonic())
 
     def run(self) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -240,7 +256,9 @@ class Spawner:
             self.shutdown()
             self.log.close()
 
-    def _python(self, name: str, module: str, extra: list[str]) -> None:
+    def _python(self, name: str, module: str, extra: list[str], own_group: bool = False) -> None:
+        """Start ``python -m module``; ``own_group``: out of the terminal's process group, so
+        a Ctrl-C does not reach it (the router: it must outlive the others' goodbyes)."""
         cmd = [sys.executable, "-m", module, *extra]
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         self.children[name] = subprocess.Popen(
@@ -251,6 +269,7 @@ class Spawner:
             env=env,
             preexec_fn=die_with_parent,
             cwd=os.getcwd(),
+            process_group=0 if own_group else None,
         )
 
     def _fork_agent(self, i: int, common: list[str]) -> None:
@@ -318,6 +337,8 @@ class Spawner:
             ]
             code = self.supervise()
         if self.end is None:
+            if self.stop.is_set():
+                self._report_interrupted()
             return code or 1
         self._report()
         return code
@@ -327,7 +348,8 @@ class Spawner:
         router_flags = self._init_secure() if self.args.secure else transport
         scheme = self.secure.scheme if self.secure else "tcp"
         endpoint = f"{scheme}/127.0.0.1:{free_port()}"
-        self._python("router", "protocol.router", ["--listen", endpoint, *router_flags])
+        flags = ["--listen", endpoint, *router_flags]
+        self._python("router", "protocol.router", flags, own_group=True)
         if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
             print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
             tail(self.log_path)
@@ -368,8 +390,20 @@ class Spawner:
         else:
             s["violations"] = None
         print(table(s))
+        self._print_path()
+
+    def _print_path(self) -> None:
         if self.summary is not None and self.summary.get("path"):
             print(f"recording: {self.summary['path']}")
+        elif not self.args.no_record:  # no summary (yet): the file the recorder was given
+            rec = self.record_dir / f"{self.run_id}.rrd"
+            print(f"recording: {rec} (no summary from the recorder; see {self.log_path})")
+
+    def _report_interrupted(self) -> None:
+        """Interrupted before the world's end came: the steps seen, and the recording."""
+        seen = {"run": self.run_id, "scenario": self.config.name, "agents": self.config.n}
+        print(table({**seen, "steps": (self.state or {}).get("step"), "violations": None}))
+        self._print_path()
 
     # -- supervision ---------------------------------------------------------------------
     def on_progress(self, sample: Any) -> None:
@@ -418,7 +452,13 @@ class Spawner:
         bar.close()
         if self.stop.is_set():
             print("spawn: interrupted, stopping every process", file=sys.stderr)
-            self.got_end.wait(1.0)
+            # a terminal's Ctrl-C reaches every child; a SIGTERM to spawn only reaches spawn
+            for name in self.children:
+                if name != "router" and self.alive(name):
+                    self._kill(name, signal.SIGTERM)
+            self.got_end.wait(self._until(STOP_END))
+            if not self.args.no_record:
+                self.got_summary.wait(self._until(STOP_SUMMARY))
             return 130
         if not self.args.no_record:
             deadline = time.monotonic() + 30.0
@@ -439,6 +479,13 @@ class Spawner:
         order = [n for n in order if n in self.children] + (
             ["router"] if "router" in self.children else []
         )
+        if self.stop.is_set():  # stopping: the children first (in STOP_CHILDREN), the router last
+            deadline = time.monotonic() + self._until(STOP_CHILDREN)
+            while time.monotonic() < deadline and any(self.alive(n) for n in order[:-1]):
+                time.sleep(0.02)
+            for name in order[:-1]:
+                if self.alive(name):
+                    self._kill(name, signal.SIGKILL)
         # agents and world exit by themselves at the end of the run: give them a moment
         deadline = time.monotonic() + (0.0 if self.stop.is_set() else 1.0)
         while time.monotonic() < deadline and any(self.alive(n) for n in order[:-1]):
@@ -446,7 +493,8 @@ class Spawner:
         for name in order:
             if self.alive(name):
                 self._kill(name, signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE
+        grace = self._until(STOP_BUDGET - 0.1) if self.stop.is_set() else STOP_GRACE
+        deadline = time.monotonic() + grace
         while time.monotonic() < deadline and any(self.alive(n) for n in order):
             time.sleep(0.02)
         for name in order:

@@ -112,6 +112,7 @@ class WorldProcess:
         self.expect: set[int] = set()
         self.cmds: dict[int, list[float]] = {}
         self.all_in = threading.Event()
+        self.stop.also(self.all_in)  # a stop ends the wait for a step's commands at once
         self.latest: dict[int, tuple[int, list[float], float]] = {}  # realtime
         self.stats: dict[str, Any] = {
             "missed": 0,
@@ -456,8 +457,10 @@ class WorldProcess:
         None when the router did not come back (or on stop).
         """
         while True:
-            if asked:
+            if asked and not self.stop.is_set():
                 self.all_in.wait(self.args.deadline)
+            if self.stop.is_set():
+                return None  # interrupted: nobody missed this step
             with self.lock:
                 cmds = dict(self.cmds)
                 missing = self.expect - cmds.keys()
@@ -558,8 +561,9 @@ class WorldProcess:
         )
 
     def say_goodbye(self, k: int, reason: str) -> None:
-        """Tell every agent the run is over, until their presence tokens are gone (<= 2 s)."""
-        deadline = time.monotonic() + 2.0
+        """Tell every agent the run is over, until their presence tokens are gone (<= 2 s;
+        0.5 s when stopped by a signal: spawn stops everything within 2 s of a Ctrl-C)."""
+        deadline = time.monotonic() + (0.5 if self.stop.is_set() else 2.0)
         while time.monotonic() < deadline:
             with self.lock:
                 left = sorted(self.members.present)
