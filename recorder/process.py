@@ -29,11 +29,12 @@ from protocol.transport import (
     add_transport_args,
     lean_runtime,
     process_main,
+    qos,
     serve,
 )
 from recorder.rrd import RunRecorder
 from runconfig import cli, draws
-from world.metrics import METRIC_NAMES, Bounds, settled_time, step_metrics
+from world.metrics import Bounds, RunSummary, step_metrics
 from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
@@ -118,9 +119,9 @@ class RecorderProcess:
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
         self.next_k = 0
-        self.series: list[tuple[float, ...]] = []
-        self.t: list[float] = []
-        self.counts = {"beacons": 0, "commands": 0, "telemetry_missing": 0, "steps_missing": 0}
+        # the summary's figures, in constant memory (the steps themselves go to the file)
+        self.totals = RunSummary()
+        self.counts = {"telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
@@ -176,12 +177,6 @@ class RecorderProcess:
             self._queue("lifecycle", msg)
         except m.ProtocolError as e:
             self.rejects.reject(str(sample.key_expr), str(e))
-
-    def on_beacon(self, _sample: zenoh.Sample) -> None:
-        self.counts["beacons"] += 1
-
-    def on_command(self, _sample: zenoh.Sample) -> None:
-        self.counts["commands"] += 1
 
     def on_world(self, sample: zenoh.Sample) -> None:
         self.world_gone_at = None if sample.kind == zenoh.SampleKind.PUT else time.monotonic()
@@ -286,8 +281,7 @@ class RecorderProcess:
         r, d_min, d_max = self.bounds(tuple(ids))
         s, dist = sense(x, r)
         met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
-        self.series.append(met)
-        self.t.append(float(st["t"]))
+        self.totals.add(float(st["t"]), met)
         if self.rec is not None:
             self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met)
 
@@ -315,13 +309,12 @@ class RecorderProcess:
         keys = self.keys
         self._open_recording()
         live = session.liveliness()
-        root = keys.root
         self._keep = [
             session.declare_subscriber(keys.state, self.on_state),
             session.declare_subscriber(keys.telemetry_all, self.on_telemetry),
             session.declare_subscriber(keys.lifecycle_all, self.on_lifecycle),
-            session.declare_subscriber(f"{root}/beacon/*", self.on_beacon),
-            session.declare_subscriber(keys.command_all, self.on_command),
+            # not beacons nor commands: the lockstep's messages never wait for the recorder
+            # (they are never dropped, docs/protocol.md 1): a stalled recorder would stall them
             live.declare_subscriber(keys.world_presence, self.on_world, history=True),
         ]
         self._keep.append(live.declare_token(keys.recorder_presence))
@@ -357,11 +350,11 @@ class RecorderProcess:
         summary = self.summary(reason)
         if self.rec is not None:
             self.rec.close()
-        session.put(keys.summary, m.summary(summary))
+        session.put(keys.summary, m.summary(summary), **qos("summary"))
         self.log.info(
             "wrote %d steps to %s (%s); %d refused, %d dropped (inbox full), %d states and "
             "%d telemetry missing",
-            len(self.series),
+            self.totals.steps,
             self.path,
             reason,
             self.rejects.count,
@@ -372,26 +365,22 @@ class RecorderProcess:
         return 0
 
     def summary(self, reason: str) -> dict[str, Any]:
-        arr = np.array(self.series) if self.series else np.zeros((0, len(METRIC_NAMES)))
-
-        def col(name: str) -> np.ndarray:
-            return arr[:, METRIC_NAMES.index(name)]
-
+        run = self.totals
         out: dict[str, Any] = {
             "reason": reason,
-            "steps": len(self.series) - 1,
+            "steps": run.steps - 1,
             "path": str(self.path) if self.rec is not None else None,
             "rejected": self.rejects.count,
             "dropped": self.dropped,
             "first_step": self.first_k,
             **self.counts,
         }
-        if len(self.series):
-            out["settled"] = settled_time(np.array(self.t), col("max_speed"), col("components"))
+        if run.steps:
+            out["settled"] = run.settled
             for name in ("edges", "components", "violations", "edge_mean", "sep_error"):
-                val = float(col(name)[-1])
+                val = run.metric(name)
                 out[name] = None if np.isnan(val) else val
-            out["violations_max"] = float(col("violations").max())
+            out["violations_max"] = run.violations_max
         return out
 
 

@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from protocol import messages as m
 from runconfig import scenario
 
 N = 7
+STOP_LIMIT = 2.5  # s: spawn's STOP_BUDGET (2 s) and slack for a loaded machine
 
 
 def world_args(run_id: str, endpoint: str, *extra: str) -> list[str]:
@@ -63,6 +65,28 @@ def test_lockstep_equals_in_process_bit_for_bit(procs: Procs, router: str) -> No
     assert got["x"].shape == ref.x.shape == (steps + 1, N, 2)
     assert np.array_equal(got["x"], ref.x)
     assert np.array_equal(got["v"], ref.v)
+    assert np.array_equal(got["pins"], ref.pins)
+
+
+def test_lockstep_of_100_processes_loses_nothing_and_equals_in_process(tmp_path: Path) -> None:
+    """n = 100 (the suite's budget; tools/bench.py measures 300 and 1,000): every beacon and
+    command arrives (no missed step, docs/protocol.md 1: QoS), so the run is bit for bit."""
+    n, steps = 100, 60
+    trace = tmp_path / "n100.npz"
+    scen = ("--n", str(n), "--steps", str(steps), "--spread", "60")
+    flags = (*scen, "--no-record", "--quiet", "--run-id", "n100")
+    out = run_spawn(tmp_path, *flags, "--trace", str(trace), timeout=240)
+    assert out.returncode == 0, out.stdout + out.stderr
+    pairs = [re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in out.stdout.splitlines()]
+    table = {p[0]: p[1] for p in pairs if len(p) == 2}
+    assert table["missed steps"] == "0", out.stdout
+    got = np.load(trace)
+    cfg = scenario.resolve(
+        scenario.override(scenario.load("heterogeneous"), {"steps": steps, "n": n, "spread": 60.0})
+    )
+    ref = run(cfg)
+    assert got["x"].shape == ref.x.shape == (steps + 1, n, 2)
+    assert np.array_equal(got["x"], ref.x) and np.array_equal(got["v"], ref.v)
     assert np.array_equal(got["pins"], ref.pins)
 
 
@@ -228,18 +252,23 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     try:
         log = tmp_path / f"stop{sig}.log"
         wait_for(
-            lambda: log.exists() and log.read_text().count("joined run") >= N,
+            lambda: log.exists()
+            and log.read_text().count("joined run") >= N
+            and "started (lockstep)" in log.read_text(),  # the recorder saw the start
             60,
-            "every agent to join",
+            "every agent to join and the run to start",
         )
         kids = descendants(spawn.pid)
         assert len(kids) >= N + 3  # router, world, recorder and the agents
+        t0 = time.monotonic()
         if sig == signal.SIGINT:
             os.killpg(spawn.pid, sig)  # as a terminal does: the whole foreground group
         else:
             spawn.send_signal(sig)
-        spawn.wait(5)
-        wait_for(lambda: not any(alive(p) for p in kids), 2.5, "every child to exit")
+        out, _ = spawn.communicate(timeout=10)
+        # the README's 2 s for every process, plus scheduling slack on a loaded machine
+        wait_for(lambda: not any(alive(p) for p in kids), STOP_LIMIT, "every child to exit")
+        took = time.monotonic() - t0
     finally:
         if spawn.poll() is None:
             os.killpg(spawn.pid, signal.SIGKILL)
@@ -247,6 +276,12 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
             os.kill(p, signal.SIGKILL)
         spawn.wait(5)
     assert spawn.returncode != 0
+    assert took <= STOP_LIMIT, took
+    # and it still says what was done: the steps, and where the recording is
+    text = out.decode(errors="replace")
+    assert "interrupted" in text and re.search(r"^steps\s+\d+", text, re.M), text
+    assert f"recording: {tmp_path / f'stop{sig}.rrd'}" in text, text
+    assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
@@ -355,7 +390,7 @@ def test_the_join_reply_carries_each_ids_parameters(procs: Procs, router: str) -
     with zenoh.open(make_config("client", connect=[router])) as session:
 
         def ask(want: int | None, nonce: str, r: float | None = None) -> dict:
-            for reply in session.get(keys.join, payload=m.join(want, r, nonce), timeout=5.0):
+            for reply in session.get(keys.join(want), payload=m.join(want, r, nonce), timeout=5.0):
                 if reply.ok is not None:
                     msg = m.decode_join_reply(reply.ok.payload.to_bytes())
                     if msg["nonce"] == nonce:
