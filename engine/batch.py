@@ -215,6 +215,9 @@ class Batch:
             self._off_diagonal = ~np.eye(self.n, dtype=bool)
             self._all = physics.all_pairs(self.n, self.B)
         self._adversaries = self._adversary_rows()
+        cols = self.cols
+        self._moves = cols.honest & cols.negotiate  # rows whose d_ij negotiates
+        self._filters = self._moves | ~cols.honest  # rows whose dhat_ji is filtered
         self.x_r0 = self.cols.x_r[:: self.n] if self.n else np.zeros((self.B, self.dim))
 
     def _adversary_rows(self) -> list[tuple[int, object, int, int]]:
@@ -231,19 +234,14 @@ class Batch:
     def sense(self) -> Pairs:
         """Model steps 1-3 at step k: the sensed pairs and edges; pins when k % period == 0."""
         x, r, n = self.x, self.cols.r, self.n
-        if self.index == "dense" and self.B < BLOCK_MIN_FLOCKS:
-            i, j = self._all
-            rel, dist = physics.pair_geometry(x, i, j)
-            keep = dist < self.cols.at("r", i)
-            i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
-        elif self.index == "dense":  # every pair of each flock, at once
+        if self.index == "dense" and self.B >= BLOCK_MIN_FLOCKS:  # all flocks at once
             rel_all, self._dist_all = physics.block_geometry(x, n)
             keep = (self._dist_all < r.reshape(self.B, n, 1)) & self._off_diagonal
             f, a, b = np.nonzero(keep)
             i, j = f * n + a, f * n + b
             rel, dist = rel_all[keep], self._dist_all[keep]
         else:
-            i, j = physics.candidate_pairs(x, r, n)
+            i, j = self._all if self.index == "dense" else physics.candidate_pairs(x, r, n)
             rel, dist = physics.pair_geometry(x, i, j)
             keep = dist < self.cols.at("r", i)
             i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
@@ -291,11 +289,10 @@ class Batch:
     def command(self, pr: Pairs, slot: np.ndarray) -> np.ndarray:
         """Model step 6: u (N, dim), summed over the neighbours in id order, then navigation."""
         c, x, v = self.cols, self.x, self.v
-        nz = pr.dist != 0.0  # a neighbour at D = 0 adds nothing (docs/model.md)
-        i, j = pr.i[nz], pr.j[nz]
-        d = self.memory.state["d"][slot[nz]]
+        i, j, dist, rel, slot = _nonzero(pr.dist, pr.i, pr.j, pr.dist, pr.rel, slot)
+        d = self.memory.state["d"][slot]
         terms = law.interaction_terms(
-            d, pr.dist[nz], pr.rel[nz], v[j] - v[i],
+            d, dist, rel, v[j] - v[i],
             c.at("k_c", i), c.at("k_a", i), c.at("eps", i), c.at("sigma_r", i), c.at("h", i),
         )  # fmt: skip
         u = np.empty_like(v)
@@ -309,24 +306,26 @@ class Batch:
     def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
         """Model step 7 for the pairs with D != 0: the filter for honest agents negotiating
         and for adversaries; the bump-weighted d_ij update for honest agents negotiating."""
-        c = self.cols
-        honest_neg = c.honest & c.negotiate
-        rows = honest_neg | ~c.honest
-        sel = (pr.dist != 0.0) & rows[pr.i]
-        if not sel.any():
+        c, moves, filters = self.cols, self._moves, self._filters
+        i, sl, dist = _nonzero(pr.dist, pr.i, slot, pr.dist)
+        if not filters.all():
+            sel = filters[i]
+            i, sl, dist = i[sel], sl[sel], dist[sel]
+        if i.size == 0:
             return
-        i, sl, dist = pr.i[sel], slot[sel], pr.dist[sel]
         d_all, dh_all = self.memory.state["d"], self.memory.state["dhat"]
         dh = law.filtered(dh_all[sl], dist, c.at("a", i))
-        move = honest_neg[i]
-        if move.any():
-            im, dhm = i[move], dh[move]
+        im, dhm, slm = i, dh, sl
+        if not moves.all():
+            move = moves[i]
+            im, dhm, slm = i[move], dh[move], sl[move]
+        if im.size:
             use = c.at("bump", im)
             vb: np.ndarray | float = 1.0
             if use is not False:
                 bump = law.bump(dhm, c.at("d_min", im), c.at("d_max", im), c.at("p", im))
                 vb = bump if use is True else np.where(use, bump, 1.0)
-            d_all[sl[move]] = law.negotiated(d_all[sl[move]], dhm, c.at("g", im), vb)
+            d_all[slm] = law.negotiated(d_all[slm], dhm, c.at("g", im), vb)
         dh_all[sl] = dh
 
     # -- metrics (world.metrics.step_metrics, per flock) ------------------------------------
@@ -398,6 +397,15 @@ class Batch:
             self.k, self.k * self.world.ts, x, v, self.pins[lo : lo + n].copy(), s,
             pair_distances(x), d, dh, tuple(float(m) for m in mets[f]),
         )  # fmt: skip
+
+
+def _nonzero(dist: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
+    """``arrays`` at the pairs with D != 0 (docs/model.md, "D = 0": such a neighbour adds no
+    term and is not negotiated with); the arrays themselves when there is none, as usual."""
+    nz = dist != 0.0
+    if nz.all():
+        return list(arrays)
+    return [a[nz] for a in arrays]
 
 
 def check_batch(configs: Sequence[RunConfig]) -> None:
