@@ -2,7 +2,7 @@
 
 Every step's positions and velocities within 1e-9 of ``engine.runner.run``, pins identical,
 d and dhat within 1e-9 (NaN in the same places), integer metrics equal and the others within
-1e-9; over 500 steps (the homogeneous and 3D cases over 300, to keep the suite fast).
+1e-9, over 500 steps; the checks of other paths (k-d tree, u_max, trials) over 300.
 """
 
 from __future__ import annotations
@@ -78,21 +78,21 @@ def test_fixed_heterogeneous(seed: int) -> None:
 
 
 def test_homogeneous_seeds() -> None:
-    """Homogeneous (n = 30) seeds 0-4, one batch, 300 steps."""
-    cfgs = [config("homogeneous", s, 300) for s in range(5)]
+    """Homogeneous (n = 30) seeds 0-4, one batch, 500 steps."""
+    cfgs = [config("homogeneous", s) for s in range(5)]
     for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
         assert_same(got, runner.run(cfg))
 
 
 def test_three_dimensions() -> None:
-    check(config("heterogeneous", 1, 300, dim=3))
+    check(config("heterogeneous", 1, dim=3))
 
 
 @pytest.mark.parametrize("kind", sorted(KINDS))
 @pytest.mark.parametrize("negotiate", [True, False])
 @pytest.mark.parametrize("bump", [True, False])
 def test_adversary_kinds_and_switches(kind: str, negotiate: bool, bump: bool) -> None:
-    cfg = config("heterogeneous", 2, 300, negotiate=negotiate, bump=bump)
+    cfg = config("heterogeneous", 2, negotiate=negotiate, bump=bump)
     check(roles.assign(cfg, 2, kind))
 
 
