@@ -239,7 +239,8 @@ class Batch:
             keep = (self._dist_all < r.reshape(self.B, n, 1)) & self._off_diagonal
             f, a, b = np.nonzero(keep)
             i, j = f * n + a, f * n + b
-            rel, dist = rel_all[keep], self._dist_all[keep]
+            rel = np.stack([c[keep] for c in rel_all], axis=1)
+            dist = self._dist_all[keep]
         else:
             i, j = self._all if self.index == "dense" else physics.candidate_pairs(x, r, n)
             rel, dist = physics.pair_geometry(x, i, j)

@@ -227,13 +227,17 @@ def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarr
     return rel, norm(rel)
 
 
-def block_geometry(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rel, D) of every ordered pair within each block of n rows: rel[f, a, b] = x_a - x_b
-    (B, n, n, dim) and D (B, n, n) by :func:`protocol.geometry.norm` (the same bits as
-    :func:`pair_geometry`), by broadcasting instead of a gather per pair."""
+def block_geometry(x: np.ndarray, n: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """(rel, D) of every ordered pair within each block of n rows: rel[c][f, a, b] is
+    component c of x_a - x_b, one contiguous (B, n, n) array per component, and D (B, n, n)
+    the squares summed in component order and rooted, as :func:`protocol.geometry.norm` (the
+    same bits as :func:`pair_geometry`), by broadcasting instead of a gather per pair."""
     xb = x.reshape(-1, n, x.shape[1])
-    rel = xb[:, :, None, :] - xb[:, None, :, :]
-    return rel, norm(rel)
+    rel = [xb[:, :, None, c] - xb[:, None, :, c] for c in range(x.shape[1])]
+    q = rel[0] * rel[0]
+    for r in rel[1:]:
+        q = q + r * r
+    return rel, np.sqrt(q)
 
 
 def all_pairs(n: int, flocks: int) -> tuple[np.ndarray, np.ndarray]:
