@@ -91,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.in_process:
         return run_in_process(args, config, run_id)
+    if args.engine != "reference":
+        print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
+        return 2
     if args.tls:
         args.secure = True
     if args.secure and (args.connect or args.zenoh_config):
