@@ -237,20 +237,21 @@ class Batch:
         if self.index == "dense" and self.B >= BLOCK_MIN_FLOCKS:  # all flocks at once
             rel_all, self._dist_all = physics.block_geometry(x, n)
             keep = (self._dist_all < r.reshape(self.B, n, 1)) & self._off_diagonal
-            f, a, b = np.nonzero(keep)
-            i, j = f * n + a, f * n + b
-            rel = np.stack([c[keep] for c in rel_all], axis=1)
-            dist = self._dist_all[keep]
+            keys = np.flatnonzero(keep)  # (f n + a) n + b, ascending: sorted by (i, j)
+            i, j = keys // n, (keys // (n * n)) * n + keys % n
+            rel = np.stack([np.take(c, keys) for c in rel_all], axis=1)
+            dist = np.take(self._dist_all, keys)
         else:
             i, j = self._all if self.index == "dense" else physics.candidate_pairs(x, r, n)
             rel, dist = physics.pair_geometry(x, i, j)
-            keep = dist < self.cols.at("r", i)
-            i, j, rel, dist = i[keep], j[keep], rel[keep], dist[keep]
-        keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
+            keep = np.flatnonzero(dist < self.cols.at("r", i))
+            i, j, rel, dist = (np.take(a, keep, axis=0) for a in (i, j, rel, dist))
+            keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
         edge = physics.mutual(dist, self.cols.at("r", j))
-        self.deg = np.bincount(i[edge], minlength=self.N)
-        small = self.index == "dense"
-        self.labels = physics.pair_components(i[edge], j[edge], self.N, small)
+        e = np.flatnonzero(edge)
+        ie, je = np.take(i, e), np.take(j, e)
+        self.deg = np.bincount(ie, minlength=self.N)
+        self.labels = physics.pair_components(ie, je, self.N, self.index == "dense")
         if self.k % self.world.pin_period == 0:
             self.pins = physics.select_pins_rows(self.deg, self.labels)
         slot, found = self.memory.find(keys)
@@ -293,7 +294,7 @@ class Batch:
         i, j, dist, rel, slot = _nonzero(pr.dist, pr.i, pr.j, pr.dist, pr.rel, slot)
         d = self.memory.state["d"][slot]
         terms = law.interaction_terms(
-            d, dist, rel, v[j] - v[i],
+            d, dist, rel, np.take(v, j, axis=0) - np.take(v, i, axis=0),
             c.at("k_c", i), c.at("k_a", i), c.at("eps", i), c.at("sigma_r", i), c.at("h", i),
         )  # fmt: skip
         u = np.empty_like(v)
@@ -406,7 +407,8 @@ def _nonzero(dist: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
     nz = dist != 0.0
     if nz.all():
         return list(arrays)
-    return [a[nz] for a in arrays]
+    idx = np.flatnonzero(nz)
+    return [np.take(a, idx, axis=0) for a in arrays]
 
 
 def check_batch(configs: Sequence[RunConfig]) -> None:

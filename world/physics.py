@@ -223,7 +223,7 @@ DENSE_MAX_N = 40  # flocks up to this n test every pair; larger ones a k-d tree 
 def pair_geometry(x: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(x_i - x_j, D_ij) for the pairs (i, j): :func:`protocol.geometry.norm`, the same bits
     as :func:`sense` and the agent's own distance."""
-    rel = x[i] - x[j]
+    rel = np.take(x, i, axis=0) - np.take(x, j, axis=0)  # take: 3x a fancy index's speed
     return rel, norm(rel)
 
 
