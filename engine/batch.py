@@ -338,18 +338,21 @@ class Batch:
         B, n, mem, c = self.B, self.n, self.memory, self.cols
         fi = pr.i // n
         out = np.full((B, len(METRIC_NAMES)), math.nan)
-        e = pr.edge & (pr.i < pr.j)
-        ef, ed = fi[e], pr.dist[e]
+        e = np.flatnonzero(pr.edge & (pr.i < pr.j))
+        ef, ed = np.take(fi, e), np.take(pr.dist, e)
         ne = np.bincount(ef, minlength=B)
         esum = np.bincount(ef, weights=ed, minlength=B)
-        emin, emax = np.full(B, math.inf), np.full(B, -math.inf)
-        np.minimum.at(emin, ef, ed)
-        np.maximum.at(emax, ef, ed)
         has = ne > 0
-        slot, found = pr.slot, pr.found
-        err = np.abs(mem.state["dhat"][slot[found]] - mem.state["d"][slot[found]])
-        nerr = np.bincount(fi[found], minlength=B)
-        serr = np.bincount(fi[found], weights=err, minlength=B)
+        emin, emax = np.full(B, math.nan), np.full(B, math.nan)
+        if ed.size:  # the edges are sorted by flock: one segment each
+            starts = (np.cumsum(ne) - ne)[has]
+            emin[has] = np.minimum.reduceat(ed, starts)
+            emax[has] = np.maximum.reduceat(ed, starts)
+        seen = np.flatnonzero(pr.found)
+        slot, fs = np.take(pr.slot, seen), np.take(fi, seen)
+        err = np.abs(np.take(mem.state["dhat"], slot) - np.take(mem.state["d"], slot))
+        nerr = np.bincount(fs, minlength=B)
+        serr = np.bincount(fs, weights=err, minlength=B)
         rslot, rfound = mem.find(pr.j * n + (pr.i - fi * n))
         d_ji = np.full(rfound.size, math.nan)
         d_ji[rfound] = mem.state["d"][rslot[rfound]]
@@ -363,10 +366,10 @@ class Batch:
         with np.errstate(invalid="ignore", divide="ignore"):
             out[:, col("edge_mean")] = np.where(has, esum / ne, math.nan)
             out[:, col("sep_error")] = np.where(nerr > 0, serr / nerr, math.nan)
-        out[:, col("edge_min")] = np.where(has, emin, math.nan)
-        out[:, col("edge_max")] = np.where(has, emax, math.nan)
+        out[:, col("edge_min")] = emin
+        out[:, col("edge_max")] = emax
         out[:, col("pair_mean")] = self.pair_mean()
-        out[:, col("violations")] = np.bincount(fi[outside], minlength=B)
+        out[:, col("violations")] = np.bincount(np.take(fi, np.flatnonzero(outside)), minlength=B)
         out[:, col("max_speed")] = norm(self.v).reshape(B, n).max(axis=1)
         xs = self.x.reshape(B, n, self.dim).sum(axis=1)
         out[:, col("centroid_dist")] = norm(xs / n - self.x_r0)
