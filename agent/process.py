@@ -43,6 +43,7 @@ TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
 # the main thread wakes this often when nothing happens (the world's presence and a stop wake
 # it at once): each wake costs CPU in every agent process, so not every 0.1 s
 IDLE_WAKE = 1.0
+WORLD_WAIT = 2.0  # s between join attempts while the world's presence token is not seen
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -171,6 +172,8 @@ class AgentProcess:
         self.steps_done = 0
         self.end_reason = ""
         self.world_gone_at: float | None = None
+        self.world_seen = threading.Event()  # the world's presence token has been seen
+        self.stop.also(self.world_seen)
         self.lock = threading.Lock()
         self.base = (0, time.monotonic())  # (a step known real, when): bounds a beacon's step
         self.last_cmd: bytes | None = None  # the last command sent
@@ -261,6 +264,7 @@ class AgentProcess:
     def on_world_presence(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self.world_gone_at = None
+            self.world_seen.set()
         else:
             self.world_gone_at = time.monotonic()  # the main loop says why, and gives up
         self.wake.set()
@@ -304,7 +308,13 @@ class AgentProcess:
                 i = int(msg["id"])
                 self.check_agrees(i, spec)
                 return i, spec
-            self.stop.wait(0.2)  # back off between unanswered attempts
+            # back off between unanswered attempts; while the world's token has not shown,
+            # longer (its PUT wakes us): a thousand agents asking 5 times a second before the
+            # world is up slow its start on 2 cores
+            if self.world_seen.is_set():
+                self.stop.wait(0.2)
+            else:
+                self.world_seen.wait(WORLD_WAIT)
         raise SystemExit(0)
 
     def check_agrees(self, i: int, spec: Spec) -> None:

@@ -3,7 +3,9 @@
 
 Each benchmark is a function returning rows; add one to BENCHMARKS to get a new table section.
 ``--only NAME`` runs one benchmark, ``--quick`` runs fewer steps and repeats (a smoke test).
-``soak`` (30 agents, 10 minutes of realtime) runs only with ``--only soak``.
+``soak`` (30 agents, 10 minutes of realtime) runs only with ``--only soak``, ``memory`` (30
+agents, 30,000 lockstep steps, recorded: RSS of every process at 20 %, 50 % and 90 % of the
+run) only with ``--only memory``; ``--large`` adds n = 1,000 to the lockstep benchmark.
 """
 
 from __future__ import annotations
@@ -34,18 +36,21 @@ class Row:
     steps: int
     value: float  # steps per second
     target: float | None = None
+    at_most: bool = False  # the target is a ceiling (missed steps, growth), not a floor
 
     @property
     def mark(self) -> str:
         if self.target is None:
             return "-"
-        return "pass" if self.value >= self.target else "FAIL"
+        ok = self.value <= self.target if self.at_most else self.value >= self.target
+        return "pass" if ok else "FAIL"
 
 
 @dataclass(frozen=True)
 class Options:
     quick: bool = False
     repeats: int = 3
+    large: bool = False  # lockstep at n = 1,000 too
 
 
 def config_for(name: str, n: int, steps: int, seed: int = 0) -> RunConfig:
@@ -90,6 +95,13 @@ def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) 
 
     The world's own clock: from step 0 to the end, so process start-up is not counted.
     """
+    return spawn_run(config, record, extra)[0]
+
+
+def spawn_run(
+    config: RunConfig, record: bool, extra: list[str] | None = None
+) -> tuple[float, float]:
+    """(steps/s, missed agent-steps) of one multi-process run, from spawn's table."""
     import os
     import subprocess
     import tempfile
@@ -118,10 +130,14 @@ def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) 
         out = subprocess.run(cmd + (extra or []), capture_output=True, text=True, timeout=900)
     if out.returncode != 0:
         raise RuntimeError(f"spawn failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
+    vals = {}
     for line in out.stdout.splitlines():
-        if line.startswith("steps/s"):
-            return float(line.split()[-1])
-    raise RuntimeError(f"no steps/s in spawn's table:\n{out.stdout}")
+        parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
+        if len(parts) == 2:
+            vals[parts[0]] = parts[1]
+    if "steps/s" not in vals:
+        raise RuntimeError(f"no steps/s in spawn's table:\n{out.stdout}")
+    return float(vals["steps/s"]), float(vals.get("missed steps", "0"))
 
 
 def floor_rate(n: int, rounds: int) -> float:
@@ -138,52 +154,70 @@ def floor_rate(n: int, rounds: int) -> float:
 
 
 def bench_lockstep(opts: Options) -> list[Row]:
-    """Lockstep steps/s with n agent processes over Zenoh (no recorder), n = 7, 30, 100.
+    """Lockstep steps/s with n agent processes over Zenoh (no recorder), n = 7, 30, 100, 300
+    (and 1,000 with --large), and the missed agent-steps of every run (target: none).
 
     Beside each, alternated with it in the same run, the transport's floor (``tools/floor.py``:
     the same round trips with echo processes that run no law): how much of the time is Zenoh
-    and the processes themselves, and how much is the project's Python.
+    and the processes themselves, and how much is the project's Python.  Target (issue 15):
+    lockstep at least 60 % of the floor measured here.
     """
-    cases = [(7, 2000, 700.0), (30, 1000, 200.0), (100, 300, 50.0)]
+    cases = [(7, 2000), (30, 1000), (100, 300), (300, 200)]
+    if opts.large:
+        cases.append((1000, 20))
     rows = []
-    for n, steps, target in cases:
+    for n, steps in cases:
         if opts.quick:
-            steps = max(50, steps // 10)
+            steps = max(20 if n >= 300 else 50, steps // 10)
         cfg = config_for("heterogeneous", n, steps)
-        runs, echo = [], []
-        for _ in range(max(1, opts.repeats)):
-            runs.append(spawn_rate(cfg, record=False))
+        runs, echo, missed = [], [], 0.0
+        repeats = 1 if n >= 300 else max(1, opts.repeats)
+        for _ in range(repeats):
+            rate, miss = spawn_run(cfg, record=False)
+            runs.append(rate)
+            missed += miss
             echo.append(floor_rate(n, steps))
-        best = max(runs)
-        rows.append(Row("lockstep", f"n={n} agent processes", steps, best, target))
-        share = best / max(echo)
-        rows.append(Row("lockstep", f"n={n} echo floor (lockstep = {share:.0%})", steps, max(echo)))
+        best, floor = max(runs), max(echo)
+        share = best / floor
+        case = f"n={n} agent processes ({share:.0%} of the floor)"
+        rows.append(Row("lockstep", case, steps, best, 0.6 * floor))
+        rows.append(Row("lockstep", f"n={n} echo floor", steps, floor))
+        rows.append(
+            SoakRow(
+                "lockstep",
+                f"n={n} missed agent-steps ({repeats} runs)",
+                steps,
+                missed,
+                0.0,
+                True,
+                "",
+            )  # fmt: skip
+        )
     return rows
 
 
 def bench_recording(opts: Options) -> list[Row]:
-    """The recorder's cost: lockstep n = 7 with and without it, alternated in one run.
+    """The recorder's cost: lockstep n = 7 and n = 100 with and without it, alternated.
 
-    Target: recording never slows the run by more than 20 %, so the recorded rate must be at
-    least 0.8 times the unrecorded rate measured in the same benchmark.
+    Targets (issue 15): the recorded rate at least 0.85 (n = 7) and 0.8 (n = 100) times the
+    unrecorded rate measured in the same benchmark.
     """
-    steps = 300 if opts.quick else 2000
-    cfg = config_for("heterogeneous", 7, steps)
-    plain, recorded = [], []
-    for _ in range(max(1, opts.repeats - 1)):
-        plain.append(spawn_rate(cfg, record=False))
-        recorded.append(spawn_rate(cfg, record=True))
-    base = max(plain)
-    return [
-        Row("recording", "n=7, no recorder", steps, base, None),
-        Row(
-            "recording",
-            f"n=7, recorded ({max(recorded) / base:.0%})",
-            steps,
-            max(recorded),
-            0.8 * base,
-        ),
-    ]
+    rows = []
+    for n, steps, ratio in ((7, 2000, 0.85), (100, 300, 0.8)):
+        if opts.quick:
+            steps = max(50, steps // 10)
+        cfg = config_for("heterogeneous", n, steps)
+        plain, recorded = [], []
+        for _ in range(max(1, opts.repeats - 1)):
+            plain.append(spawn_rate(cfg, record=False))
+            recorded.append(spawn_rate(cfg, record=True))
+        base = max(plain)
+        share = max(recorded) / base
+        rows += [
+            Row("recording", f"n={n}, no recorder", steps, base, None),
+            Row("recording", f"n={n}, recorded ({share:.0%})", steps, max(recorded), ratio * base),
+        ]
+    return rows
 
 
 def rss_kib(pid: int) -> int | None:
@@ -326,7 +360,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         return float(val) if val not in ("n/a", "never") else math.nan
 
     def row(what: str, value: float, unit: str = "") -> Row:
-        return SoakRow("soak", f"{case}, {what}", steps, value, None, unit)
+        return SoakRow("soak", f"{case}, {what}", steps, value, None, unit=unit)
 
     rows: list[Row] = []
     for role in ("router", "world", "recorder", "agent"):
@@ -347,7 +381,14 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         row("steps run", n_steps),
         row(f"steps/s (target {1 / ts:.0f})", figure("steps/s")),
         row("missed agent-steps", missed),
-        row("missed per agent-step", missed / max(1.0, n * n_steps)),
+        SoakRow(
+            "soak",
+            f"{case}, missed per agent-step (target: under 1 %)",
+            steps,
+            missed / max(1.0, n * n_steps),
+            0.01,
+            True,
+        ),  # fmt: skip
         row("command age median", figure("command age median"), "steps"),
         row("command age p99", figure("command age p99"), "steps"),
     ]
@@ -366,6 +407,62 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
     return rows
 
 
+def memory_run(n: int, steps: int) -> dict[int, dict[str, list[int]]]:
+    """RSS (KiB) by role of a recorded lockstep run of n agents, at 20 %, 50 % and 90 % of its
+    steps (spawn's progress lines, one per tenth when not on a terminal)."""
+    import os
+    import subprocess
+    import tempfile
+
+    cfg = config_for("heterogeneous", n, steps)
+    spawn = Path(__file__).resolve().parent / "spawn.py"
+    at: dict[int, dict[str, list[int]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, str(spawn), "--scenario", "heterogeneous", "--n", str(n),
+               "--steps", str(steps), "--spread", repr(cfg.spread), "--record-dir", tmp,
+               "--run-id", f"mem-{n}-{os.getpid()}"]  # fmt: skip
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            for line in proc.stderr:  # "[####------] t=..." once per tenth of the run
+                got = re.search(r"t=\s*([\d.]+)/([\d.]+) s", line)
+                tenth = int(10 * float(got[1]) / float(got[2])) if got else -1
+                if tenth in (2, 5, 9) and tenth not in at:
+                    cur = run_processes(proc.pid)
+                    at[tenth] = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
+            proc.wait(timeout=600)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    if proc.returncode != 0:
+        raise RuntimeError(f"spawn failed ({proc.returncode})")
+    return at
+
+
+def bench_memory(opts: Options) -> list[Row]:
+    """RSS of every process of a recorded lockstep run (n = 30, 30,000 steps; --quick 3,000)
+    at 20 %, 50 % and 90 % of it.  Target (issue 15): under 5 % growth from 50 % to 90 %.
+
+    Not run by default (``--only memory``): a few minutes.
+    """
+    n, steps = 30, 3000 if opts.quick else 30_000
+    at = memory_run(n, steps)
+    rows: list[Row] = []
+    for role in ("router", "world", "recorder", "agent"):
+        if not all(at.get(t, {}).get(role) for t in (2, 5, 9)):
+            continue
+        pick = max if role == "agent" else sum
+        v = {t: pick(at[t][role]) / 1024 for t in (2, 5, 9)}
+        label = "largest agent" if role == "agent" else role
+        for t in (2, 5, 9):
+            rows.append(SoakRow("memory", f"n={n}, RSS {label} at {t}0 %", steps, v[t], None,
+                                False, "MiB"))  # fmt: skip
+        growth = 100.0 * (v[9] - v[5]) / v[5]
+        rows.append(SoakRow("memory", f"n={n}, {label} growth 50 -> 90 %", steps, growth, 5.0,
+                            True, "%"))  # fmt: skip
+    return rows
+
+
 def bench_soak(opts: Options) -> list[Row]:
     """30 agents for 10 minutes in realtime (a minute with --quick): memory, misses, ages.
 
@@ -380,8 +477,9 @@ BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "lockstep": bench_lockstep,
     "recording": bench_recording,
     "soak": bench_soak,
+    "memory": bench_memory,
 }
-OPT_IN = {"soak"}  # long benchmarks run only when named with --only
+OPT_IN = {"soak", "memory"}  # long benchmarks run only when named with --only
 
 
 def _value(r: Row) -> str:
@@ -439,8 +537,10 @@ def main(argv: list[str] | None = None) -> int:
         "--quick", action="store_true", help="a tenth of the steps and one repeat (smoke test)"
     )
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
+    parser.add_argument("--large", action="store_true", help="lockstep at n = 1,000 too")
     args = parser.parse_args(argv)
-    opts = Options(quick=args.quick, repeats=1 if args.quick else args.repeats)
+    repeats = 1 if args.quick else args.repeats
+    opts = Options(quick=args.quick, repeats=repeats, large=args.large)
     names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
     rows: list[Row] = []
     for name in names:

@@ -44,6 +44,7 @@ STOP_END = 0.8  # s after the signal: the world's lifecycle end has come by then
 STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
 STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
 PR_SET_PDEATHSIG = 1
+AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -357,13 +358,20 @@ class Spawner:
         return endpoint
 
     def _start_processes(self, transport: list[str]) -> None:
-        """The agents (forked from this process, before it opens any Zenoh session), then the
-        recorder and the world."""
+        """The world and the recorder, then the agents (forked from this process, before it
+        opens any Zenoh session): the world imports while the agents are forked."""
         args = self.args
         common = ["--run-id", self.run_id, *transport, *self.scen_flags]
+        self._start_world_recorder(common)
         if not args.no_agents:
+            # at n = 1,000 on 2 cores the world took over the agents' default 30 s to come up:
+            # they wait as long as the world waits for them
+            joining = [*common, "--join-timeout", str(AGENT_JOIN_TIMEOUT)]
             for i in range(self.config.n):
-                self._fork_agent(i, common)
+                self._fork_agent(i, joining)
+
+    def _start_world_recorder(self, common: list[str]) -> None:
+        args = self.args
         if not args.no_record:
             rec_path = self.record_dir / f"{self.run_id}.rrd"
             extra = ["--out", str(rec_path)] + (["--serve"] if args.serve else [])
