@@ -492,6 +492,10 @@ def _value(r: Row) -> str:
     return f"{r.value:.0f}"
 
 
+def _num(x: float) -> str:
+    return f"{x:.0f}" if abs(x) >= 10 else f"{x:.4g}"
+
+
 def table(rows: list[Row]) -> str:
     """Aligned markdown table of the rows."""
     head = ("benchmark", "case", "steps", "value", "target", "")
@@ -501,7 +505,7 @@ def table(rows: list[Row]) -> str:
             r.case,
             str(r.steps),
             _value(r),
-            "-" if r.target is None else f">= {r.target:.0f}",
+            "-" if r.target is None else f"{'<=' if r.at_most else '>='} {_num(r.target)}",
             r.mark,
         )
         for r in rows
