@@ -252,9 +252,11 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     try:
         log = tmp_path / f"stop{sig}.log"
         wait_for(
-            lambda: log.exists()
-            and log.read_text().count("joined run") >= N
-            and "started (lockstep)" in log.read_text(),  # the recorder saw the start
+            lambda: (
+                log.exists()
+                and log.read_text().count("joined run") >= N
+                and "started (lockstep)" in log.read_text()
+            ),  # the recorder saw the start
             60,
             "every agent to join and the run to start",
         )
