@@ -47,7 +47,9 @@ class Row:
 
     @property
     def target_text(self) -> str:
-        return "-" if self.target is None else f">= {self.target:.0f}"
+        if self.target is None:
+            return "-"
+        return f"{'<=' if self.at_most else '>='} {_num(self.target)}"
 
 
 @dataclass(frozen=True)
@@ -590,6 +592,10 @@ def _value(r: Row) -> str:
         text = f"{r.value:.4g}" if abs(r.value) < 10 else f"{r.value:.0f}"
         return f"{text} {r.unit}".strip()
     return f"{r.value:.0f}"
+
+
+def _num(x: float) -> str:
+    return f"{x:.0f}" if abs(x) >= 10 else f"{x:.4g}"
 
 
 def table(rows: list[Row]) -> str:
