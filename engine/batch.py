@@ -34,6 +34,7 @@ DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a f
 PAIR_MEAN_MAX_N = 256  # pair_mean (all n(n-1)/2 pairs, n^2 per step) up to this n, else NaN
 BLOCK_MIN_FLOCKS = 8  # small flocks: from this many flocks, broadcast instead of gather (CPU time)
 PROGRESS_SECONDS = 1.0  # a progress callback at most this often
+SKIN = 2.0  # m: k-d tree candidates reach r + SKIN, reused until an agent moves SKIN / 2
 
 
 class BatchTooLarge(ConfigError):
@@ -215,6 +216,7 @@ class Batch:
             self._off_diagonal = ~np.eye(self.n, dtype=bool)
             self._all = physics.all_pairs(self.n, self.B)
         self._adversaries = self._adversary_rows()
+        self._built_x: np.ndarray | None = None  # positions at the last k-d tree build
         cols = self.cols
         self._moves = cols.honest & cols.negotiate  # rows whose d_ij negotiates
         self._filters = self._moves | ~cols.honest  # rows whose dhat_ji is filtered
@@ -242,7 +244,7 @@ class Batch:
             rel = np.stack([np.take(c, keys) for c in rel_all], axis=1)
             dist = np.take(self._dist_all, keys)
         else:
-            i, j = self._all if self.index == "dense" else physics.candidate_pairs(x, r, n)
+            i, j = self._all if self.index == "dense" else self._candidates()
             rel, dist = physics.pair_geometry(x, i, j)
             keep = np.flatnonzero(dist < self.cols.at("r", i))
             i, j, rel, dist = (np.take(a, keep, axis=0) for a in (i, j, rel, dist))
@@ -256,6 +258,16 @@ class Batch:
             self.pins = physics.select_pins_rows(self.deg, self.labels)
         slot, found = self.memory.find(keys)
         return Pairs(i, j, keys, rel, dist, edge, slot, found)
+
+    def _candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The k-d tree's candidate pairs within max r_i + SKIN, rebuilt only once an agent
+        has moved more than SKIN / 2 since the last build (a Verlet list: any pair within
+        r_i now was within r_i + SKIN then, so the exact test sees every sensed pair)."""
+        moved = self._built_x is None or float(norm(self.x - self._built_x).max()) > SKIN / 2
+        if moved:
+            self._cand = physics.candidate_pairs(self.x, self.cols.r, self.n, SKIN)
+            self._built_x = self.x.copy()
+        return self._cand
 
     def separations(self) -> np.ndarray:
         """(N,) s(k ts) of every adversary (NaN for honest agents)."""

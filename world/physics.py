@@ -247,17 +247,20 @@ def all_pairs(n: int, flocks: int) -> tuple[np.ndarray, np.ndarray]:
     return (off + a).ravel(), (off + b).ravel()
 
 
-def candidate_pairs(x: np.ndarray, r: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Ordered pairs (i, j) within each block with D_ij <= max r of the block (and some more),
-    sorted by (i, j): a superset of the sensed pairs, from one k-d tree per flock
-    (``scipy.spatial.cKDTree.query_pairs``).  The exact test D_ij < r_i is the caller's."""
+def candidate_pairs(
+    x: np.ndarray, r: np.ndarray, n: int, skin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j) within each block with D_ij <= max r of the block + ``skin`` (and
+    a little more), sorted by (i, j): a superset of the sensed pairs, from one k-d tree per
+    flock (``scipy.spatial.cKDTree.query_pairs``).  The exact test D_ij < r_i is the
+    caller's; the list stays a superset while no agent has moved more than skin / 2."""
     from scipy.spatial import cKDTree
 
     out_i, out_j = [], []
     for f in range(x.shape[0] // n):
         lo = f * n
         xf = x[lo : lo + n]
-        reach = float(r[lo : lo + n].max())
+        reach = float(r[lo : lo + n].max()) + skin
         reach = reach * (1.0 + 1e-9) + 1e-9  # the tree's own distance may round the other way
         pr = cKDTree(xf).query_pairs(reach, output_type="ndarray").astype(np.int64)
         keys = np.sort(np.concatenate([pr[:, 0] * n + pr[:, 1], pr[:, 1] * n + pr[:, 0]]))
