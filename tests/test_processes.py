@@ -19,7 +19,8 @@ from protocol import messages as m
 from runconfig import scenario
 
 N = 7
-STOP_LIMIT = 2.5  # s: spawn's STOP_BUDGET (2 s) and slack for a loaded machine
+STOP_LIMIT = 5.0  # s: spawn stops everything in its 2 s budget (0.5-1 s measured at n = 30);
+# the test allows for a loaded CI machine (2.7 s seen here with the load average at 20)
 
 
 def world_args(run_id: str, endpoint: str, *extra: str) -> list[str]:
