@@ -11,7 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -229,22 +229,22 @@ def _pool(jobs: int, work: int) -> Any:
     return ctx.Pool(min(jobs, work))
 
 
+def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any]:
+    """``fn`` over ``items``, ``jobs`` in parallel (in this process for one job or item)."""
+    if jobs <= 1 or len(items) <= 1:
+        yield from map(fn, items)
+        return
+    with _pool(jobs, len(items)) as pool:
+        yield from pool.imap_unordered(fn, items)
+
+
 def _run_each(
     runner: str, todo: list[Task], jobs: int, results: ResultsFile, progress: Progress
 ) -> None:
     """One task at a time, ``jobs`` in parallel."""
-    work = [(runner, t) for t in todo]
-    if jobs <= 1 or len(todo) <= 1:
-        rows = map(execute, work)
-    else:
-        pool = _pool(jobs, len(todo))
-        rows = pool.imap_unordered(execute, work)
-    for row in rows:
+    for row in _imap(execute, [(runner, t) for t in todo], jobs):
         results.append(row)
         progress.step(_what(row))
-    if jobs > 1 and len(todo) > 1:
-        pool.close()
-        pool.join()
 
 
 def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Progress) -> None:
@@ -259,18 +259,10 @@ def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Pr
     per = max(1, -(-sum(len(g) for g in groups.values()) // max(jobs, 1)))
     batches = [g[a : a + per] for g in groups.values() for a in range(0, len(g), per)]
     _run_each("batch", [t for t in todo if t.record is not None], jobs, results, progress)
-    if jobs <= 1 or len(batches) <= 1:
-        done = map(execute_batch, batches)
-    else:
-        pool = _pool(jobs, len(batches))
-        done = pool.imap_unordered(execute_batch, batches)
-    for rows in done:
+    for rows in _imap(execute_batch, batches, jobs):
         for row in rows:
             results.append(row)
             progress.step(_what(row))
-    if jobs > 1 and len(batches) > 1:
-        pool.close()
-        pool.join()
 
 
 def _what(row: dict[str, Any]) -> str:
