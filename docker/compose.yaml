@@ -1,8 +1,14 @@
 # A whole run in containers: a Zenoh router (the official image), the world, the recorder and
-# 7 agents, each its own container, the heterogeneous scenario end to end:
+# 7 agents, each its own container, the heterogeneous scenario end to end.  From the
+# repository's root (`docker compose`, or Debian's `docker-compose` 1.29: the same arguments):
 #
-#   mkdir -p runs docker/secure && docker compose -f docker/compose.yaml up --build
-#   docker compose -f docker/compose.yaml up --scale agent=7      # the same, explicitly
+#   mkdir -p runs docker/secure
+#   docker compose -f docker/compose.yaml up --build --scale agent=7
+#   docker compose -f docker/compose.yaml down
+#
+# Where eclipse/zenoh cannot be pulled, add `-f docker/compose.project-router.yaml` (the
+# project's own router from the project image, on the same generated config) and build the
+# image with docker/build.sh first (--offline --bootstrap without a registry; then no --build).
 #
 # Secure by default: the `secrets` service first writes fresh credentials, the run's access
 # control list and one Zenoh config per process into docker/secure/ (python -m
@@ -13,18 +19,19 @@
 # The world waits for AGENTS agents (--expect) and for the recorder (--wait-recorder), runs
 # the scenario in lockstep and exits; the agents and the recorder exit after it, the recording
 # is runs/${RUN_ID}.rrd on the host.  The router keeps running: `docker compose down` (or
-# Ctrl-C) stops it.  `down` while a run is going stops the world first (it depends on the
-# agents and the recorder, so it is stopped before them): on SIGTERM it ends the run and tells
-# the agents, and the recorder, stopped after it with a long grace period, closes a complete
-# file.
+# Ctrl-C) stops it; run `down` before the next `up`, which runs the secrets step again (a
+# router still running would not know the new credentials).  `down` while a run is going
+# stops the world first (it depends on the agents and the recorder, so it is stopped before
+# them): on SIGTERM it ends the run and tells the agents, and the recorder, stopped after it
+# with a long grace period, closes a complete file.
 #
-# Variables (environment or docker/.env): RUN_ID (compose), SEED (0), AGENTS (7: also pass
-# --scale agent=$AGENTS), FLOCK_UID/FLOCK_GID (10001: the user of every project process; set
-# them to `id -u`/`id -g` so they can write to the runs/ and docker/secure/ folders you
-# own, and read their credentials there), ZENOH_VERSION (the router image
-# tag: keep it the Zenoh version of the eclipse-zenoh package the image installs).
-
-name: disagree
+# Variables (environment, or docker/.env, which also names the project `disagree`): RUN_ID
+# (compose), SEED (0), AGENTS (7: also pass --scale agent=$AGENTS), FLOCK_UID/FLOCK_GID
+# (10001: the user of every project process; set them to `id -u`/`id -g` so they can write to
+# the runs/ and docker/secure/ folders you own, and read their credentials there; as root,
+# chown those folders to 10001 instead), ROUTER_PORT (7447: the router's port on the host),
+# ZENOH_VERSION (the router image tag: keep it the Zenoh version of the eclipse-zenoh package
+# the image installs).
 
 x-process: &process
   image: disagree:latest
@@ -84,7 +91,8 @@ services:
       secrets:
         condition: service_completed_successfully
     ports:
-      - "7447:7447" # agents on other hosts join with --connect tcp/THIS_HOST:7447
+      # agents on other hosts join with --connect tcp/THIS_HOST:7447 (ROUTER_PORT: the host's)
+      - "${ROUTER_PORT:-7447}:7447"
     restart: "no"
     stop_signal: SIGTERM
     stop_grace_period: 5s

@@ -1,39 +1,63 @@
-"""Issue 6: the Docker files, checked without a Docker engine (none runs on these machines).
+"""The Docker files: checked without an engine, then built and run for real (issues 6 and 14).
 
-What can be checked here: docker/compose.yaml parses and uses only keys we know Compose has;
-every command in it is a valid invocation of the project's CLIs, all for one and the same run;
-the files it mounts exist and the router's is a Zenoh config a router really opens with; the
-Dockerfile copies paths that exist and that .dockerignore keeps, and runs as a non-root user;
-and the compose file's own commands, run as host processes against a router using its config,
-complete a run of the heterogeneous scenario with 7 agents and a recording.
+Without an engine: docker/compose.yaml (and the override that runs the project's own router)
+parses and uses only keys we know Compose has; every command in it is an invocation of the
+project's CLIs for one and the same run; the router's config is one a Zenoh router opens with;
+the Dockerfile installs the whole build context, which .dockerignore trims to what the image
+needs, and runs as a non-root user; and the compose file's own commands, run as host
+processes against a router using its config, complete a recorded 7-agent run.
+
+With an engine (skipped, with the reason, where none is usable; `.ci/run` starts one where it
+can): docker/build.sh builds the image (online where the Dockerfile's default base can be
+pulled, else offline from a bootstrapped Debian base and host-built wheels); compose runs
+secrets, router, recorder, world and 7 agents in containers, and the recording, read back on
+the host by tools/review.py, is the in-process run of the same scenario and seed bit for bit,
+while a container without credentials gets no session and one with agent 3's credentials
+tries to command agent 5 for every step; and `compose down` in the middle of a run leaves a
+complete recording of the steps run so far.  Where the official eclipse/zenoh image cannot be
+pulled, the router is the project's own (docker/compose.project-router.yaml).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tomllib
+from collections.abc import Iterator
 from fnmatch import fnmatch
 from pathlib import Path
 from typing import Any
 
+import dockerenv as de
+import numpy as np
 import pytest
-from procs import ROOT, Procs, free_port, wait_for
-
-from runconfig import cli, scenario
+from procs import ROOT, Procs, env, free_port, wait_for
 
 DOCKER = ROOT / "docker"
 COMPOSE = DOCKER / "compose.yaml"
+PROJECT_ROUTER = DOCKER / "compose.project-router.yaml"
 DOCKERFILE = DOCKER / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 ROUTER_ENDPOINT = "tcp/router:7447"
+SECURE = "/secure"  # where every project service finds the run's credentials
 N = 7
+RUN_ID = "ctest"  # of the compose runs in a Docker engine
+RUN_SERVICES = ("recorder", "agent", "world")  # a run's services, after secrets and router
+STEPS = 3000  # the heterogeneous scenario: 60 s at ts = 0.02 s
+# attack rounds of the intruder with agent 3's credentials, each a forged command for agent 5
+# for every step (and as many forged beacons): a few, as in test_security's control run.  A
+# flood for the whole run (--rounds 0) slows the router down in containers on 2 cores until
+# the world misses a step: a denial of service the ACL does not claim to stop.
+ROUNDS = 3
+# flags of a process that do not shape the run (everything else must be the same everywhere)
+PROCESS_FLAGS = {"--connect", "--zenoh-config", "--id", "--expect", "--wait-recorder"}
+PROCESS_FLAGS |= {"--record-dir", "--out", "--log-level"}
 
-# Service keys of the Compose specification this file may use (a typo fails the test).
+# Service keys of the Compose specification these files may use (a typo fails the test).
 SERVICE_KEYS = {
     "image",
     "build",
@@ -59,7 +83,7 @@ HEALTH_KEYS = {"test", "interval", "timeout", "retries", "start_period", "disabl
 
 
 # -- reading the files ------------------------------------------------------------------------
-def interpolate(text: str, variables: dict[str, str] | None = None) -> str:
+def interpolate(text: str, variables: dict[str, str] | None = None, where: str = "") -> str:
     """Compose's variable syntax: ${VAR}, ${VAR:-default}, ${VAR-default}, $VAR and $$."""
     variables = variables or {}
 
@@ -74,27 +98,31 @@ def interpolate(text: str, variables: dict[str, str] | None = None) -> str:
         if op == "-" and val is None:
             return default
         if op is None and val is None:
-            raise AssertionError(f"${{{name}}} has no default in {COMPOSE.name}")
+            raise AssertionError(f"${{{name}}} has no default in {where or COMPOSE.name}")
         return val or ""
 
     pattern = r"\$\$|\$\{(?P<braced>\w+)(?:(?P<op>:?-)(?P<default>[^}]*))?\}|\$(?P<plain>\w+)"
     return re.sub(pattern, sub, text)
 
 
-def load_compose(variables: dict[str, str] | None = None) -> dict[str, Any]:
-    """compose.yaml parsed, then its strings interpolated (as Compose does: comments aside)."""
-    yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read compose.yaml")
+def load_yaml(path: Path, variables: dict[str, str] | None = None) -> dict[str, Any]:
+    """A compose file parsed, then its strings interpolated (as Compose does: comments aside)."""
+    yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read compose files")
 
     def walk(node: Any) -> Any:
         if isinstance(node, str):
-            return interpolate(node, variables)
+            return interpolate(node, variables, path.name)
         if isinstance(node, list):
             return [walk(x) for x in node]
         if isinstance(node, dict):
             return {k: walk(v) for k, v in node.items()}
         return node
 
-    return walk(yaml.safe_load(COMPOSE.read_text()))
+    return walk(yaml.safe_load(path.read_text()))
+
+
+def load_compose(variables: dict[str, str] | None = None) -> dict[str, Any]:
+    return load_yaml(COMPOSE, variables)
 
 
 @pytest.fixture(scope="module")
@@ -106,26 +134,29 @@ def services(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return compose["services"]
 
 
-PARSERS = {
-    "world": lambda argv: __import__("world.process", fromlist=["x"]).parse_args(argv),
-    "agent": lambda argv: __import__("agent.process", fromlist=["x"]).parse_args(argv),
-    "recorder": lambda argv: __import__("recorder.process", fromlist=["x"]).parse_args(argv),
-}
-SECURE = "/secure"  # where every project service finds the run's credentials
-
-
 def module_of(cmd: list[str]) -> tuple[str, list[str]]:
     assert cmd[:2] == ["python", "-m"], f"not a `python -m MODULE` command: {cmd}"
     return cmd[2], cmd[3:]
 
 
-def parsed(svc: dict[str, Any]) -> tuple[str, Any]:
+def flags(argv: list[str]) -> dict[str, str | bool]:
+    """``--name value`` and bare ``--switch`` flags of a command line (each at most once),
+    after its leading positional arguments (``init DIR``)."""
+    out: dict[str, str | bool] = {}
+    for i, a in enumerate(argv):
+        if a.startswith("--"):
+            assert a not in out, f"{a} given twice in {argv}"
+            nxt = argv[i + 1] if i + 1 < len(argv) else None
+            out[a] = nxt if nxt is not None and not nxt.startswith("--") else True
+        elif out:
+            assert argv[i - 1].startswith("--"), f"stray argument {a!r} in {argv}"
+    return out
+
+
+def command(svc: dict[str, Any]) -> tuple[str, dict[str, str | bool]]:
+    """The module a service runs and its flags."""
     mod, argv = module_of([str(a) for a in svc["command"]])
-    assert mod in PARSERS, f"unknown module {mod}"
-    try:
-        return mod, PARSERS[mod](argv)
-    except SystemExit as e:  # argparse refused it
-        raise AssertionError(f"`python -m {mod} {' '.join(argv)}` is refused ({e})") from None
+    return mod, flags(argv)
 
 
 def seconds(duration: str | int | float) -> float:
@@ -162,6 +193,13 @@ def dockerfile_lines() -> list[str]:
     return out
 
 
+def dockerfile_args() -> dict[str, str]:
+    lines = dockerfile_lines()
+    return dict(
+        ln.split(None, 1)[1].split("=", 1) for ln in lines if ln.startswith("ARG ") and "=" in ln
+    )
+
+
 def dockerignore_patterns() -> list[str]:
     lines = DOCKERIGNORE.read_text().splitlines()
     return [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
@@ -185,6 +223,12 @@ def ignored(path: str) -> bool:
     return out
 
 
+def project_packages() -> list[str]:
+    """The packages pyproject.toml installs, as folders (``protocol/security``)."""
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    return [p.replace(".", "/") for p in setup["packages"]]
+
+
 # -- compose.yaml -----------------------------------------------------------------------------
 def test_compose_has_the_services_and_only_known_keys(compose: dict[str, Any]) -> None:
     svcs = services(compose)
@@ -194,39 +238,44 @@ def test_compose_has_the_services_and_only_known_keys(compose: dict[str, Any]) -
         assert set(svc["healthcheck"]) <= HEALTH_KEYS, name
         for dep in svc.get("depends_on", {}):
             assert dep in svcs, f"{name} depends on unknown {dep}"
+    # Debian's docker-compose 1.29 refuses a top-level `name`: the project's name is in
+    # docker/.env (COMPOSE_PROJECT_NAME), which both Compose versions read
+    assert set(compose) == {"services"} | {k for k in compose if k.startswith("x-")}
+    env_file = (DOCKER / ".env").read_text().splitlines()
+    assert "COMPOSE_PROJECT_NAME=disagree" in env_file
 
 
 def test_docker_compose_config_accepts_the_file() -> None:
-    """`docker compose config` validates the file fully and needs no engine, where it exists."""
+    """`docker compose config` validates the files fully and needs no engine, where it exists."""
     if shutil.which("docker") is None:
         pytest.skip("no docker client")
     version = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30)
     if version.returncode != 0:
         pytest.skip("the docker client has no compose plugin here")
-    res = subprocess.run(
-        ["docker", "compose", "-f", str(COMPOSE), "config", "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert res.returncode == 0, res.stderr
+    for files in ([COMPOSE], [COMPOSE, PROJECT_ROUTER]):
+        args = [a for f in files for a in ("-f", str(f))]
+        res = subprocess.run(
+            ["docker", "compose", *args, "config", "--quiet"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert res.returncode == 0, res.stderr
 
 
-def test_docker_compose_v1_validates_the_file(tmp_path: Path) -> None:
-    """Debian's docker-compose 1.29 (Python) checks the schema offline too; it predates the
-    top-level `name`, so it reads a copy without that line."""
+def test_docker_compose_v1_validates_the_files() -> None:
+    """Debian's docker-compose 1.29 (Python) checks the schema offline too, with the override."""
     if shutil.which("docker-compose") is None:
         pytest.skip("no docker-compose (apt-get install docker-compose) here")
-    copy = tmp_path / "compose.yaml"
-    lines = COMPOSE.read_text().splitlines(keepends=True)
-    copy.write_text("".join(ln for ln in lines if not ln.startswith("name:")))
-    res = subprocess.run(
-        ["docker-compose", "--project-directory", str(DOCKER), "-f", str(copy), "config", "-q"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert res.returncode == 0, res.stderr + res.stdout
+    for files in ([COMPOSE], [COMPOSE, PROJECT_ROUTER]):
+        args = [a for f in files for a in ("-f", str(f))]
+        res = subprocess.run(
+            ["docker-compose", *args, "config", "-q"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert res.returncode == 0, res.stderr + res.stdout
 
 
 def test_router_service_uses_the_official_image_and_the_mounted_config(
@@ -243,6 +292,29 @@ def test_router_service_uses_the_official_image_and_the_mounted_config(
     dep = router["depends_on"]["secrets"]["condition"]
     assert dep == "service_completed_successfully"
     assert "7447" in " ".join(router["healthcheck"]["test"])
+    assert any(str(p).endswith(":7447") for p in router["ports"])
+
+
+def test_override_runs_the_projects_router_on_the_same_config(compose: dict[str, Any]) -> None:
+    """docker/compose.project-router.yaml: where eclipse/zenoh cannot be pulled, the router
+    service runs `python -m protocol.router` from the project image on the same generated
+    file, listening where the secrets step made the file listen, as the project's user."""
+    over = load_yaml(PROJECT_ROUTER)["services"]
+    assert set(over) == {"router"}
+    router = over["router"]
+    assert set(router) <= SERVICE_KEYS
+    assert router["image"] == services(compose)["world"]["image"]
+    assert router["user"] == services(compose)["world"]["user"]  # it reads the 0600 files
+    assert router["init"] is True
+    mod, got = command(router)
+    assert mod == "protocol.router"
+    official = [str(a) for a in services(compose)["router"]["command"]]
+    assert got["--zenoh-config"] == official[1]
+    _, sec = command(services(compose)["secrets"])
+    assert got["--listen"] == sec["--listen"] == "tcp/0.0.0.0:7447"
+    test = router["healthcheck"]["test"]
+    assert test[1:3] == ["python", "-c"] and "7447" in test[3]
+    compile(test[3], "router healthcheck", "exec")
 
 
 def test_secrets_service_writes_the_runs_credentials(
@@ -253,16 +325,18 @@ def test_secrets_service_writes_the_runs_credentials(
     of the same run id and agent count as the processes."""
     import zenoh
 
-    from protocol import security
-
     svcs = services(compose)
     sec = svcs["secrets"]
     assert (DOCKER / "secure", SECURE, "rw") in bind_mounts(sec)
     assert sec["restart"] == "no" and sec["healthcheck"] == {"disable": True}
-    mod, argv = module_of([str(a) for a in sec["command"]])
+    cmd = [str(a) for a in sec["command"]]
+    mod, argv = module_of(cmd)
     assert mod == "protocol.security"
     argv = [str(tmp_path) if a == SECURE else a for a in argv]
-    assert security.main(argv) == 0
+    res = subprocess.run(
+        [sys.executable, "-m", mod, *argv], capture_output=True, text=True, timeout=60, env=env()
+    )
+    assert res.returncode == 0, res.stderr
     conf = zenoh.Config.from_file(str(tmp_path / "router.json5"))
     base = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
     for key in (
@@ -275,12 +349,13 @@ def test_secrets_service_writes_the_runs_credentials(
         assert conf.get_json(key) == base.get_json(key), key
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
-    world = parsed(svcs["world"])[1]
+    _, world = command(svcs["world"])
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
-    assert f"flock/{world.run_id}/beacon/*" in keys
+    assert f"flock/{world['--run-id']}/beacon/*" in keys
     users = [ln.split(":")[0] for ln in (tmp_path / "users.txt").read_text().splitlines()]
+    n = int(str(world["--n"]))
     assert {"world", "recorder", "agent"} <= set(users)
-    assert f"agent-{world.n - 1}" in users and f"agent-{world.n}" not in users
+    assert f"agent-{n - 1}" in users and f"agent-{n}" not in users
 
 
 def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
@@ -312,44 +387,53 @@ def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
         router.close()
 
 
-def test_every_command_is_a_valid_invocation_of_one_run(compose: dict[str, Any]) -> None:
+def test_every_command_is_an_invocation_of_one_run(compose: dict[str, Any]) -> None:
+    """Each process runs its own module, logs in with its own credentials, and they all get
+    the same run flags (run id, agent count, seed: so they resolve the same scenario; the
+    real runs below and on the host show they do)."""
     svcs = services(compose)
-    args = {}
+    got = {}
     for name in ("world", "recorder", "agent"):
-        mod, a = parsed(svcs[name])
+        mod, f = command(svcs[name])
         assert mod == name
-        assert a.connect == [ROUTER_ENDPOINT], name
+        assert f["--connect"] == ROUTER_ENDPOINT, name
         # secure by default: each logs in with its own credentials from the secrets volume
         user = "agent" if name == "agent" else name
-        assert a.zenoh_config == f"{SECURE}/{user}.json5", name
+        assert f["--zenoh-config"] == f"{SECURE}/{user}.json5", name
         assert (DOCKER / "secure", SECURE, "ro") in bind_mounts(svcs[name]), name
-        args[name] = a
-    assert len({a.run_id for a in args.values()}) == 1
-    assert args["agent"].id == "auto"
-    assert args["world"].wait_recorder
-    assert not args["world"].realtime  # lockstep
-    # the three resolve one and the same run: the heterogeneous scenario with 7 agents
-    runs = [scenario.resolve(cli.scenario_from_args(a)) for a in args.values()]
-    assert runs[0].to_dict() == runs[1].to_dict() == runs[2].to_dict()
-    assert runs[0].name == "heterogeneous" and runs[0].n == N
-    assert args["world"].expect == N == svcs["agent"]["deploy"]["replicas"]
+        got[name] = f
+    run = [{k: v for k, v in f.items() if k not in PROCESS_FLAGS} for f in got.values()]
+    assert run[0] == run[1] == run[2], run
+    assert set(run[0]) == {"--run-id", "--n", "--seed"}  # the default scenario, heterogeneous
+    assert got["agent"]["--id"] == "auto"
+    assert got["world"]["--wait-recorder"] is True
+    assert "--realtime" not in got["world"]  # lockstep
+    assert int(str(got["world"]["--expect"])) == N == svcs["agent"]["deploy"]["replicas"]
+    assert int(str(got["world"]["--n"])) == N
+    _, sec = command(svcs["secrets"])
+    assert sec["--run-id"] == got["world"]["--run-id"] and sec["--n"] == got["world"]["--n"]
+    assert sec["--auto-agents"] is True
 
 
 def test_variables_reach_every_command() -> None:
     """RUN_ID, SEED and AGENTS change every process alike."""
     compose = load_compose({"RUN_ID": "r2", "SEED": "4", "AGENTS": "9"})
-    got = {name: parsed(services(compose)[name])[1] for name in ("world", "recorder", "agent")}
-    assert {a.run_id for a in got.values()} == {"r2"}
-    assert {a.seed for a in got.values()} == {4}
-    assert {a.n for a in got.values()} == {9}
-    assert got["world"].expect == 9
+    got = {name: command(services(compose)[name])[1] for name in ("world", "recorder", "agent")}
+    assert {f["--run-id"] for f in got.values()} == {"r2"}
+    assert {f["--seed"] for f in got.values()} == {"4"}
+    assert {f["--n"] for f in got.values()} == {"9"}
+    assert got["world"]["--expect"] == "9"
+    _, sec = command(services(compose)["secrets"])
+    assert sec["--run-id"] == "r2" and sec["--n"] == "9"
+    ports = load_compose({"ROUTER_PORT": "17447"})["services"]["router"]["ports"]
+    assert ports == ["17447:7447"]
 
 
 def test_recorder_writes_to_the_mounted_runs_folder(compose: dict[str, Any]) -> None:
     rec = services(compose)["recorder"]
-    _, a = parsed(rec)
+    _, f = command(rec)
     mounts = {dst: src for src, dst, mode in bind_mounts(rec) if mode == "rw"}
-    target = a.record_dir if a.out is None else str(Path(a.out).parent)
+    target = f["--record-dir"] if "--out" not in f else str(Path(str(f["--out"])).parent)
     assert target in mounts, f"the recording goes to {target}, which is not a mounted volume"
     assert mounts[target] == ROOT / "runs"
     assert ignored("runs/x.rrd")
@@ -384,17 +468,24 @@ def test_the_image_is_built_from_the_repository(compose: dict[str, Any]) -> None
         assert (DOCKER / build["context"]).resolve() == ROOT
         assert (ROOT / build["dockerfile"]).resolve() == DOCKERFILE
         assert services(compose)[name]["image"] == services(compose)["world"]["image"]
+    assert services(compose)["world"]["image"] == de.IMAGE
 
 
-# -- Dockerfile and .dockerignore -------------------------------------------------------------
+# -- Dockerfile, .dockerignore, build.sh ------------------------------------------------------
 def test_dockerfile_is_multi_stage_slim_and_non_root() -> None:
     lines = dockerfile_lines()
-    args = dict(
-        ln.split(None, 1)[1].split("=", 1) for ln in lines if ln.startswith("ARG ") and "=" in ln
-    )
-    froms = [interpolate(ln.split()[1], args) for ln in lines if ln.startswith("FROM ")]
-    assert len(froms) >= 2, "one build stage and one runtime stage"
-    assert all(re.fullmatch(r"python:3\.11-slim(-\w+)?", f) for f in froms), froms
+    args = dockerfile_args()
+    stages = [ln.split() for ln in lines if ln.startswith("FROM ")]
+    assert len(stages) >= 2, "build stages and one runtime stage"
+    names = [st[3] for st in stages if len(st) == 4 and st[2].upper() == "AS"]
+    assert len(names) == len(stages), "every stage is named"
+    # every stage on the one base given by the build argument (the offline build's), or on
+    # an earlier stage
+    for i, st in enumerate(stages):
+        assert st[1] == "${PYTHON_IMAGE}" or st[1] in names[:i], st
+    assert stages[-1][1] == "${PYTHON_IMAGE}", "the runtime starts clean"
+    base = interpolate("${PYTHON_IMAGE}", args)
+    assert base == de.DEFAULT_BASE and re.fullmatch(r"python:3\.11-slim(-\w+)?", base)
     final = lines[max(i for i, ln in enumerate(lines) if ln.startswith("FROM ")) :]
     users = [ln.split()[1] for ln in final if ln.startswith("USER ")]
     assert users and users[-1].split(":")[0] not in ("root", "0"), "runs as a non-root user"
@@ -406,24 +497,52 @@ def test_dockerfile_is_multi_stage_slim_and_non_root() -> None:
     exec_form = json.loads(cmd[4:])
     assert exec_form[:2] == ["python", "-m"]
     assert any(ln.startswith("STOPSIGNAL SIGTERM") for ln in final)
+    # the PATH is spelled out: an imported base image (docker import) has no PATH to extend
+    for ln in lines:
+        if ln.startswith("ENV ") and "PATH=" in ln:
+            assert "$PATH" not in ln and "/usr/bin" in ln, ln
 
 
-def test_dockerfile_copies_what_exists_and_what_is_not_ignored() -> None:
+def test_dockerfile_offline_installs_only_from_the_wheelhouse() -> None:
+    """OFFLINE=1: every pip install gets --no-index --find-links on the copied wheelhouse."""
+    lines = dockerfile_lines()
+    assert "OFFLINE" in dockerfile_args() and dockerfile_args()["OFFLINE"] == ""
+    copies = {ln.split()[-2]: ln.split()[-1] for ln in lines if ln.startswith("COPY docker/")}
+    assert copies == {"docker/wheelhouse/": "/wheels/"}
+    step = next(ln for ln in lines if "/tmp/pip-from" in ln and ln.startswith("RUN if"))
+    assert '[ -n "$OFFLINE" ]' in step and '"--no-index --find-links /wheels"' in step
+    installs = [ln for ln in lines if "pip install" in ln]
+    assert len(installs) == 2
+    for ln in installs:
+        assert all(
+            "pip install $(cat /tmp/pip-from)" in part
+            for part in ln.split("&&")
+            if "pip install" in part
+        ), ln
+    assert (DOCKER / "wheelhouse" / ".gitignore").read_text().splitlines()[1] == "*"
+
+
+def test_dockerfile_installs_the_whole_context_which_dockerignore_trims() -> None:
+    """The project is installed from the whole build context (any package pyproject.toml
+    lists, whatever it is called), and .dockerignore keeps what the image does not need out."""
     copies = [ln.split()[1:] for ln in dockerfile_lines() if ln.startswith("COPY ")]
     sources = [s for c in copies if not c[0].startswith("--") for s in c[:-1]]
-    assert sources
+    assert "." in sources, "the project is installed from the whole context"
     for src in sources:
         assert (ROOT / src).exists(), f"COPY {src}: no such path"
-        assert not ignored(src), f"COPY {src}: excluded by .dockerignore"
-    # every package the project installs is copied, and what pip needs to build it
-    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    assert set(packages["packages"]) <= set(sources)
-    assert {"pyproject.toml", "README.md"} <= set(sources)
-    for pkg in packages["packages"]:
+        assert src == "." or not ignored(src.rstrip("/")), f"COPY {src}: excluded by .dockerignore"
+    assert {"pyproject.toml", "README.md"} <= set(sources)  # before the code: cached deps
+    for pkg in project_packages():
+        assert (ROOT / pkg).is_dir(), f"pyproject.toml lists {pkg}, which does not exist"
         for f in (ROOT / pkg).rglob("*"):
             rel = f.relative_to(ROOT).as_posix()
             if f.is_file() and "__pycache__" not in rel:
                 assert not ignored(rel), f"{rel} is part of the image but ignored"
+    for path in ("tests", "docs", "tools", "runs", "tools/review.py", ".ci/run", ".git"):
+        assert ignored(path), f"{path} would be sent to the build"
+    for path in ("docker/compose.yaml", "docker/secure/users.txt", "docker/build.sh"):
+        assert ignored(path), path
+    assert not ignored("docker/wheelhouse/numpy-2-cp311-cp311-manylinux_2_28_x86_64.whl")
 
 
 def test_dockerfile_requirements_step_lists_the_dependencies(tmp_path: Path) -> None:
@@ -442,10 +561,24 @@ def test_dockerfile_requirements_step_lists_the_dependencies(tmp_path: Path) -> 
 def test_dockerignore_keeps_outputs_and_history_out() -> None:
     outputs = ["runs", "runs/a.rrd", ".git", ".git/HEAD", "trials/close/results.csv"]
     outputs += ["world/__pycache__/x.pyc", ".pytest_cache", "x.npz", "world/trace.npz"]
+    outputs += ["disagree.egg-info/PKG-INFO"]
     for path in outputs:
         assert ignored(path), f"{path} would be sent to the build"
     for path in ("pyproject.toml", "README.md", "runconfig/scenarios/heterogeneous.toml"):
         assert not ignored(path), path
+
+
+def test_build_script_and_ci_parse() -> None:
+    for script in (DOCKER / "build.sh", ROOT / ".ci" / "run"):
+        res = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+        assert res.returncode == 0, f"{script}: {res.stderr}"
+    res = subprocess.run(
+        ["bash", str(DOCKER / "build.sh"), "--help"], capture_output=True, text=True, timeout=30
+    )
+    assert res.returncode == 0 and "--offline" in res.stdout and "--bootstrap" in res.stdout
+    # the mirror is read from the machine at run time, never written in the repository
+    text = (DOCKER / "build.sh").read_text()
+    assert not re.search(r"https?://(?!docs\.)[\w.-]+\.(org|net|com)", text), "a mirror in it"
 
 
 # -- the compose file's commands, run as host processes ---------------------------------------
@@ -454,7 +587,7 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
 ) -> None:
     """Each service's command verbatim (shortened to 300 steps), the router address and the
     runs/ volume swapped for host ones, the agent command started `replicas` times, and a router
-    started with the mounted config file (through the project's router: no zenohd here)."""
+    started with the mounted config file (through the project's router, as in the override)."""
     svcs = services(compose)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     secure = tmp_path / "secure"
@@ -494,7 +627,7 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
     for a in agents:
         assert a.wait(20) == 0, a.text()[-2000:]
     assert rec.wait(60) == 0, rec.text()[-2000:]
-    run_id = parsed(svcs["world"])[1].run_id
+    run_id = command(svcs["world"])[1]["--run-id"]
     rrd = runs / f"{run_id}.rrd"
     assert rrd.is_file() and rrd.stat().st_size > 0, rec.text()
     ids = sorted(int(m) for a in agents for m in re.findall(r"as agent (\d+)", a.text()))
@@ -507,5 +640,247 @@ def test_compose_commands_run_a_whole_recorded_run_on_the_host(
     anon = make_config("client", connect=[endpoint], extra={"connect/timeout_ms": 2000})
     with pytest.raises(Exception):  # noqa: B017 (zenoh raises its own ZError)
         zenoh.open(anon).close()
-    router.popen.send_signal(signal.SIGTERM)
+    router.popen.terminate()
     assert router.wait(10) == 0
+
+
+# -- for real: the image and the compose file in a Docker engine ------------------------------
+@pytest.fixture(scope="module")
+def engine() -> de.Engine:
+    eng = de.engine()
+    if isinstance(eng, str):
+        pytest.skip(f"no usable Docker engine: {eng}")
+    return eng
+
+
+@pytest.fixture(scope="module")
+def image(engine: de.Engine) -> de.Built:
+    """docker/build.sh, once per module: online if the default base can be had, else offline."""
+    online = os.environ.get("DISAGREE_DOCKER_BUILD") == "online" or engine.can_pull(de.DEFAULT_BASE)
+    if not online and (why := de.offline_problem(engine)):
+        pytest.skip(why)
+    return de.build_image(engine)
+
+
+@pytest.fixture(scope="module")
+def compose_files(engine: de.Engine, image: de.Built) -> list[Path]:
+    """compose.yaml, with the project-router override where eclipse/zenoh cannot be pulled."""
+    router_image = load_compose()["services"]["router"]["image"]
+    if engine.can_pull(router_image):
+        return [COMPOSE]
+    return [COMPOSE, PROJECT_ROUTER]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, np.ndarray]:
+    """The in-process run of the compose file's scenario and seed (its world's run flags)."""
+    _, world = command(load_compose()["services"]["world"])
+    run = [a for k, v in world.items() if k not in PROCESS_FLAGS | {"--run-id"} for a in (k, v)]
+    out = tmp_path_factory.mktemp("reference") / "ref.npz"
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--in-process", "--no-record"]
+    cmd += [*map(str, run), "--export", str(out), "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env())
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    return dict(np.load(out))
+
+
+@pytest.fixture(scope="module")
+def flock(
+    engine: de.Engine, compose_files: list[Path], tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[de.Project]:
+    """One compose project for the runs below, its secrets step done and its router up; taken
+    down at the end, whatever happened (with the vfs storage driver, creating and removing
+    a container copies or deletes the whole image: the two runs share their containers)."""
+    proj = de.Project(engine, tmp_path_factory.mktemp("compose"), compose_files, {"RUN_ID": RUN_ID})
+    try:
+        proj.compose("up", "-d", "--no-build", "secrets", "router")
+        yield proj
+    finally:
+        proj.down()
+    assert proj.containers() == [], f"{proj.name}: containers left"
+    assert proj.networks() == [], f"{proj.name}: networks left"
+
+
+def up_the_run(proj: de.Project) -> None:
+    """Recorder, agents and world (created, or started again): --no-deps, since running the
+    secrets step again would give every process credentials the running router does not
+    know.  Compose starts them in order, the world last."""
+    proj.compose("up", "-d", "--no-deps", "--no-build", "--scale", f"agent={N}", *RUN_SERVICES)
+
+
+def recording_of(proj: de.Project, rec: str) -> Path:
+    """The host path of the file the recorder container writes now (the last it named)."""
+    names = re.findall(rf"recording run {RUN_ID} to /runs/(\S+\.rrd)", proj.logs(rec))
+    assert names, proj.logs(rec)[-2000:]
+    return proj.runs / names[-1]
+
+
+def review(rrd: Path, out: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """tools/review.py on the host: its table and its export."""
+    cmd = [sys.executable, str(ROOT / "tools" / "review.py"), str(rrd), "--no-figures"]
+    res = subprocess.run(
+        [*cmd, "--export", str(out)], capture_output=True, text=True, timeout=300, env=env()
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    return res.stdout, dict(np.load(out))
+
+
+def assert_same_run(got: dict[str, np.ndarray], ref: dict[str, np.ndarray], k: int) -> None:
+    """Steps 0..k-1 of ``got`` are those of the in-process run, bit for bit: time,
+    positions, velocities, pins and both separations; per-agent parameters, roles and the
+    resolved configuration too."""
+    for name in ("x", "v", "pins", "d", "dhat"):
+        assert got[name].shape == ref[name][:k].shape, name
+        nan = got[name].dtype.kind == "f"  # NaN where a pair is not neighbours
+        same = np.array_equal(got[name], ref[name][:k], equal_nan=nan)
+        assert same, f"{name} differs from the in-process run"
+    for name in ("r", "d0", "d_min", "d_max", "k_d", "role"):
+        assert np.array_equal(got[name], ref[name]), name
+    assert np.array_equal(got["t"], ref["t"][:k]), "t differs from the in-process run"
+    assert json.loads(str(got["config"])) == json.loads(str(ref["config"]))
+
+
+def test_the_image_builds_and_is_laid_out(engine: de.Engine, image: de.Built) -> None:
+    """One image for every role, built by docker/build.sh: non-root, no ENTRYPOINT, every
+    role starts, the project's packages are installed and no installer is left."""
+    res = engine("image", "inspect", de.IMAGE, check=True)
+    cfg = json.loads(res.stdout)[0]["Config"]
+    assert cfg["User"] == "10001:10001"
+    assert not cfg.get("Entrypoint")
+    assert cfg["Cmd"] == ["python", "-m", "agent", "--help"]
+    assert "/opt/venv/bin" in next(e for e in cfg["Env"] if e.startswith("PATH="))
+    check = (
+        "import importlib.metadata as md, importlib.util as u, json, os, sys; "
+        "print(json.dumps(dict(uid=os.getuid(), python=sys.version_info[:2], "
+        "packages=sorted({f.parts[0] for f in md.files('disagree') if f.suffix == '.py'}), "
+        "pip=u.find_spec('pip') is not None, viewer=u.find_spec('rerun_cli') is not None)))"
+    )
+    roles = "agent world recorder protocol.router protocol.security"
+    script = f"for m in {roles}; do python -m $m --help > /dev/null || exit 1; done; "
+    res = engine(
+        "run", "--rm", "--network", "none", de.IMAGE, "sh", "-c", script + f'python -c "{check}"'
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert got == {
+        "uid": 10001,
+        "python": [3, 11],
+        "packages": sorted({p.split("/")[0] for p in project_packages()}),
+        "pip": False,
+        "viewer": False,
+    }, got
+    size = int(engine("image", "inspect", "--format", "{{.Size}}", de.IMAGE).stdout)
+    print(f"\nimage {de.IMAGE}: {image.mode} build, {size / 1e6:.0f} MB, {image.seconds:.0f} s")
+
+
+def test_compose_runs_the_in_process_run_and_keeps_intruders_out(
+    engine: de.Engine,
+    compose_files: list[Path],
+    flock: de.Project,
+    reference: dict[str, np.ndarray],
+) -> None:
+    """`compose up --scale agent=7`: the recording lands on the host and, read back with
+    tools/review.py, is the in-process run bit for bit (lockstep).  During the run a container
+    on the compose network without credentials gets no session, and one with agent 3's
+    credentials (tests/hostile.py) forges commands for agent 5 for every step, and beacons,
+    eavesdrops and claims id 5: the router refuses it all, so the run is unchanged."""
+    proj = flock
+    # the intruders are created first (with vfs that takes seconds), so they can start within
+    # a second once the run is going
+    hostile = ["-v", f"{ROOT / 'tests' / 'hostile.py'}:/opt/hostile.py:ro"]
+    hostile += ["-v", f"{proj.secure}:/secure:ro", "-v", f"{proj.tmp / 'out'}:/out"]
+    base = ["python", "/opt/hostile.py", "--connect", ROUTER_ENDPOINT, "--run-id", RUN_ID]
+    anon = proj.create("anonymous", de.IMAGE, [*base, "--out", "/out/anon.json"], *hostile)
+    agent3 = proj.create(
+        "agent3",
+        de.IMAGE,
+        [*base, "--zenoh-config", f"{SECURE}/agent-3.json5", "--out", "/out/agent3.json"]
+        + ["--victim", "5", "--claim", "5", "--steps", str(STEPS), "--rounds", str(ROUNDS)]
+        + ["--duration", "300"],
+        *hostile,
+    )
+    up_the_run(proj)
+    rec, world = proj.container("recorder"), proj.container("world")
+    router = proj.container("router")
+    agents = proj.containers("agent")
+    assert len(agents) == N
+    de.wait_for(lambda: f"run {RUN_ID} started" in proj.logs(rec), 180, "the run's start")
+    engine("start", anon, check=True)
+    engine("start", agent3, check=True)
+    assert proj.exit_code(anon, 120) == 3, proj.logs(anon)  # no session at all
+    assert proj.exit_code(world, 600) == 0, proj.logs(world)[-3000:]
+    for a in agents:
+        assert proj.exit_code(a, 60) == 0, proj.logs(a)[-2000:]
+    assert proj.exit_code(rec, 120) == 0, proj.logs(rec)[-2000:]
+    assert proj.exit_code(agent3, 120) == 0, proj.logs(agent3)[-3000:]
+    assert proj.state(router)["Running"], "the router keeps running after the run"
+    wlog, rlog = proj.logs(world, timestamps=True), proj.logs(rec)
+    assert re.search(rf"run {RUN_ID} ended \(done\): {STEPS} steps .*, 0 missed", wlog), wlog
+    assert "rejected" not in wlog
+    rrd = recording_of(proj, rec)
+    assert rrd.name == f"{RUN_ID}.rrd" and rrd.is_file()
+    assert re.search(rf"wrote {STEPS + 1} steps to /runs/{rrd.name} \(done\); 0 refused", rlog)
+    ids = sorted(int(m) for a in agents for m in re.findall(r"as agent (\d+)", proj.logs(a)))
+    assert ids == list(range(N)), ids  # --id auto gave each replica its own id
+    # the recording, on the host, read back there: the in-process run bit for bit
+    table, got = review(rrd, proj.tmp / "compose.npz")
+    assert "truncated" not in table
+    assert_same_run(got, reference, STEPS + 1)
+    # the intruders: no credentials, no session; agent 3's got one and nothing it sent to
+    # agent 5 mattered (the run above); its claim of id 5 (a query on join/5) was refused by
+    # the router's ACL, so no reply ever came (docs/protocol.md: per-id join keys)
+    out = json.loads((proj.tmp / "out" / "anon.json").read_text())
+    assert out["opened"] is False, out
+    out = json.loads((proj.tmp / "out" / "agent3.json").read_text())
+    assert out["opened"] and out["world_seen"] and out["rounds"] == ROUNDS, out
+    assert out["join_replies"] == [], out
+    assert set(out["received"]) <= {"beacons"}, out["received"]  # at most agent 3's own
+    assert "refused a join" not in wlog  # the claim never reached the world
+    if PROJECT_ROUTER in compose_files:
+        # the project's router logs each refusal (zenohd only traces them): forged commands
+        # for agent 5 reached it while the world ran, and were dropped there
+        rtlog = proj.logs(router, timestamps=True)
+        denied = de.log_times(rtlog, rf"denied: agent-3 may not put on flock/{RUN_ID}/command/5")
+        start = de.log_times(proj.logs(rec, timestamps=True), rf"run {RUN_ID} started")
+        end = de.log_times(wlog, rf"run {RUN_ID} ended")
+        assert denied and start and end, rtlog[-3000:]
+        assert start[-1] < denied[0] < end[-1], (start, denied, end)
+        assert f"denied: agent-3 may not query on flock/{RUN_ID}/join/5" in rtlog
+        assert "refused a connection" in rtlog
+
+
+def test_compose_down_mid_run_leaves_a_complete_recording(
+    flock: de.Project, reference: dict[str, np.ndarray]
+) -> None:
+    """`compose down` while the world runs (the same project, the run started again): it
+    stops the world first, which ends the run and tells the agents, then the rest; the
+    recorder closes a complete file (Rerun's footer included) of the steps run so far, which
+    are those of the in-process run."""
+    proj = flock
+    started, recording = f"run {RUN_ID} started", f"recording run {RUN_ID} to"
+    before = proj.containers("recorder")  # the first run's recorder, if that test ran
+    seen = proj.logs(before[0]) if before else ""
+    up_the_run(proj)
+    rec, world = proj.container("recorder"), proj.container("world")
+    logs = {"world": proj.tmp / "world.log", "recorder": proj.tmp / "recorder.log"}
+    proj.follow_logs(world, logs["world"])  # the logs outlive the containers
+    proj.follow_logs(rec, logs["recorder"])
+    for what in (recording, started):
+        n = seen.count(what)
+        de.wait_for(lambda w=what, n=n: proj.logs(rec).count(w) > n, 180, what)
+    rrd = recording_of(proj, rec)  # the second run's file: ctest-2.rrd
+    # some hundreds of steps in (the recorder flushes every second): about a quarter
+    de.wait_for(lambda: rrd.is_file() and rrd.stat().st_size > 1_000_000, 120, "some flushes")
+    proj.compose("down", timeout=600)
+    assert proj.containers() == []
+    proj.wait_followers()
+    table, got = review(rrd, proj.tmp / "down.npz")
+    assert "truncated" not in table, table  # the file ends as Rerun ends a clean recording
+    k = len(got["x"])
+    assert 10 < k < STEPS + 1, f"down did not stop the run midway ({k} steps)"
+    assert_same_run(got, reference, k)
+    wlog, rlog = logs["world"].read_text(), logs["recorder"].read_text()
+    world_end = re.findall(rf"run {RUN_ID} ended \((\w+)\): (\d+) steps", wlog)
+    assert world_end and world_end[-1][0] != "done", wlog[-3000:]
+    wrote = re.findall(rf"wrote (\d+) steps to /runs/{rrd.name} \((\w+)\)", rlog)
+    assert wrote and int(wrote[-1][0]) == k, rlog[-3000:]
