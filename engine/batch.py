@@ -29,6 +29,7 @@ from runconfig.kinds import HONEST, kind_params
 from runconfig.run import RunConfig
 from world import physics
 from world.metrics import METRIC_NAMES
+from world.pairs import SensedPairs, recorded, sparse, sparse_export
 
 DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
 PAIR_MEAN_MAX_N = 256  # pair_mean (all n(n-1)/2 pairs, n^2 per step) up to this n, else NaN
@@ -402,18 +403,34 @@ class Batch:
     # -- one flock's state, as the reference's StepState --------------------------------
 
     def flock_state(self, f: int, pr: Pairs, mets: np.ndarray) -> StepState:
-        """Flock f's state at the start of step k as :class:`engine.runner.StepState` (dense
-        (n, n) arrays: for recording and checks, not for large n)."""
+        """Flock f's state at the start of step k as :class:`engine.runner.StepState`: dense
+        (n, n) arrays up to ``world.pairs.DENSE_PAIRS_MAX_N`` agents, above it the sensed
+        pairs only (``StepState.pairs``, :class:`world.pairs.SensedPairs`)."""
         n, lo = self.n, f * self.n
         x, v = self.x[lo : lo + n].copy(), self.v[lo : lo + n].copy()
-        s = np.zeros((n, n), dtype=bool)
         a, b = np.searchsorted(pr.i, [lo, lo + n])  # the pairs are sorted by i
+        pins, mt = self.pins[lo : lo + n].copy(), tuple(float(m) for m in mets[f])
+        if sparse(n):
+            return StepState(
+                self.k, self.k * self.world.ts, x, v, pins, None, None, None, None, mt,
+                pairs=self.flock_pairs(pr, a, b, lo),
+            )  # fmt: skip
+        s = np.zeros((n, n), dtype=bool)
         s[pr.i[a:b] - lo, pr.j[a:b] - lo] = True
         d, dh = self.memory.rows(f, n, "d"), self.memory.rows(f, n, "dhat")
         return StepState(
-            self.k, self.k * self.world.ts, x, v, self.pins[lo : lo + n].copy(), s,
-            pair_distances(x), d, dh, tuple(float(m) for m in mets[f]),
+            self.k, self.k * self.world.ts, x, v, pins, s, pair_distances(x), d, dh, mt
         )  # fmt: skip
+
+    def flock_pairs(self, pr: Pairs, a: int, b: int, lo: int) -> SensedPairs:
+        """Pairs a:b of ``pr`` (one flock's, rows from ``lo``) with their memory before this
+        step's first sightings (NaN for a pair first seen now), local ids."""
+        state, found, slot = self.memory.state, pr.found[a:b], pr.slot[a:b]
+        d, dh = np.full(b - a, math.nan), np.full(b - a, math.nan)
+        d[found], dh[found] = state["d"][slot[found]], state["dhat"][slot[found]]
+        return SensedPairs(
+            pr.i[a:b] - lo, pr.j[a:b] - lo, pr.dist[a:b].copy(), d, dh, pr.edge[a:b].copy()
+        )
 
 
 def _nonzero(dist: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
@@ -441,14 +458,19 @@ def check_batch(configs: Sequence[RunConfig]) -> None:
             )
 
 
-def needed_bytes(flocks: int, n: int, dim: int, steps: int, record: bool) -> int:
+def needed_bytes(
+    flocks: int, n: int, dim: int, steps: int, record: bool, record_every: int = 1
+) -> int:
     """Estimated peak memory of :func:`run_batch`, bytes: the state, the candidate pairs and
-    the memory (about 20 neighbours per agent at most), plus the recorded arrays."""
+    the memory (about 20 neighbours per agent at most), plus the recorded arrays (every
+    ``record_every``-th step; (n, n) d, dhat up to DENSE_PAIRS_MAX_N agents, else sparse)."""
     rows = flocks * n
     cand = flocks * n * (n - 1) if n <= physics.DENSE_MAX_N else rows * 40
     work = rows * dim * 8 * 8 + cand * (dim + 6) * 8 * 3
     mem = flocks * n * n * 17 if flocks * n * n <= DENSE_MEMORY_MAX else rows * 40 * 24
-    rec = flocks * (steps + 1) * (n * n * 16 + n * dim * 16 + n) if record else 0
+    kept = steps // max(1, record_every) + 2
+    per_pair = n * 40 * 24 if sparse(n) else n * n * 16  # ~20 sensed pairs an agent at most
+    rec = flocks * kept * (per_pair + n * dim * 16 + n) if record else 0
     return int(work + mem + rec + flocks * (steps + 1) * len(METRIC_NAMES) * 8)
 
 
@@ -469,41 +491,58 @@ def run_batch(
     progress: Callable[[Progress], None] | None = None,
     index: str = "auto",
     memory_limit: int | None = None,
+    record_every: int = 1,
 ) -> list[RunResult]:
     """Run B flocks (one ``RunConfig`` each) ``steps`` steps together; one RunResult each.
 
     ``record=False`` keeps only the metrics; ``on_step(k, batch, pairs, metrics)`` sees every
     step (``batch.flock_state(f, pairs, metrics)`` gives a flock's StepState); ``progress``
     is called about every second; ``memory_limit`` (bytes) refuses a batch whose estimate is
-    above it with :class:`BatchTooLarge`, before any step.
+    above it with :class:`BatchTooLarge`, before any step.  ``record_every`` K keeps the
+    arrays of every K-th step and the last (``world.pairs.recorded``; their steps in
+    ``extra["k"]``, the metrics stay every step's); a large flock (``world.pairs.sparse``)
+    keeps its sensed pairs (``world.pairs.sparse_export``, in ``extra``), d and dhat None.
     """
     check_batch(configs)
     c0 = configs[0]
     B, n, dim, steps = len(configs), c0.n, c0.dim, c0.steps
-    need = needed_bytes(B, n, dim, steps, record)
+    every = int(record_every)
+    if every < 1:
+        raise ConfigError(f"record_every must be >= 1, got {record_every}")
+    need = needed_bytes(B, n, dim, steps, record, every)
     if memory_limit is not None and need > memory_limit:
         raise BatchTooLarge(
             f"a batch of {B} flock(s) of n = {n}, {steps} steps{' recorded' if record else ''} "
             f"needs about {need / 2**30:.1f} GiB; {memory_limit / 2**30:.1f} GiB available "
-            "(fewer flocks or steps, or record=False / no export)"
+            "(fewer flocks or steps, a larger record_every, or record=False / no export)"
         )
     batch = Batch(configs, index=index)
-    shape = (steps + 1) if record else 0
+    ks = [k for k in range(steps + 1) if recorded(k, steps, every)] if record else []
+    shape, big = len(ks), sparse(n)
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))
     pins = np.zeros((B, shape, n), dtype=bool)
-    ds, dhs = np.zeros((B, shape, n, n)), np.zeros((B, shape, n, n))
+    dn = 0 if big else n
+    ds, dhs = np.zeros((B, shape, dn, dn)), np.zeros((B, shape, dn, dn))
+    kept: list[list[SensedPairs]] = [[] for _ in range(B)]
     mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
     t0 = last = time.perf_counter()
+    row = 0
     for k in range(steps + 1):
         pr = batch.sense()
         mets[:, k] = m = batch.metrics(pr)
-        if record:
-            xs[:, k] = batch.x.reshape(B, n, dim)
-            vs[:, k] = batch.v.reshape(B, n, dim)
-            pins[:, k] = batch.pins.reshape(B, n)
+        if record and recorded(k, steps, every):
+            xs[:, row] = batch.x.reshape(B, n, dim)
+            vs[:, row] = batch.v.reshape(B, n, dim)
+            pins[:, row] = batch.pins.reshape(B, n)
             for f in range(B):
-                ds[f, k] = batch.memory.rows(f, n, "d")
-                dhs[f, k] = batch.memory.rows(f, n, "dhat")
+                if big:
+                    lo = f * n
+                    a, b = np.searchsorted(pr.i, [lo, lo + n])
+                    kept[f].append(batch.flock_pairs(pr, a, b, lo))
+                else:
+                    ds[f, row] = batch.memory.rows(f, n, "d")
+                    dhs[f, row] = batch.memory.rows(f, n, "dhat")
+            row += 1
         if on_step is not None:
             on_step(k, batch, pr, m)
         if k == steps:
@@ -516,10 +555,14 @@ def run_batch(
     if progress is not None:
         progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
     t = np.arange(steps + 1) * c0.world.ts
-    return [
-        RunResult(c, t, xs[f], vs[f], pins[f], ds[f], dhs[f], mets[f])
-        for f, c in enumerate(configs)
-    ]
+    out = []
+    for f, c in enumerate(configs):
+        extra = {"k": np.asarray(ks, dtype=np.int64)} if record and every > 1 else {}
+        if record and big:
+            extra.update(sparse_export(kept[f]))
+        d, dh = (None, None) if big else (ds[f], dhs[f])
+        out.append(RunResult(c, t, xs[f], vs[f], pins[f], d, dh, mets[f], extra))
+    return out
 
 
 def run(
@@ -529,12 +572,14 @@ def run(
     progress: Callable[[Progress], None] | None = None,
     index: str = "auto",
     memory_limit: int | None = None,
+    record_every: int = 1,
 ) -> RunResult:
-    """One flock with the batched engine: the interface of :func:`engine.runner.run`."""
+    """One flock with the batched engine: the interface of :func:`engine.runner.run`;
+    ``on_step`` sees the recorded steps (every ``record_every``-th and the last)."""
 
     def each(k: int, batch: Batch, pr: Pairs, m: np.ndarray) -> None:
-        if on_step is not None:
+        if on_step is not None and recorded(k, config.steps, record_every):
             on_step(batch.flock_state(0, pr, m))
 
     hook = each if on_step is not None else None
-    return run_batch([config], record, hook, progress, index, memory_limit)[0]
+    return run_batch([config], record, hook, progress, index, memory_limit, record_every)[0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,9 @@ class StepState:
     d: np.ndarray  # (n, n), NaN where never seen
     dhat: np.ndarray  # (n, n)
     metrics: tuple[float, ...] = ()  # step_metrics(...).as_tuple(), in METRIC_NAMES order
+    # a large flock (world.pairs.sparse(n)): its sensed pairs (world.pairs.SensedPairs), and
+    # s, dist, d, dhat are None (no (n, n) array)
+    pairs: Any = None
 
 
 @dataclass
@@ -44,8 +48,8 @@ class RunResult:
     x: np.ndarray
     v: np.ndarray
     pins: np.ndarray
-    d: np.ndarray
-    dhat: np.ndarray
+    d: np.ndarray | None  # None for a large flock: its pairs are in extra (world.pairs)
+    dhat: np.ndarray | None
     metrics: np.ndarray  # (K+1, len(METRIC_NAMES))
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
