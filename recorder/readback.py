@@ -30,6 +30,7 @@ import numpy as np
 from protocol.config import ConfigError
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES
+from world.pairs import SensedPairs
 
 os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd)
 
@@ -48,7 +49,9 @@ class Recording:
     """A run as read back from its recording, steps in ascending k.
 
     ``x``, ``v`` (K, N, dim), ``pins`` (K, N), ``d``, ``dhat`` (K, N, N) are indexed by agent id
-    (N = max(n, largest id + 1)); NaN (False for pins) where an agent was not live.
+    (N = max(n, largest id + 1)); NaN (False for pins) where an agent was not live.  A large
+    flock recorded sparse (``world.pairs``) has ``d`` and ``dhat`` None and ``pairs``, one
+    :class:`world.pairs.SensedPairs` per step (D left NaN: it follows from x).
     """
 
     path: Path
@@ -61,13 +64,14 @@ class Recording:
     x: np.ndarray
     v: np.ndarray
     pins: np.ndarray
-    d: np.ndarray
-    dhat: np.ndarray
+    d: np.ndarray | None
+    dhat: np.ndarray | None
     metrics: np.ndarray  # (K, len(METRIC_NAMES)), NaN where not recorded
     truncated: bool = False  # the file does not end with Rerun's end-of-stream frame
     complete_bytes: int = 0
     file_bytes: int = 0
     agent_params: dict[str, list[Any]] = field(default_factory=dict)
+    pairs: list[SensedPairs] | None = None  # a large flock's sensed pairs, per step
 
     @property
     def steps(self) -> int:
@@ -245,7 +249,7 @@ def _state(
     """(steps, live ids per step, the arrays x, v, pins, d, dhat by agent id) of ``/state``."""
     state: dict[str, dict[int, np.ndarray]] = {}
     for batch in batches:
-        for name in ("ids", "pins", "x", "v", "d", "dhat"):
+        for name in ("ids", "pins", "x", "v", "d", "dhat", "pair_i", "pair_j"):
             rows = _column_rows(batch, name)
             if rows:
                 state.setdefault(name, {}).update(rows)
@@ -261,6 +265,17 @@ def _state(
     x = np.full((K, nmax, dim), math.nan)
     v = np.full((K, nmax, dim), math.nan)
     pins = np.zeros((K, nmax), dtype=bool)
+    if state.get("pair_i"):  # a large flock, recorded sparse (world.pairs): no (N, N) array
+        pairs = []
+        for a, (k, g) in enumerate(zip(ks, ids, strict=True)):
+            m = len(g)
+            x[a, g] = np.asarray(state["x"][k], dtype=float).reshape(m, dim)
+            v[a, g] = np.asarray(state["v"][k], dtype=float).reshape(m, dim)
+            pins[a, g] = np.asarray(state["pins"][k], dtype=bool)
+            pi, pj = state["pair_i"].get(k, ()), state["pair_j"].get(k, ())
+            pd, ph = state.get("d", {}).get(k, ()), state.get("dhat", {}).get(k, ())
+            pairs.append(SensedPairs.of(pi, pj, pd, ph))
+        return ks, ids, {"x": x, "v": v, "pins": pins, "d": None, "dhat": None, "pairs": pairs}
     d = np.full((K, nmax, nmax), math.nan)
     dhat = np.full((K, nmax, nmax), math.nan)
     for a, (k, g) in enumerate(zip(ks, ids, strict=True)):

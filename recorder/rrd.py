@@ -27,6 +27,13 @@ entity                      content
 ``/separation/error``       heatmap of |e_ij| = |dhat_ji - d_ij| (pairs x time bins)
 ==========================  ========================================================
 
+A large flock (n > ``world.pairs.DENSE_PAIRS_MAX_N``) is recorded without any (n, n) array:
+``/state`` carries ``pair_i``, ``pair_j`` (the sensed pairs, int32) and ``d``, ``dhat`` at
+those pairs instead of (m * m) arrays; ``/agents/d`` and the trails are left out, agents are
+not labelled, and ``/separation/error`` is a histogram of |e_ij| (pairs per bin of
+``world.pairs.ERROR_BIN_WIDTH`` m x time bins).  ``record_every`` K records every K-th step
+and the last (``world.pairs.recorded``), for any n.
+
 Flushing: the rows of a step are buffered in Python and sent with ``send_columns`` every
 ``flush_steps`` steps or ``flush_seconds`` of wall time, whichever comes first, then the
 stream is flushed to the file.  Rerun writes its footer only on a clean :meth:`close`; after a
@@ -57,6 +64,15 @@ from protocol.config import AgentParams
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
+from world.pairs import (
+    DENSE_PAIRS_MAX_N,
+    ERROR_BIN_WIDTH,
+    ERROR_BINS,
+    SensedPairs,
+    error_histogram,
+    recorded,
+    sparse,
+)
 from world.physics import graph, sense
 
 # Rerun's viewer sends anonymous usage data unless `CI` is set (re_analytics); tools and tests
@@ -128,16 +144,21 @@ def software_versions() -> dict[str, str]:
     return out
 
 
-def blueprint(dim: int = 2) -> rrb.Blueprint:
-    """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap."""
+def blueprint(dim: int = 2, large: bool = False) -> rrb.Blueprint:
+    """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap
+    (``large``: a flock recorded sparse, the histogram of |e_ij| and no per-agent d_ij)."""
     flock_view = rrb.Spatial3DView if dim == 3 else rrb.Spatial2DView
     series = rrb.TimeSeriesView
+    heat = "separation error |e_ij| (pairs x time)"
+    if large:
+        heat = f"separation error: pairs per |e_ij| bin of {ERROR_BIN_WIDTH:g} m (x time)"
+    per_agent = [] if large else [series(name="d_ij per agent (m)", contents=["/agents/d"])]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 flock_view(name="flock", origin="/world", contents="/world/**"),
                 rrb.TensorView(
-                    name="separation error |e_ij| (pairs x time)",
+                    name=heat,
                     origin="/separation/error",
                     scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
                 ),
@@ -163,7 +184,7 @@ def blueprint(dim: int = 2) -> rrb.Blueprint:
                     series(name="separation error (m)", contents=["/metrics/sep_error"]),
                     series(name="centroid to x_r (m)", contents=["/metrics/centroid_dist"]),
                 ),
-                series(name="d_ij per agent (m)", contents=["/agents/d"]),
+                *per_agent,
             ),
             column_shares=[3, 2],
         ),
@@ -195,6 +216,7 @@ class RunRecorder:
         trail_stride: int = 5,
         heatmap_steps: int = 250,
         params: Callable[[int], AgentParams] | None = None,
+        record_every: int = 1,
     ) -> None:
         # about 60 lines: every option and buffer of a recording is set up here, in one place
         self.config = config
@@ -209,6 +231,10 @@ class RunRecorder:
         self.flush_seconds = float(flush_seconds)
         self.trail_stride = max(1, int(trail_stride))
         self.heatmap_steps = max(1, int(heatmap_steps))
+        if int(record_every) < 1:
+            raise ValueError(f"record_every must be >= 1, got {record_every}")
+        self.record_every = int(record_every)
+        self.large = sparse(config.n)  # per-pair data sparse, no (n, n) array
         self.dim = config.dim
         self.ts = config.world.ts
         self.url: str | None = None
@@ -224,18 +250,21 @@ class RunRecorder:
         self._x_r = np.asarray(config.agents[0].x_r if config.n else (0.0,) * self.dim, float)
         # pair slots for the per-agent d_ij series and the heatmap: ids 0..slots-1
         self.slots = max(config.n, 1)
-        self._pair_mask = ~np.eye(self.slots, dtype=bool)
-        # heatmap of |e_ij| in time bins, accumulated as sums and counts
+        side = 1 if self.large else self.slots
+        self._pair_mask = ~np.eye(side, dtype=bool)
+        # heatmap of |e_ij| in time bins, accumulated as sums and counts (a large flock: the
+        # pairs per bin of |e_ij|, world.pairs.error_histogram)
         total = max(config.steps + 1, 1)
         self._bin = max(1, math.ceil(total / HEATMAP_COLUMNS))
         nbins = math.ceil(total / self._bin)
-        self._hsum = np.zeros((nbins, self.slots, self.slots), dtype=np.float64)
-        self._hcnt = np.zeros((nbins, self.slots, self.slots), dtype=np.int32)
+        self._hsum = np.zeros((nbins, side, side), dtype=np.float64)
+        self._hcnt = np.zeros((nbins, side, side), dtype=np.int32)
+        self._hist = np.zeros((nbins, ERROR_BINS), dtype=np.int64) if self.large else None
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
-        bp = blueprint(self.dim)
+        bp = blueprint(self.dim, self.large)
         if serve:
             self.rec.set_sinks(
                 rr.FileSink(str(self.path)),
@@ -292,10 +321,10 @@ class RunRecorder:
         static = {"static": True}
         if self.dim == 3:
             target: Any = rr.Points3D([self._x_r], radii=[0.5], labels=["x_r"], colors=[(0, 0, 0)])
-            agents: Any = rr.Points3D.from_fields(show_labels=True)
+            agents: Any = rr.Points3D.from_fields(show_labels=not self.large)
         else:
             target = rr.Points2D([self._x_r], radii=[0.5], labels=["x_r"], colors=[(0, 0, 0)])
-            agents = rr.Points2D.from_fields(show_labels=True)
+            agents = rr.Points2D.from_fields(show_labels=not self.large)
         rec.log("/world/target", target, **static)
         rec.log("/world/agents", agents, **static)
         for name in METRIC_NAMES:
@@ -304,6 +333,8 @@ class RunRecorder:
                 rr.SeriesLines(names=[name], colors=[METRIC_COLORS[name]], widths=[1.5]),
                 **static,
             )
+        if self.large:
+            return
         pairs = [(i, j) for i in range(self.slots) for j in range(self.slots) if i != j]
         rec.log(
             "/agents/d",
@@ -331,6 +362,7 @@ class RunRecorder:
         s: np.ndarray | None = None,
         dist: np.ndarray | None = None,
         metrics: Sequence[float] | None = None,
+        pairs: SensedPairs | None = None,
     ) -> None:
         """Record the state at the start of step k (before its commands), t = k t_s.
 
@@ -338,26 +370,40 @@ class RunRecorder:
         bool; ``d[a, b]`` is agent ids[a]'s d_ij to ids[b] and ``dhat[a, b]`` its dhat_ji,
         NaN where never seen.  ``s``, ``dist`` (from :func:`world.physics.sense`) and
         ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given.
+        A large flock (``self.large``) gives ``pairs`` and ``metrics`` instead (d, dhat, s and
+        dist are ignored).  Steps that ``record_every`` skips are ignored.
         """
         # about 60 lines: one step copied, its metrics, and the buffering rule, kept together
         if self._closed:
             raise RuntimeError("RunRecorder is closed")
+        if not recorded(int(k), self.config.steps, self.record_every):
+            return
         ids_t = tuple(int(i) for i in ids)
         m = len(ids_t)
         x = np.array(x, dtype=float, copy=True).reshape(m, self.dim)
         v = np.array(v, dtype=float, copy=True).reshape(m, self.dim)
         pins = np.array(pins, dtype=bool, copy=True).reshape(m)
-        d = np.array(d, dtype=float, copy=True).reshape(m, m)
-        dhat = np.array(dhat, dtype=float, copy=True).reshape(m, m)
         if ids_t != self._prev_ids:
             self._ids_arr = np.array(ids_t, dtype=np.int64)
             self._ids_are_slots = ids_t == tuple(range(len(ids_t)))
         ids_arr = self._ids_arr
-        r, d_min, d_max = self._bounds(ids_t)
-        if s is None or dist is None:
-            s, dist = sense(x, r)
-        if metrics is None:
-            metrics = step_metrics(x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r).as_tuple()
+        if self.large:
+            if pairs is None or metrics is None:
+                raise ValueError(
+                    f"a flock of n = {self.config.n} (> {DENSE_PAIRS_MAX_N}) is recorded from "
+                    "its sensed pairs and metrics (log_step(..., pairs=, metrics=))"
+                )
+            d = dhat = s = None
+        else:
+            d = np.array(d, dtype=float, copy=True).reshape(m, m)
+            dhat = np.array(dhat, dtype=float, copy=True).reshape(m, m)
+            r, d_min, d_max = self._bounds(ids_t)
+            if s is None or dist is None:
+                s, dist = sense(x, r)
+            if metrics is None:
+                metrics = step_metrics(
+                    x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r
+                ).as_tuple()
         row = _Row(
             int(k),
             float(t),
@@ -372,9 +418,10 @@ class RunRecorder:
             np.asarray(metrics, dtype=float),
             s,
         )
+        row.pairs = pairs
         self._prev_ids = ids_t
         self._prev_pins = pins
-        if k % self.trail_stride == 0:
+        if k % self.trail_stride == 0 and not self.large:
             self._trail.append((ids_t, x))
             row.trail = self._trail_strips(ids_t)
         self._buf.append(row)
@@ -404,6 +451,7 @@ class RunRecorder:
             s=state.s,
             dist=state.dist,
             metrics=getattr(state, "metrics", None) or None,
+            pairs=getattr(state, "pairs", None),
         )
 
     def _trail_strips(self, ids_t: tuple[int, ...]) -> np.ndarray:
@@ -425,6 +473,10 @@ class RunRecorder:
     def _accumulate_heatmap(self, rows: list[_Row]) -> None:
         """Add |e_ij| of every row to its time bin (sums and counts per ordered pair)."""
         nb = self._hsum.shape[0]
+        if self._hist is not None:  # a large flock: pairs per bin of |e_ij|
+            for r in rows:
+                self._hist[min(max(r.k, 0) // self._bin, nb - 1)] += error_histogram(r.pairs)
+            return
         full = tuple(range(self.slots))
         if all(len(r.ids) == self.slots and tuple(r.ids) == full for r in rows):
             # the common case, vectorised over the batch: agents 0..n-1 all live
@@ -453,6 +505,8 @@ class RunRecorder:
         """
         if self._buf and not self._closed:
             self.flush()
+        if self._hist is not None:  # a large flock: (ERROR_BINS x time bins), no pairs
+            return self._hist.T.astype(float), []
         seen = self._hcnt > 0
         ever = seen.any(axis=0)
         ii, jj = np.nonzero(ever)
@@ -473,7 +527,10 @@ class RunRecorder:
         self.rec.set_time("time", duration=k * self.ts)
         self.rec.log(
             "/separation/error",
-            rr.Tensor(img.astype(np.float32), dim_names=["pair", "time bin"]),
+            rr.Tensor(
+                img.astype(np.float32),
+                dim_names=["|e_ij| bin" if self.large else "pair", "time bin"],
+            ),
         )
         self._heatmap_dirty = False
         self._last_heatmap_k = k
@@ -522,6 +579,8 @@ class RunRecorder:
 
     def _send_d(self, b: _Batch) -> None:
         """``/agents/d``: every agent's d_ij over fixed pair slots (ids 0..slots-1)."""
+        if self.large:
+            return
         rows = b.rows
         full = tuple(range(self.slots))
         if all(len(r.ids) == self.slots and tuple(r.ids) == full for r in rows):
@@ -593,7 +652,7 @@ class RunRecorder:
 
     def _send_edges(self, b: _Batch) -> None:
         """``/world/edges``: the sensing graph's edges {i, j}."""
-        edge_pos, edge_lens = _edge_strips(b.rows)
+        edge_pos, edge_lens = _edge_strips(b.rows, self.dim)
         self.rec.send_columns(
             "/world/edges",
             indexes=b.index(),
@@ -649,9 +708,20 @@ class RunRecorder:
             *raw("pins", [r.pins for r in rows], lens),
             *raw("x", [r.x.ravel() for r in rows], lens * dim),
             *raw("v", [r.v.ravel() for r in rows], lens * dim),
-            *raw("d", [r.d.ravel() for r in rows], lens * lens),
-            *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
         ]
+        if self.large:  # the sensed pairs and their d_ij, dhat_ji (world.pairs.SensedPairs)
+            plens = np.array([r.pairs.i.size for r in rows])
+            cols += [
+                *raw("pair_i", [r.pairs.i.astype(np.int32) for r in rows], plens),
+                *raw("pair_j", [r.pairs.j.astype(np.int32) for r in rows], plens),
+                *raw("d", [r.pairs.d for r in rows], plens),
+                *raw("dhat", [r.pairs.dhat for r in rows], plens),
+            ]
+        else:
+            cols += [
+                *raw("d", [r.d.ravel() for r in rows], lens * lens),
+                *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
+            ]
         self.rec.send_columns("/state", indexes=b.index(), columns=cols)
 
     def close(self) -> None:
@@ -681,7 +751,7 @@ class _Row:
     """One buffered step."""
 
     __slots__ = ("k", "t", "ids", "new_ids", "new_pins", "x", "v", "pins", "d", "dhat")
-    __slots__ += ("metrics", "s", "trail")
+    __slots__ += ("metrics", "s", "trail", "pairs")
 
     def __init__(self, *values: Any) -> None:
         (
@@ -699,6 +769,7 @@ class _Row:
             self.s,
         ) = values
         self.trail: np.ndarray | None = None
+        self.pairs: SensedPairs | None = None
 
 
 class _Batch:
@@ -715,8 +786,13 @@ class _Batch:
         return [rr.TimeColumn("step", sequence=kk), rr.TimeColumn("time", duration=tt)]
 
 
-def _edge_strips(rows: list[_Row]) -> tuple[np.ndarray, np.ndarray]:
+def _edge_strips(rows: list[_Row], dim: int) -> tuple[np.ndarray, np.ndarray]:
     """(E, 2, dim) endpoints of every edge {i, j} of every row, and the edge count per row."""
+    if rows[0].pairs is not None:  # a large flock: from its sensed pairs
+        ends = [(r.x, *r.pairs.edges()) for r in rows]
+        parts = [np.stack([x[i], x[j]], axis=1) for x, i, j in ends]
+        lens = np.array([i.size for _, i, _ in ends])
+        return np.concatenate(parts).reshape(-1, 2, dim), lens
     m = len(rows[0].ids)
     if all(len(r.ids) == m for r in rows):
         adj = np.stack([r.s for r in rows])

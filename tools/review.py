@@ -27,6 +27,7 @@ from recorder.readback import Recording, RecordingError, load  # noqa: E402
 from recorder.rrd import role_color  # noqa: E402
 from world.export import export_arrays, write_npz  # noqa: E402
 from world.metrics import settled_time  # noqa: E402
+from world.pairs import ERROR_BIN_WIDTH, ERROR_BINS, error_histogram, sparse_export  # noqa: E402
 from world.physics import sense  # noqa: E402
 
 FIGURES = ("flock", "connectivity", "violations", "sep_error_heatmap", "bump")
@@ -134,7 +135,11 @@ def summary_table(rec: Recording) -> str:
 def export(rec: Recording) -> dict[str, np.ndarray]:
     """The export arrays (``world.export``) of the recorded steps, plus ``role`` (n,) and ``k``
     (the step of each row: 0..K for a complete recording; a recorder started late begins
-    later, and a state lost on the way is a missing row)."""
+    later, and a state lost on the way is a missing row); a large flock recorded sparse has
+    its sensed pairs (``world.pairs.sparse_export``) instead of d and dhat."""
+    extra = {"role": np.array(rec.roles, dtype=str), "k": rec.k}
+    if rec.pairs is not None:
+        extra.update(sparse_export(rec.pairs))
     return export_arrays(
         rec.config,
         rec.t,
@@ -143,7 +148,7 @@ def export(rec: Recording) -> dict[str, np.ndarray]:
         rec.pins,
         rec.d,
         rec.dhat,
-        extra={"role": np.array(rec.roles, dtype=str), "k": rec.k},
+        extra=extra,
     )
 
 
@@ -259,11 +264,31 @@ def _fig_violations(plt: Any, rec: Recording, path: Path) -> Path:
 
 
 def _fig_heatmap(plt: Any, rec: Recording, path: Path) -> Path:
-    """Separation-error heatmap (paper Fig. 6)."""
+    """Separation-error heatmap (paper Fig. 6); a large flock recorded sparse: the number of
+    sensed pairs per bin of |e_ij| over time (``world.pairs.error_histogram``)."""
     t = rec.t
-    err, pairs = separation_error(rec)
     fig, ax = plt.subplots(figsize=(5.0, 3.0))
     cmap = plt.get_cmap("plasma").with_extremes(bad="white")
+    if rec.pairs is not None:
+        hist = np.stack([error_histogram(p) for p in rec.pairs], axis=1).astype(float)
+        hist[hist == 0] = np.nan
+        top = ERROR_BINS * ERROR_BIN_WIDTH
+        if rec.steps:
+            im = ax.imshow(
+                np.ma.masked_invalid(hist),
+                aspect="auto",
+                interpolation="nearest",
+                cmap=cmap,
+                origin="lower",
+                extent=(t[0], t[-1], 0, top),
+            )
+            fig.colorbar(im, ax=ax, label="sensed pairs")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"|e_ij| (m; top bin: >= {top - ERROR_BIN_WIDTH:g})")
+        ax.grid(False)
+        ax.set_title("separation error |dhat_ji - d_ij|, pairs per bin")
+        return _save(fig, path)
+    err, pairs = separation_error(rec)
     if err.size:
         im = ax.imshow(
             np.ma.masked_invalid(np.abs(err)),
@@ -300,17 +325,25 @@ def _draw_flock(ax: object, rec: Recording, a: int, role_color: object) -> None:
     """One step of the flock: edges, pinned rings, agents by role with ids, target x_r."""
     x = rec.x[a]
     live = np.flatnonzero(~np.isnan(x[:, 0]))
-    r = np.array([rec.config.agents[i].r if i < rec.config.n else np.nan for i in live])
-    s, _ = sense(x[live], r)
-    adj = s & s.T
-    for b, c in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
-        i, j = live[b], live[c]
-        ax.plot([x[i, 0], x[j, 0]], [x[i, 1], x[j, 1]], color="0.6", linewidth=0.7, zorder=1)
+    large = rec.pairs is not None  # recorded sparse: edges from its pairs, no ids drawn
+    if large:
+        from matplotlib.collections import LineCollection
+
+        ei, ej = rec.pairs[a].edges()
+        segs = np.stack([x[ei, :2], x[ej, :2]], axis=1)
+        ax.add_collection(LineCollection(segs, colors="0.6", linewidths=0.3, zorder=1))
+    else:
+        r = np.array([rec.config.agents[i].r if i < rec.config.n else np.nan for i in live])
+        s, _ = sense(x[live], r)
+        adj = s & s.T
+        for b, c in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
+            i, j = live[b], live[c]
+            ax.plot([x[i, 0], x[j, 0]], [x[i, 1], x[j, 1]], color="0.6", linewidth=0.7, zorder=1)
     pinned = live[rec.pins[a, live]]
     ax.scatter(
         x[pinned, 0],
         x[pinned, 1],
-        s=160,
+        s=12 if large else 160,
         facecolors="none",
         edgecolors="goldenrod",
         linewidths=1.5,
@@ -321,8 +354,8 @@ def _draw_flock(ax: object, rec: Recording, a: int, role_color: object) -> None:
     for role in sorted({roles[i] for i in live}):
         sel = [i for i in live if roles[i] == role]
         color = np.array(role_color(role)) / 255.0
-        ax.scatter(x[sel, 0], x[sel, 1], s=40, color=color, zorder=3, label=role)
-    for i in live:
+        ax.scatter(x[sel, 0], x[sel, 1], s=2 if large else 40, color=color, zorder=3, label=role)
+    for i in [] if large else live:
         ax.annotate(
             str(i), (x[i, 0], x[i, 1]), xytext=(4, 4), textcoords="offset points", fontsize=7
         )

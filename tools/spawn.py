@@ -71,6 +71,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
     p.add_argument("--export", metavar="NPZ", help="--in-process: write the run's arrays here")
+    p.add_argument(
+        "--record-every",
+        type=int,
+        metavar="K",
+        help="--in-process: record and export every K-th step and the last (default: 1 up to "
+        "1,000 agents, ceil(n / 1,000) above; above 256 agents per-pair data are sparse)",
+    )
     p.add_argument("--trace", metavar="NPZ", help="the world writes t, x, v, pins of every step")
     p.add_argument(
         "--engine",
@@ -122,18 +129,34 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
     from recorder.inprocess import record_run
     from world.export import export_arrays, write_npz
     from world.metrics import settled_time
+    from world.pairs import DENSE_PAIRS_MAX_N, default_record_every
+    from world.pairs import sparse as is_sparse
 
     t0 = time.perf_counter()
     path = None
     keep = args.export is not None  # the arrays of every step, only for the export
+    every = args.record_every or default_record_every(config.n)
     try:
-        opts = batch_options(args, config) if args.engine == "batch" else {}
+        if every < 1:
+            raise ConfigError(f"--record-every must be >= 1, got {every}")
+        if args.engine == "reference" and is_sparse(config.n) and not args.no_record:
+            raise ConfigError(
+                f"recording n = {config.n} (> {DENSE_PAIRS_MAX_N}) in-process needs the batch "
+                "engine (--engine batch: per-pair data sparse) or --no-record"
+            )
+        opts = batch_options(args, config, every) if args.engine == "batch" else {}
         if args.no_record:
             res = run_function(args.engine)(config, record=keep, **opts)
         else:
             rrd = Path(args.record_dir) / f"{run_id}.rrd"
             res, path = record_run(
-                config, rrd, run_id, record=keep, engine=args.engine, run_options=opts
+                config,
+                rrd,
+                run_id,
+                record=keep,
+                engine=args.engine,
+                run_options=opts,
+                record_every=every,
             )
     except ConfigError as e:
         print(f"spawn: {e}", file=sys.stderr)
@@ -158,13 +181,33 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
         )
     )
     if args.export:
-        arrays = export_arrays(
-            config, res.t, res.x, res.v, res.pins, res.d, res.dhat, {"role": role_array(config)}
-        )
+        arrays = export_arrays(*exported(res, config, every))
+        arrays["role"] = role_array(config)
         print(f"export: {write_npz(args.export, arrays)}")
     if path is not None:
         print(f"recording: {path}")
     return 0
+
+
+def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
+    """(config, t, x, v, pins, d, dhat, extra) of the exported steps (every ``every``-th and
+    the last, ``world.pairs.recorded``): the batch engine keeps only those, the reference
+    all; ``extra`` has ``k`` when every > 1 and a large flock's sparse pairs."""
+    import numpy as np
+
+    from world.pairs import recorded
+
+    k = res.extra.get("k")
+    if k is None:
+        k = np.array([a for a in range(len(res.t)) if recorded(a, len(res.t) - 1, every)])
+        if len(k) < len(res.x):  # the reference kept every step: take the exported ones
+            res.x, res.v, res.pins = res.x[k], res.v[k], res.pins[k]
+            if res.d is not None:
+                res.d, res.dhat = res.d[k], res.dhat[k]
+    extra = dict(res.extra)
+    if every > 1:
+        extra["k"] = k
+    return config, res.t[k], res.x, res.v, res.pins, res.d, res.dhat, extra
 
 
 RECORD_MAX_BYTES_SHARE = 0.5  # a recording's (n, n) buffers may take this much of the memory
@@ -181,14 +224,16 @@ def available_bytes() -> int | None:
     return None
 
 
-def batch_options(args: argparse.Namespace, config: RunConfig) -> dict[str, Any]:
-    """The batch engine's progress line and memory limit; refuses a recording whose (n, n)
-    buffers (the recorder's heatmap and every step's d, dhat) would not fit in memory."""
+def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -> dict[str, Any]:
+    """The batch engine's progress line, memory limit and ``record_every``; refuses a
+    recording whose (n, n) buffers (the recorder's heatmap and every step's d, dhat) would not
+    fit in memory (a flock above DENSE_PAIRS_MAX_N agents has none: world.pairs)."""
     from recorder.rrd import HEATMAP_COLUMNS
+    from world.pairs import sparse
 
     avail = available_bytes()
     n = config.n
-    if not args.no_record and avail is not None:
+    if not args.no_record and avail is not None and not sparse(n):
         need = (min(HEATMAP_COLUMNS, config.steps + 1) * 12 + 64) * n * n
         if need > RECORD_MAX_BYTES_SHARE * avail:
             raise ConfigError(
@@ -202,7 +247,11 @@ def batch_options(args: argparse.Namespace, config: RunConfig) -> dict[str, Any]
         end = "\r" if sys.stderr.isatty() else "\n"
         print(line.ljust(60), end=end, file=sys.stderr, flush=True)
 
-    return {"progress": None if args.quiet else progress, "memory_limit": avail}
+    return {
+        "progress": None if args.quiet else progress,
+        "memory_limit": avail,
+        "record_every": every,
+    }
 
 
 def table(s: dict[str, Any]) -> str:
