@@ -538,7 +538,7 @@ def run_batch(
                 if big:
                     lo = f * n
                     a, b = np.searchsorted(pr.i, [lo, lo + n])
-                    kept[f].append(batch.flock_pairs(pr, a, b, lo))
+                    kept[f].append(batch.flock_pairs(pr, a, b, lo).compact())
                 else:
                     ds[f, row] = batch.memory.rows(f, n, "d")
                     dhs[f, row] = batch.memory.rows(f, n, "dhat")

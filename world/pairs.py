@@ -37,6 +37,9 @@ def recorded(k: int, steps: int, every: int) -> bool:
     return k % every == 0 or k == steps
 
 
+_NONE, _NO = np.zeros(0), np.zeros(0, dtype=bool)
+
+
 @dataclass
 class SensedPairs:
     """The sensed pairs (i, j), j in N_i, of one flock at the start of a step, sorted by
@@ -59,6 +62,13 @@ class SensedPairs:
         """|e_ij| = |dhat_ji - d_ij| of the pairs i remembers (paper Fig. 6)."""
         e = np.abs(self.dhat - self.d)
         return e[~np.isnan(e)]
+
+    def compact(self) -> SensedPairs:
+        """What the export keeps (``sparse_export``): ids as int32, d and dhat; D and the edges
+        dropped (empty), 24 bytes a pair instead of 41."""
+        return SensedPairs(
+            self.i.astype(np.int32), self.j.astype(np.int32), _NONE, self.d, self.dhat, _NO
+        )
 
     @classmethod
     def of(cls, i: np.ndarray, j: np.ndarray, d: np.ndarray, dhat: np.ndarray) -> SensedPairs:
