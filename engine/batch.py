@@ -216,6 +216,9 @@ class Batch:
         if self.index == "dense":
             self._off_diagonal = ~np.eye(self.n, dtype=bool)
             self._all = physics.all_pairs(self.n, self.B)
+            self._upper = np.flatnonzero(self._all[0] < self._all[1])  # i < j, as triu
+        self._iu = np.triu_indices(self.n, k=1)  # pair_mean: row-major, as world.metrics
+        self._all_dist: np.ndarray | None = None  # D of every ordered pair (dense index)
         self._adversaries = self._adversary_rows()
         self._built_x: np.ndarray | None = None  # positions at the last k-d tree build
         cols = self.cols
@@ -247,6 +250,7 @@ class Batch:
         else:
             i, j = self._all if self.index == "dense" else self._candidates()
             rel, dist = physics.pair_geometry(x, i, j)
+            self._all_dist = dist if self.index == "dense" else None
             keep = np.flatnonzero(dist < self.cols.at("r", i))
             i, j, rel, dist = (np.take(a, keep, axis=0) for a in (i, j, rel, dist))
             keys = i * n + (j - (i // n) * n)  # (f n + a) n + b
@@ -394,9 +398,12 @@ class Batch:
         B, n = self.B, self.n
         if n < 2 or n > PAIR_MEAN_MAX_N:
             return np.full(B, math.nan)
-        iu = np.triu_indices(n, k=1)  # row-major, as world.metrics
+        iu = self._iu
         if self.index == "dense" and self.B >= BLOCK_MIN_FLOCKS:
             return self._dist_all[:, iu[0], iu[1]].sum(axis=1) / iu[0].size
+        if self._all_dist is not None:  # every ordered pair's D from sense: those with i < j
+            up = np.take(self._all_dist, self._upper).reshape(B, iu[0].size)
+            return up.sum(axis=1) / iu[0].size
         x = self.x.reshape(B, n, self.dim)
         return np.array([pair_distances(x[f])[iu].sum() / iu[0].size for f in range(B)])
 

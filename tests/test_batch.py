@@ -184,7 +184,8 @@ def test_spawn_refuses_a_recording_that_would_not_fit(
 ) -> None:
     spawn = _spawn()
     monkeypatch.setattr(spawn, "available_bytes", lambda: 1_000_000)
-    args = ["--in-process", "--engine", "batch", "--scenario", "large", "--n", "300"]
+    # n = 200: recorded dense ((n, n) d, dhat and heatmap); above 256 they are sparse
+    args = ["--in-process", "--engine", "batch", "--scenario", "large", "--n", "200"]
     assert spawn.main([*args, "--steps", "2", "--record-dir", "/nonexistent"]) == 2
     err = capsys.readouterr().err
     assert "GiB" in err and "--no-record" in err
