@@ -217,6 +217,12 @@ class Batch:
             self._off_diagonal = ~np.eye(self.n, dtype=bool)
             self._all = physics.all_pairs(self.n, self.B)
             self._upper = np.flatnonzero(self._all[0] < self._all[1])  # i < j, as triu
+            if self.B >= BLOCK_MIN_FLOCKS:  # the rows i, j of every key (f n + a) n + b
+                keys = np.arange(self.B * self.n * self.n)
+                self._key_i, self._key_j = (
+                    keys // self.n,
+                    (keys // self.n**2) * self.n + keys % self.n,
+                )
         self._iu = np.triu_indices(self.n, k=1)  # pair_mean: row-major, as world.metrics
         self._all_dist: np.ndarray | None = None  # D of every ordered pair (dense index)
         self._adversaries = self._adversary_rows()
@@ -244,7 +250,7 @@ class Batch:
             rel_all, self._dist_all = physics.block_geometry(x, n)
             keep = (self._dist_all < r.reshape(self.B, n, 1)) & self._off_diagonal
             keys = np.flatnonzero(keep)  # (f n + a) n + b, ascending: sorted by (i, j)
-            i, j = keys // n, (keys // (n * n)) * n + keys % n
+            i, j = np.take(self._key_i, keys), np.take(self._key_j, keys)
             rel = np.stack([np.take(c, keys) for c in rel_all], axis=1)
             dist = np.take(self._dist_all, keys)
         else:
@@ -317,9 +323,12 @@ class Batch:
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
-        p = self.pins
-        if p.any():
-            u[p] = u[p] - law.navigation(x[p], v[p], c.x_r[p], c.v_r[p], c.k_nx[p], c.k_nv[p])
+        p = np.flatnonzero(self.pins)  # rows, then take: cheaper than seven boolean masks
+        if p.size:
+            xp, vp, xr, vr, kx, kv = (
+                np.take(a, p, axis=0) for a in (x, v, c.x_r, c.v_r, c.k_nx, c.k_nv)
+            )
+            u[p] = np.take(u, p, axis=0) - law.navigation(xp, vp, xr, vr, kx, kv)
         return u
 
     def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
@@ -388,7 +397,9 @@ class Batch:
         out[:, col("pair_mean")] = self.pair_mean()
         out[:, col("violations")] = np.bincount(np.take(fi, np.flatnonzero(outside)), minlength=B)
         out[:, col("max_speed")] = norm(self.v).reshape(B, n).max(axis=1)
-        xs = self.x.reshape(B, n, self.dim).sum(axis=1)
+        # the sum over each flock's agents in id order, as world.metrics' x.sum(axis=0), with
+        # the agents axis outermost (a strided reduction over a few rows is slow)
+        xs = np.ascontiguousarray(self.x.reshape(B, n, self.dim).transpose(1, 0, 2)).sum(axis=0)
         out[:, col("centroid_dist")] = norm(xs / n - self.x_r0)
         return out
 
