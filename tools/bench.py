@@ -518,6 +518,34 @@ def batch_case(
     return steps / wall, wall, rss
 
 
+def record_case(n: int, steps: int) -> tuple[float, float, float]:
+    """(recorded steps/s, MB of recording per 60 s of flight, peak RSS MiB) of ``large`` at n
+    agents recorded in-process with the batch engine at the default ``--record-every``
+    (world.pairs.default_record_every), ``steps`` steps; the size is scaled from the steps
+    recorded to 3,000 (60 s at t_s = 0.02).  Run in a fresh process (its own peak RSS)."""
+    import resource
+    import tempfile
+
+    from recorder.inprocess import record_run
+    from world.pairs import default_record_every, recorded
+
+    sc = scenario.load("large")
+    config = scenario.resolve(scenario.override(sc, {"n": n, "steps": steps, "seed": 0}))
+    every = default_record_every(n)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        _, path = record_run(
+            config, Path(tmp) / "big.rrd", "big", engine="batch", record=False,
+            record_every=every, run_options={"record_every": every},
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        size = path.stat().st_size
+    kept = sum(recorded(k, steps, every) for k in range(steps + 1))
+    per_60s = size / kept * (3000 // every + 1) / 1e6
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return steps / wall, per_60s, rss
+
+
 def _in_child(name: str, n: int, steps: int, flocks: int) -> tuple[float, float, float]:
     import multiprocessing as mp
 
@@ -552,6 +580,15 @@ def bench_batch(opts: Options) -> list[Row]:
     rate, wall, rss = _in_child("large", 10_000, 200 // q, 1)
     rows.append(Row("batch", "large n=10000", 200 // q, rate, 50.0))
     rows.append(CeilingRow("batch", "large n=10000, peak RSS", 200 // q, rss, 2048, "MiB"))
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1) as pool:
+        rate, size, rss = pool.apply(record_case, (10_000, 300 // q))
+    case = "large n=10000 recorded (every 10th step)"
+    rows.append(Row("batch", case, 300 // q, rate))
+    case = "large n=10000 recording, per 60 s (scaled)"
+    rows.append(CeilingRow("batch", case, 300 // q, size, 1000, "MB"))
+    rows.append(SoakRow("batch", "large n=10000 recorded, peak RSS", 300 // q, rss, None, "MiB"))
     for n in (1_000, 3_000, 10_000, 30_000, 100_000):
         steps = max(3, 30_000 // n) if opts.quick else max(20, 300_000 // n)
         rate, wall, rss = _in_child("large", n, steps, 1)
