@@ -223,7 +223,8 @@ class Batch:
                     keys // self.n,
                     (keys // self.n**2) * self.n + keys % self.n,
                 )
-        self._iu = np.triu_indices(self.n, k=1)  # pair_mean: row-major, as world.metrics
+        # pair_mean's pairs i < j, row-major as world.metrics (only where it is computed)
+        self._iu = np.triu_indices(self.n if self.n <= PAIR_MEAN_MAX_N else 0, k=1)
         self._all_dist: np.ndarray | None = None  # D of every ordered pair (dense index)
         self._adversaries = self._adversary_rows()
         self._built_x: np.ndarray | None = None  # positions at the last k-d tree build
