@@ -162,3 +162,15 @@ def _have_mpl() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("matplotlib") is not None
+
+
+def test_a_large_batch_holds_no_n_squared_array() -> None:
+    """Nothing a Batch of a large flock keeps grows as n^2 (the triu indices of pair_mean once
+    did: 37 GiB at n = 100,000)."""
+    n = 3000
+    b = batch.Batch([large(n=n, steps=2)])
+    pr = b.sense()
+    b.advance(pr)
+    sizes = {k: v.size for k, v in vars(b).items() if isinstance(v, np.ndarray)}
+    sizes.update({f"_iu{a}": v.size for a, v in enumerate(b._iu)})
+    assert max(sizes.values()) < 100 * n, sizes
