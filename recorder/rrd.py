@@ -387,12 +387,26 @@ class RunRecorder:
             self._ids_arr = np.array(ids_t, dtype=np.int64)
             self._ids_are_slots = ids_t == tuple(range(len(ids_t)))
         ids_arr = self._ids_arr
-        if self.large:
-            if pairs is None or metrics is None:
+        if self.large and pairs is None:  # given dense (the recorder process): made sparse
+            if d is None or dhat is None:
                 raise ValueError(
                     f"a flock of n = {self.config.n} (> {DENSE_PAIRS_MAX_N}) is recorded from "
-                    "its sensed pairs and metrics (log_step(..., pairs=, metrics=))"
+                    "its sensed pairs (log_step(..., pairs=, metrics=)) or from d and dhat"
                 )
+            d = np.asarray(d, dtype=float).reshape(m, m)
+            dhat = np.asarray(dhat, dtype=float).reshape(m, m)
+            r, d_min, d_max = self._bounds(ids_t)
+            if s is None or dist is None:
+                s, dist = sense(x, r)
+            if metrics is None:
+                metrics = step_metrics(
+                    x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r
+                ).as_tuple()
+            a, b = np.nonzero(s)
+            pairs = SensedPairs(a, b, dist[a, b], d[a, b], dhat[a, b], s[b, a])  # slots
+        if self.large:
+            if metrics is None:
+                raise ValueError("a large flock's step is logged with its metrics")
             d = dhat = s = None
         else:
             d = np.array(d, dtype=float, copy=True).reshape(m, m)
@@ -712,8 +726,9 @@ class RunRecorder:
         if self.large:  # the sensed pairs and their d_ij, dhat_ji (world.pairs.SensedPairs)
             plens = np.array([r.pairs.i.size for r in rows])
             cols += [
-                *raw("pair_i", [r.pairs.i.astype(np.int32) for r in rows], plens),
-                *raw("pair_j", [r.pairs.j.astype(np.int32) for r in rows], plens),
+                # agent ids (the pairs are in the rows' slots: the same when ids are 0..n-1)
+                *raw("pair_i", [r.ids[r.pairs.i].astype(np.int32) for r in rows], plens),
+                *raw("pair_j", [r.ids[r.pairs.j].astype(np.int32) for r in rows], plens),
                 *raw("d", [r.pairs.d for r in rows], plens),
                 *raw("dhat", [r.pairs.dhat for r in rows], plens),
             ]

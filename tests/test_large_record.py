@@ -174,3 +174,25 @@ def test_a_large_batch_holds_no_n_squared_array() -> None:
     sizes = {k: v.size for k, v in vars(b).items() if isinstance(v, np.ndarray)}
     sizes.update({f"_iu{a}": v.size for a, v in enumerate(b._iu)})
     assert max(sizes.values()) < 100 * n, sizes
+
+
+def test_a_large_flock_given_dense_is_recorded_sparse(tmp_path: Path) -> None:
+    """The recorder process logs dense (n, n) arrays; above the threshold they are recorded
+    as the sensed pairs, by agent id (here ids 0..n-1 without agent 5)."""
+    from engine import runner
+    from recorder.rrd import RunRecorder
+
+    cfg = large(n=N, steps=3)
+    states: list = []
+    runner.run(cfg, record=False, on_step=states.append)
+    ids = np.array([i for i in range(N) if i != 5])
+    with RunRecorder(cfg, tmp_path / "d.rrd", run_id="d") as rec:
+        for st in states:
+            g = np.ix_(ids, ids)
+            rec.log_step(st.k, st.t, ids, st.x[ids], st.v[ids], st.pins[ids], st.d[g], st.dhat[g])
+    back = load(tmp_path / "d.rrd")
+    assert back.d is None and len(back.pairs) == 4
+    p, st = back.pairs[-1], states[-1]
+    assert 5 not in p.i and 5 not in p.j and p.i.size > 0
+    np.testing.assert_array_equal(p.d, st.d[p.i, p.j])
+    assert np.array_equal(back.x[-1, ids], st.x[ids]) and np.isnan(back.x[-1, 5]).all()
