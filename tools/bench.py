@@ -5,7 +5,9 @@ Each benchmark is a function returning rows; add one to BENCHMARKS to get a new 
 ``--only NAME`` runs one benchmark, ``--quick`` runs fewer steps and repeats (a smoke test).
 ``soak`` (30 agents, 10 minutes of realtime) runs only with ``--only soak``, ``memory`` (30
 agents, 30,000 lockstep steps, recorded: RSS of every process at 20 %, 50 % and 90 % of the
-run) only with ``--only memory``; ``--large`` adds n = 1,000 to the lockstep benchmark.
+run) only with ``--only memory``, ``profile`` (where a lockstep step's CPU goes, by process
+and by part of an agent's step: ``tools/cpu_share.py``) only with ``--only profile``;
+``--large`` adds n = 1,000 to the lockstep benchmark (and n = 300 to the profile).
 """
 
 from __future__ import annotations
@@ -573,6 +575,38 @@ def best_batch(config: RunConfig, repeats: int) -> float:
 
 
 # name -> function(options) -> rows; the lead adds benchmarks here
+def bench_profile(opts: Options) -> list[Row]:
+    """Where the time of a lockstep step goes (issue 15), by ``tools/cpu_share.py``: CPU per
+    step of the router, the world and the agents, an agent's step by part, and the echo
+    floor's processes beside it.  On 2 cores the runtime is CPU-bound, so these add up."""
+    from tools import cpu_share
+
+    cases = [(7, 2000), (30, 800), (100, 400)] + ([(300, 200)] if opts.large else [])
+    rows: list[Row] = []
+    for n, steps in cases:
+        if opts.quick:
+            steps = max(100, steps // 4)
+        spread = None if n <= 30 else config_for("heterogeneous", n, steps).spread
+        ls = cpu_share.lockstep(n, steps, spread)
+        fl = cpu_share.floor(n, steps)
+
+        def ms(case: str, val: float, unit: str = "ms", n: int = n, steps: int = steps) -> None:
+            rows.append(SoakRow("profile", f"n={n} {case}", steps, val, None, False, unit))
+
+        ms("lockstep wall per step", ls["wall_ms"])
+        for role in ("router", "world", "agents"):
+            ms(f"lockstep CPU per step: {role}", ls[f"{role}_ms"])
+        ms("agent CPU per agent-step", ls["agent_us"], "us")
+        for part in (*cpu_share.PARTS, "callback_other"):
+            ms(f"  of which {part.replace('_', ' ')}", ls[f"{part}_us"], "us")
+        ms("  of which outside the callback (Zenoh)", ls["outside_us"], "us")
+        ms("floor wall per round", 1e3 / fl["rounds_per_s"])
+        ms("floor CPU per round: driver", fl["driver_ms"])
+        ms("floor CPU per round: router", fl["router_ms"])
+        ms("floor CPU per echo-round", fl["echo_us"], "us")
+    return rows
+
+
 BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "in-process": bench_in_process,
     "lockstep": bench_lockstep,
@@ -580,8 +614,9 @@ BENCHMARKS: dict[str, Callable[[Options], list[Row]]] = {
     "soak": bench_soak,
     "batch": bench_batch,
     "memory": bench_memory,
+    "profile": bench_profile,
 }
-OPT_IN = {"soak", "memory"}  # long benchmarks run only when named with --only
+OPT_IN = {"soak", "memory", "profile"}  # long benchmarks run only when named with --only
 
 
 def _value(r: Row) -> str:

@@ -1,0 +1,297 @@
+#!/usr/bin/env python
+"""Where the time of a lockstep step goes: CPU per process role, and inside an agent's step.
+
+On 2 cores with n agent processes the runtime is bound by CPU, not by latency (from about
+n = 30 on), so a step costs what every process spends on it.  This samples the CPU time
+(``/proc/<pid>/stat``: user + system) of every process of a run over its middle part and
+divides by the steps done meanwhile:
+
+- **lockstep**: ``tools/spawn.py --no-agents`` (router, world, no recorder) and n agents
+  forked by this script, each with its beacon callback timed by part (decode, law, encode,
+  put, telemetry; the rest of the callback; and outside it, Zenoh's own threads);
+- **floor**: ``tools/floor.py``, the same round trips with echo processes (no law).
+
+``tools/bench.py --only profile`` prints the table; by hand::
+
+    python tools/cpu_share.py --n 100 --steps 600
+
+The timing wrappers cost about 1 us each (``time.thread_time`` calls), a few per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+HZ = os.sysconf("SC_CLK_TCK")
+PARTS = ("decode", "law", "encode", "put", "telemetry")  # timed parts of an agent's step
+SAMPLE = 0.25  # s between two samples of every process's CPU time
+WINDOW = (0.25, 0.9)  # the part of the run measured (start-up and the end are left out)
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process (None once it is gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / HZ
+
+
+def descendants(root: int) -> list[int]:
+    """``root`` and every process below it."""
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        try:
+            tasks = list(Path(f"/proc/{pid}/task").iterdir())
+        except OSError:  # gone meanwhile
+            continue
+        for task in tasks:
+            try:
+                todo += [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+    return out
+
+
+@dataclass
+class Samples:
+    """CPU seconds of each pid at each sample time."""
+
+    times: list[float] = field(default_factory=list)
+    cpu: list[dict[int, float]] = field(default_factory=list)
+    cmdline: dict[int, str] = field(default_factory=dict)  # read once, while they run
+
+    def take(self, roots: list[int]) -> None:
+        snap = {}
+        for root in roots:
+            for pid in descendants(root):
+                c = cpu_seconds(pid)
+                if c is not None:
+                    snap[pid] = c
+                if pid not in self.cmdline:
+                    try:
+                        words = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                        self.cmdline[pid] = b" ".join(words).decode(errors="replace")
+                    except OSError:
+                        pass
+        self.times.append(time.monotonic())
+        self.cpu.append(snap)
+
+    def window(self, alive: int) -> tuple[float, dict[int, float]]:
+        """(wall seconds, CPU seconds per pid) between WINDOW's fractions of the samples
+        that saw at least ``alive`` processes."""
+        full = [a for a, s in enumerate(self.cpu) if len(s) >= alive]
+        if len(full) < 4:
+            raise RuntimeError("the run was too short to sample; give it more steps")
+        a = full[int(len(full) * WINDOW[0])]
+        b = full[min(len(full) - 1, int(len(full) * WINDOW[1]))]
+        used = {p: self.cpu[b][p] - c for p, c in self.cpu[a].items() if p in self.cpu[b]}
+        return self.times[b] - self.times[a], used
+
+
+# -- the instrumented agents (run in a child: ``--agents``) -----------------------------------
+
+
+def _agents(run_id: str, endpoint: str, n: int) -> int:
+    """Fork n agents whose beacon callback is timed by part; print one JSON line each."""
+    import zenoh  # noqa: F401  (imported once, before the fork, as spawn does)
+
+    from agent import law as law_mod
+    from agent import process as ap
+    from protocol import messages as msgs
+
+    acc: dict[str, list[float]] = {}
+
+    def timed(name: str, f):  # type: ignore[no-untyped-def]
+        def g(*a, **k):  # type: ignore[no-untyped-def]
+            t0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                e = acc.setdefault(name, [0.0, 0])
+                e[0] += time.thread_time() - t0
+                e[1] += 1
+
+        return g
+
+    ap.m.decode_beacon = timed("decode", msgs.decode_beacon)  # type: ignore[attr-defined]
+    ap.m.command = timed("encode", msgs.command)  # type: ignore[attr-defined]
+    law_mod.Agent.step = timed("law", law_mod.Agent.step)  # type: ignore[method-assign]
+    ap.AgentProcess.flush_telemetry = timed("telemetry", ap.AgentProcess.flush_telemetry)
+    ap.AgentProcess.on_beacon = timed("callback", ap.AgentProcess.on_beacon)
+
+    class TimedPut:
+        def __init__(self, pub: object) -> None:
+            self.pub = pub
+
+        def put(self, payload: bytes) -> None:
+            timed("put", self.pub.put)(payload)  # type: ignore[attr-defined]
+
+    declare = ap.AgentProcess._declare
+
+    def _declare(self, session, i):  # type: ignore[no-untyped-def]
+        declare(self, session, i)
+        self.cmd_pub = TimedPut(self.cmd_pub)
+
+    ap.AgentProcess._declare = _declare  # type: ignore[method-assign]
+    pids = []
+    for i in range(n):
+        pid = os.fork()
+        if pid == 0:
+            try:
+                t0 = time.process_time()
+                ap.main(["--id", str(i), "--run-id", run_id, "--connect", endpoint,
+                         "--join-timeout", "120", "--log-level", "WARNING"])  # fmt: skip
+                steps = acc.get("callback", [0.0, 0])[1]
+                out = {k: v[0] for k, v in acc.items()}
+                out.update(steps=steps, process=time.process_time() - t0)
+                os.write(1, (json.dumps(out) + "\n").encode())  # one write: lines stay whole
+            finally:
+                os._exit(0)
+        pids.append(pid)
+    for pid in pids:
+        os.waitpid(pid, 0)
+    return 0
+
+
+# -- the measurements -------------------------------------------------------------------------
+
+
+def lockstep(n: int, steps: int, spread: float | None = None) -> dict[str, float]:
+    """CPU per step of a lockstep run of n agents: ms per role, us per agent-step by part."""
+    rid = f"cpu-{n}-{os.getpid()}"
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", str(n), "--steps", str(steps),
+           "--no-record", "--no-agents", "--quiet", "--run-id", rid]  # fmt: skip
+    if spread is not None:
+        cmd += ["--spread", repr(spread)]
+    spawn = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    agents = None
+    try:
+        assert spawn.stdout is not None
+        head = spawn.stdout.readline()
+        found = re.search(r"router (tcp/\S+?),", head)
+        if not found:
+            raise RuntimeError(f"spawn did not name its router: {head!r}")
+        agents = subprocess.Popen(
+            [sys.executable, __file__, "--agents", rid, found.group(1), str(n)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        samples = Samples()
+        while spawn.poll() is None:
+            samples.take([spawn.pid, agents.pid])
+            time.sleep(SAMPLE)
+        table = spawn.stdout.read()
+        lines, _ = agents.communicate(timeout=60)
+    finally:
+        for p in (spawn, agents):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    rate = _table_value(table, "steps/s")
+    wall, used = samples.window(n + 4)
+    done = rate * wall
+    roles = _spawn_roles(spawn.pid, used, agents.pid, samples.cmdline)
+    per_agent = [json.loads(x) for x in lines.splitlines() if x.startswith("{")]
+    total = {k: sum(a.get(k, 0.0) for a in per_agent) for k in (*PARTS, "callback", "process")}
+    agent_steps = sum(a["steps"] for a in per_agent) or 1
+    out = {"steps_per_s": rate, "wall_ms": 1e3 / rate}
+    for role, secs in roles.items():
+        out[f"{role}_ms"] = secs / done * 1e3
+    us = 1e6 / agent_steps
+    out["agent_us"] = roles["agents"] / (done * n) * 1e6
+    for k in PARTS:
+        out[f"{k}_us"] = total[k] * us
+    out["callback_other_us"] = (total["callback"] - sum(total[k] for k in PARTS)) * us
+    out["outside_us"] = (total["process"] - total["callback"]) * us
+    return out
+
+
+def _spawn_roles(
+    spawn_pid: int, used: dict[int, float], agents_root: int, cmdline: dict[int, str]
+) -> dict[str, float]:
+    """CPU seconds by role: router, world, agents (and spawn itself)."""
+    roles = {"router": 0.0, "world": 0.0, "agents": 0.0, "spawn": 0.0}
+    for pid, secs in used.items():
+        text = cmdline.get(pid, "")
+        if "protocol.router" in text:
+            roles["router"] += secs
+        elif "-m world" in text:
+            roles["world"] += secs
+        elif pid in (spawn_pid, agents_root):
+            roles["spawn"] += secs
+        elif "--agents" in text:
+            roles["agents"] += secs
+    return roles
+
+
+def floor(n: int, rounds: int) -> dict[str, float]:
+    """CPU per round of ``tools/floor.py``: ms of the driver and the router, us per echo."""
+    cmd = [sys.executable, str(ROOT / "tools" / "floor.py"), "--n", str(n), "--rounds", str(rounds)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    samples = Samples()
+    try:
+        while proc.poll() is None:
+            samples.take([proc.pid])
+            time.sleep(SAMPLE)
+        text, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if not text.startswith("rounds/s"):
+        raise RuntimeError(f"floor.py failed: {text!r}")
+    rate = float(text.split()[1])
+    wall, used = samples.window(n + 2)
+    done = rate * wall
+    kids = sorted(p for p in used if p != proc.pid)
+    router = kids[0] if kids else None  # the driver forks its router first
+    echo = sum(used[p] for p in kids[1:])
+    return {
+        "rounds_per_s": rate,
+        "driver_ms": used.get(proc.pid, 0.0) / done * 1e3,
+        "router_ms": (used[router] if router else 0.0) / done * 1e3,
+        "echo_us": echo / (done * n) * 1e6,
+    }
+
+
+def _table_value(table: str, key: str) -> float:
+    for line in table.splitlines():
+        parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
+        if len(parts) == 2 and parts[0] == key:
+            return float(parts[1])
+    raise RuntimeError(f"no {key} in spawn's table:\n{table}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tools/cpu_share.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--n", type=int, default=30, help="agents (default %(default)s)")
+    p.add_argument("--steps", type=int, default=600, help="lockstep steps (default %(default)s)")
+    p.add_argument("--spread", type=float, help="initial spread, m (default: the scenario's)")
+    p.add_argument("--agents", nargs=3, metavar=("RUN", "ENDPOINT", "N"), help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.agents:
+        return _agents(args.agents[0], args.agents[1], int(args.agents[2]))
+    if args.n < 1 or args.steps < 50:
+        p.error("--n must be >= 1 and --steps >= 50")
+    print(json.dumps({"lockstep": lockstep(args.n, args.steps, args.spread),
+                      "floor": floor(args.n, args.steps)}, indent=1))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
