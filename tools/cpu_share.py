@@ -171,11 +171,15 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
 # -- the measurements -------------------------------------------------------------------------
 
 
-def lockstep(n: int, steps: int, spread: float | None = None) -> dict[str, float]:
-    """CPU per step of a lockstep run of n agents: ms per role, us per agent-step by part."""
+def lockstep(
+    n: int, steps: int, spread: float | None = None, record_dir: str | None = None
+) -> dict[str, float]:
+    """CPU per step of a lockstep run of n agents: ms per role, us per agent-step by part;
+    recorded into ``record_dir`` when given (the recorder is a role then)."""
     rid = f"cpu-{n}-{os.getpid()}"
     cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", str(n), "--steps", str(steps),
-           "--no-record", "--no-agents", "--quiet", "--run-id", rid]  # fmt: skip
+           "--no-agents", "--quiet", "--run-id", rid]  # fmt: skip
+    cmd += ["--record-dir", record_dir] if record_dir else ["--no-record"]
     if spread is not None:
         cmd += ["--spread", repr(spread)]
     spawn = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -203,7 +207,7 @@ def lockstep(n: int, steps: int, spread: float | None = None) -> dict[str, float
                 p.kill()
                 p.wait()
     rate = _table_value(table, "steps/s")
-    wall, used = samples.window(n + 4)
+    wall, used = samples.window(n + 4 + bool(record_dir))
     done = rate * wall
     roles = _spawn_roles(spawn.pid, used, agents.pid, samples.cmdline)
     per_agent = [json.loads(x) for x in lines.splitlines() if x.startswith("{")]
@@ -225,13 +229,15 @@ def _spawn_roles(
     spawn_pid: int, used: dict[int, float], agents_root: int, cmdline: dict[int, str]
 ) -> dict[str, float]:
     """CPU seconds by role: router, world, agents (and spawn itself)."""
-    roles = {"router": 0.0, "world": 0.0, "agents": 0.0, "spawn": 0.0}
+    roles = {"router": 0.0, "world": 0.0, "recorder": 0.0, "agents": 0.0, "spawn": 0.0}
     for pid, secs in used.items():
         text = cmdline.get(pid, "")
         if "protocol.router" in text:
             roles["router"] += secs
         elif "-m world" in text:
             roles["world"] += secs
+        elif "-m recorder" in text:
+            roles["recorder"] += secs
         elif pid in (spawn_pid, agents_root):
             roles["spawn"] += secs
         elif "--agents" in text:
@@ -282,14 +288,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=30, help="agents (default %(default)s)")
     p.add_argument("--steps", type=int, default=600, help="lockstep steps (default %(default)s)")
     p.add_argument("--spread", type=float, help="initial spread, m (default: the scenario's)")
+    p.add_argument("--record", action="store_true", help="with the recorder (into a temp dir)")
     p.add_argument("--agents", nargs=3, metavar=("RUN", "ENDPOINT", "N"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.agents:
         return _agents(args.agents[0], args.agents[1], int(args.agents[2]))
     if args.n < 1 or args.steps < 50:
         p.error("--n must be >= 1 and --steps >= 50")
-    print(json.dumps({"lockstep": lockstep(args.n, args.steps, args.spread),
-                      "floor": floor(args.n, args.steps)}, indent=1))  # fmt: skip
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ls = lockstep(args.n, args.steps, args.spread, tmp if args.record else None)
+    print(json.dumps({"lockstep": ls, "floor": floor(args.n, args.steps)}, indent=1))
     return 0
 
 
