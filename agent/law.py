@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from agent.norms import rho, rho1, sigma, sigma1  # noqa: F401 (the law's names too)
+from agent.obstacles import add_beta_terms
 from protocol.config import AgentParams
 from protocol.observation import Observation
 
@@ -25,26 +27,6 @@ from protocol.observation import Observation
 # batched engine (``engine.batch``), analysis and figures.  Both evaluate in the same order
 # ("Evaluation order" in docs/model.md); numpy's pow, exp and cos may differ from the C
 # library's in the last bit, so the two forms agree to ~1e-15 relative, not in every bit.
-
-
-def sigma1(z: float, eps: float) -> float:
-    """sigma-norm of a distance: sigma(z) = (sqrt(1 + eps z^2) - 1) / eps.
-
-    The paper's ||.||_epsilon (below eq:Va) as the spec writes it; see docs/model.md.
-    """
-    return (math.sqrt(1.0 + eps * (z * z)) - 1.0) / eps
-
-
-def rho1(a: float, h: float) -> float:
-    """Alignment weight rho_h(a) (paper eq:align1, beta = h).
-
-    1 for a < h; (1 + cos(pi (a - h) / (1 - h))) / 2 for h <= a <= 1; 0 otherwise.
-    """
-    if a < h:
-        return 1.0
-    if a <= 1.0:
-        return 0.5 * (1.0 + math.cos(math.pi * (a - h) / (1.0 - h)))
-    return 0.0
 
 
 def bump1(s: float, d_min: float, d_max: float, p: float) -> float:
@@ -67,19 +49,6 @@ def cohesion1(d: float, dist: float, k_c: float) -> float:
     x_i - x_j (repulsive) below it, towards x_j (attractive) above it.
     """
     return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
-
-
-def sigma(z: np.ndarray | float, eps: np.ndarray | float) -> np.ndarray:
-    """:func:`sigma1` on arrays (numpy broadcasting), in the same order of operations."""
-    z = np.asarray(z, dtype=float)
-    return (np.sqrt(1.0 + eps * (z * z)) - 1.0) / eps
-
-
-def rho(a: np.ndarray | float, h: np.ndarray | float) -> np.ndarray:
-    """:func:`rho1` on arrays: rho_h(a) (paper eq:align1), the same three branches."""
-    a = np.asarray(a, dtype=float)
-    cos_branch = 0.5 * (1.0 + np.cos(np.pi * (a - h) / (1.0 - h)))
-    return np.where(a < h, 1.0, np.where(a <= 1.0, cos_branch, 0.0))
 
 
 def bump(
@@ -183,6 +152,7 @@ class Agent:
         self._sigma_r = sigma1(p.r, p.eps)
         self._x_r = [float(c) for c in p.x_r]
         self._v_r = [float(c) for c in p.v_r]
+        self._d_beta = sigma1(p.d_obs, p.eps)  # d_beta = sigma(d') (agent/obstacles.py)
 
     def step(self, obs: Observation) -> list[float]:
         """Command u_i for this observation (model step 6), then negotiation (model step 7).
@@ -199,8 +169,14 @@ class Agent:
         if obs.ids:
             dist = self.interaction(obs.ids, x, v, _rows(obs.xs), _rows(obs.vs), u)
             self.update_memory(obs.ids, dist)
+        if obs.bx:  # obstacles sensed: Olfati-Saber's beta-agents (agent/obstacles.py)
+            add_beta_terms(
+                x, v, _rows(obs.bx), _rows(obs.bv), u, p.k_bx, p.k_bv, p.eps, self._d_beta, p.h_obs
+            )
         if obs.pinned:
             x_r, v_r = self._x_r, self._v_r
+            if obs.x_r is not None:  # a moving reference, told by the world at this step
+                x_r, v_r = _row(obs.x_r), _row(obs.v_r)
             for c in range(dim):
                 u[c] = u[c] - (p.k_nx * (x[c] - x_r[c]) + p.k_nv * (v[c] - v_r[c]))
         return u  # Python floats: the wire's form, and no numpy call on the agent's hot path
@@ -277,6 +253,11 @@ class Agent:
                 d[j] = val
                 dh[j] = self.dhat[j]
         return d, dh
+
+
+def _row(a: Any) -> list[float]:
+    """One vector as a list of Python floats."""
+    return a.tolist() if isinstance(a, np.ndarray) else [float(c) for c in a]
 
 
 def _rows(a: Any) -> list[list[float]]:

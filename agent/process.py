@@ -223,6 +223,10 @@ class AgentProcess:
                 ids=nb,
                 xs=msg["nx"],
                 vs=msg["nv"],
+                bx=msg["bx"],
+                bv=msg["bv"],
+                x_r=msg.get("xr"),
+                v_r=msg.get("vr"),
             )
             try:
                 u = self.law.step(obs)

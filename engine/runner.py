@@ -15,6 +15,7 @@ import numpy as np
 from agent.adversary import make_agents
 from agent.law import Agent
 from runconfig.run import RunConfig
+from world.envmetrics import ENV_METRIC_NAMES, environment_metrics
 from world.metrics import METRIC_NAMES, step_metrics
 from world.physics import World
 
@@ -55,9 +56,9 @@ class RunResult:
 
 def make_world(config: RunConfig) -> World:
     """The world of a run, with every agent at its initial state."""
-    world = World(config.world)
+    world = World(config.world, config.environment)
     for i, a in enumerate(config.agents):
-        world.add(i, config.x0[i], config.v0[i], a.r)
+        world.add(i, config.x0[i], config.v0[i], a.r, a.u_max_i, a.v_max_i)
     return world
 
 
@@ -92,12 +93,16 @@ def run(
     ds = np.zeros((shape, n, n))
     dhs = np.zeros((shape, n, n))
     mets = np.zeros((steps + 1, len(METRIC_NAMES)))
+    env = config.environment
+    envm = np.zeros((steps + 1, len(ENV_METRIC_NAMES))) if env else None
     for k in range(steps + 1):
         obs, s, dist = world.observe()
         _, x, v, _ = world.arrays()
         pin = np.array([obs[i].pinned for i in range(n)], dtype=bool)
         d, dh = memory(agents, n)
         mets[k] = step_metrics(x, v, s, dist, pin, d, dh, d_min, d_max, x_r).as_tuple()
+        if envm is not None:
+            envm[k] = environment_metrics(env, x, k * ts, dim)
         if record:
             xs[k], vs[k], pins[k], ds[k], dhs[k] = x, v, pin, d, dh
         if on_step is not None:
@@ -106,4 +111,5 @@ def run(
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
     t = np.arange(steps + 1) * ts
-    return RunResult(config, t, xs, vs, pins, ds, dhs, mets)
+    extra = {} if envm is None else {n: envm[:, c] for c, n in enumerate(ENV_METRIC_NAMES)}
+    return RunResult(config, t, xs, vs, pins, ds, dhs, mets, extra)

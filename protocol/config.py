@@ -59,10 +59,26 @@ class AgentParams:
         True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed"
     )
     bump: bool = param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
+    # obstacles (Olfati-Saber 2006, Algorithm 3; agent/obstacles.py): zero without obstacles
+    k_bx: float = param(
+        30.0, "c_1^beta", "m/s^2", "obstacle repulsion gain (beta-agents, Olfati-Saber 2006)"
+    )
+    k_bv: float = param(10.0, "c_2^beta", "1/s", "obstacle velocity-alignment gain (beta-agents)")
+    d_obs: float = param(
+        3.0, "d'", "m", "obstacle safety distance: the repulsion acts within d' of the boundary"
+    )
+    h_obs: float = param(0.9, "h_beta", "-", "plateau of the obstacle weight rho_h (Olfati-Saber)")
+    # robots that differ: per-agent limits, applied by the world with the world's own
+    u_max_i: float = param(
+        math.inf, "u_max,i", "m/s^2", "this robot's actuator limit (the world's u_max also holds)"
+    )
+    v_max_i: float = param(
+        math.inf, "v_max,i", "m/s", "this robot's speed limit (the world's v_max also holds)"
+    )
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:
         """Refuse invalid values; ``ts`` and ``dim`` come from the world."""
-        _check_finite(self, who)
+        _check_finite(self, who, allow_inf=AGENT_LIMITS)
         _positive(self, "r", who)
         _positive(self, "tau", who)
         if ts / self.tau > 1:
@@ -91,16 +107,31 @@ class AgentParams:
         for name in ("x_r", "v_r"):
             if len(getattr(self, name)) != dim:
                 raise ConfigError(f"{who}: {name} must have {dim} components (dim = {dim})")
+        for name in ("k_bx", "k_bv"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{who}: {name} must be >= 0, got {getattr(self, name)}")
+        for name in ("d_obs", *AGENT_LIMITS):
+            _positive(self, name, who)
+        if not 0 <= self.h_obs < 1:
+            raise ConfigError(f"{who}: h_obs must be in [0, 1), got {self.h_obs}")
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain map; an unlimited u_max_i or v_max_i is None, so the map is strict JSON."""
         d = asdict(self)
         d["x_r"] = list(self.x_r)
         d["v_r"] = list(self.v_r)
+        for name in AGENT_LIMITS:
+            if math.isinf(d[name]):
+                d[name] = None
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AgentParams:
+        d = {k: (math.inf if v is None and k in AGENT_LIMITS else v) for k, v in d.items()}
         return from_dict(cls, d)
+
+
+AGENT_LIMITS = ("u_max_i", "v_max_i")  # per-agent limits that may be unlimited (inf)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ from typing import Any
 
 import msgpack
 
-VERSION = 2  # 2: the join reply carries the agent's parameters (docs/protocol.md, 3)
+VERSION = 3  # 3: the beacon carries obstacles (beta-agents) and the moving reference
+# (docs/protocol.md, 3); 2: the join reply carries the agent's parameters
 MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
 MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
 MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
@@ -150,22 +151,30 @@ def beacon(
     nb: list[int],
     xs: list[list[float]],
     vs: list[list[float]],
+    bx: list[list[float]] | None = None,
+    bv: list[list[float]] | None = None,
+    ref: tuple[list[float], list[float]] | None = None,
 ) -> bytes:
-    """Model step 4: agent i's own state, its pin flag and its neighbours, ordered by id."""
-    return encode(
-        {
-            "v": VERSION,
-            "type": "beacon",
-            "step": step,
-            "id": i,
-            "x": x,
-            "vel": v,
-            "pinned": pinned,
-            "nb": nb,
-            "nx": xs,
-            "nv": vs,
-        }
-    )
+    """Model step 4: agent i's own state, its pin flag and its neighbours, ordered by id;
+    the beta-agents of the obstacles it senses (``bx``, ``bv``, empty in open space) and,
+    when the run's target moves, the reference (x_r, v_r) at this step."""
+    msg = {
+        "v": VERSION,
+        "type": "beacon",
+        "step": step,
+        "id": i,
+        "x": x,
+        "vel": v,
+        "pinned": pinned,
+        "nb": nb,
+        "nx": xs,
+        "nv": vs,
+        "bx": bx if bx is not None else [],
+        "bv": bv if bv is not None else [],
+    }
+    if ref is not None:
+        msg["xr"], msg["vr"] = ref
+    return encode(msg)
 
 
 def end_beacon(step: int, i: int, reason: str) -> bytes:
@@ -183,7 +192,7 @@ def decode_beacon(payload: bytes, my_id: int, dim: int) -> dict[str, Any]:
         if type(msg.get("reason")) is not str:
             raise ProtocolError("reason must be a string")
         return msg
-    if _plain_beacon(msg, my_id, dim):
+    if _plain_beacon(msg, my_id, dim) and _plain_surroundings(msg, dim):
         return msg
     # field by field: accepts ints as numbers, or says what is wrong
     msg["x"] = vector(msg.get("x"), "x", dim)
@@ -194,7 +203,39 @@ def decode_beacon(payload: bytes, my_id: int, dim: int) -> dict[str, Any]:
         raise ProtocolError("an agent is not its own neighbour")
     msg["nx"] = _vectors(msg.get("nx"), "nx", len(nb), dim)
     msg["nv"] = _vectors(msg.get("nv"), "nv", len(nb), dim)
+    bx = msg.get("bx")
+    if type(bx) is not list or len(bx) > MAX_OBSTACLES:
+        raise ProtocolError(f"bx must be a list of at most {MAX_OBSTACLES} vectors")
+    msg["bx"] = _vectors(bx, "bx", len(bx), dim)
+    msg["bv"] = _vectors(msg.get("bv"), "bv", len(bx), dim)
+    if ("xr" in msg) != ("vr" in msg):
+        raise ProtocolError("xr and vr come together")
+    if "xr" in msg:
+        msg["xr"] = vector(msg["xr"], "xr", dim)
+        msg["vr"] = vector(msg["vr"], "vr", dim)
     return msg
+
+
+MAX_OBSTACLES = 10_000  # beta-agents in one beacon
+
+
+def _plain_surroundings(msg: dict[str, Any], dim: int) -> bool:
+    """The common case of the beacon's obstacle fields: ``bx`` and ``bv`` equally long lists of
+    ``dim`` finite floats (empty in open space), and no reference or both ``xr``, ``vr``."""
+    bx, bv = msg.get("bx"), msg.get("bv")
+    if not (type(bx) is list and type(bv) is list and len(bx) == len(bv) <= MAX_OBSTACLES):
+        return False
+    has_ref = "xr" in msg
+    if has_ref != ("vr" in msg):
+        return False
+    rows = (*bx, *bv, msg["xr"], msg["vr"]) if has_ref else (*bx, *bv)
+    for row in rows:
+        if type(row) is not list or len(row) != dim:
+            return False
+        for c in row:
+            if type(c) is not float or c - c != 0.0:
+                return False
+    return True
 
 
 def _plain_beacon(msg: dict[str, Any], my_id: int, dim: int) -> bool:

@@ -7,10 +7,11 @@ overrides, and what ``--config JSON`` reads back; it travels once on the wire, i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from protocol.config import AgentParams, ConfigError, WorldParams
+from protocol.environment import Environment
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,8 @@ class RunConfig:
     roles: tuple[str, ...] = ()
     # per agent: the adversary's parameters (empty map for honest agents); empty means none
     adversary: tuple[dict[str, Any], ...] = ()
+    # obstacles and the target trajectory (protocol/environment.py); empty: open space
+    environment: Environment = field(default_factory=Environment)
 
     def role(self, i: int) -> str:
         return self.roles[i] if self.roles else "honest"
@@ -73,6 +76,7 @@ class RunConfig:
             "v0": [list(r) for r in self.v0],
             "roles": [self.role(i) for i in range(self.n)],
             "adversary": [self.adversary_params(i) for i in range(self.n)],
+            **({"environment": self.environment.to_dict()} if self.environment else {}),
         }
 
     @classmethod
@@ -89,6 +93,9 @@ class RunConfig:
                 v0=tuple(tuple(float(c) for c in r) for r in d["v0"]),
                 roles=_roles(d.get("roles", ())),
                 adversary=_adversary(d.get("adversary", ())),
+                environment=Environment.from_dict(
+                    d.get("environment"), int(d["world"].get("dim", 2))
+                ),
             )
         except (KeyError, TypeError) as e:
             raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None

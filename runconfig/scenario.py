@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
+from protocol.environment import Environment
 from runconfig import roles
 from runconfig.draws import draw_params, place_all, rngs
 from runconfig.run import RunConfig
@@ -24,6 +25,7 @@ from runconfig.run import RunConfig
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
 FILE_ONLY = ("spread_for_n",)  # top-level keys of a file that are not overrides
+ENV_FIELDS = ("obstacles", "target")  # the environment's tables (protocol/environment.py)
 AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
 WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
 
@@ -46,6 +48,8 @@ class Scenario:
     world: dict[str, Any] = field(default_factory=dict)
     draw: dict[str, dict[str, Any]] = field(default_factory=dict)
     adversaries: dict[str, Any] = field(default_factory=dict)  # see runconfig/roles.py
+    # [[obstacles]] and [target] (protocol/environment.py), checked when resolved
+    environment: dict[str, Any] = field(default_factory=dict)
 
 
 def available() -> list[str]:
@@ -72,6 +76,7 @@ def load(name_or_path: str) -> Scenario:
 def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     """Build a Scenario from a parsed TOML map, refusing unknown keys."""
     known = set(TOP_FIELDS) | set(FILE_ONLY) | {"name", "agent", "world", "draw", "adversaries"}
+    known |= set(ENV_FIELDS)
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
@@ -103,6 +108,7 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         world=dict(data.get("world", {})),
         draw=dict(data.get("draw", {})),
         adversaries=dict(data.get("adversaries", {})),
+        environment={k: data[k] for k in ENV_FIELDS if k in data},
     )
     sc = override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
     if "spread_for_n" in data:
@@ -190,6 +196,7 @@ def resolve(sc: Scenario) -> RunConfig:
         agents=tuple(agents),
         x0=tuple(tuple(r) for r in x0.tolist()),
         v0=tuple((0.0,) * sc.dim for _ in range(sc.n)),
+        environment=Environment.from_dict(sc.environment, sc.dim),
     )
     run.validate()
     if sc.adversaries:

@@ -29,7 +29,7 @@ import uuid
 import msgpack
 import zenoh
 
-VERSION = 2
+VERSION = 3
 MAX_AGENTS = 10_000
 MAX_STEP = 1 << 40
 MAX_BYTES = 4 << 20
@@ -158,6 +158,10 @@ def check_beacon(msg: dict, my_id: int, dim: int) -> None:
         rows = msg.get(name)
         if type(rows) is not list or len(rows) != len(nb) or not all(is_vec(r, dim) for r in rows):
             raise Refused(name)
+    # version 3: obstacles (bx, bv) and a moving reference (xr, vr); this agent implements
+    # the open-space law only, so it refuses a beacon that asks for more
+    if msg.get("bx") != [] or msg.get("bv") != [] or "xr" in msg:
+        raise Refused("obstacles or a moving target: not implemented by this agent")
 
 
 def zenoh_config(endpoints: list[str]) -> zenoh.Config:

@@ -23,6 +23,8 @@ BASE: dict[str, Any] = {
     "nb": [0, 2, 7],
     "nx": [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]],
     "nv": [[0.0, 0.0], [0.1, 0.2], [0.3, 0.4]],
+    "bx": [],  # version 3: the beta-agents of the obstacles sensed (issue 16)
+    "bv": [],
 }
 
 
@@ -56,7 +58,26 @@ CASES = {
     "fewer positions": _set(("nx",), [[1.0, 2.0]]),
     "pinned not bool": _set(("pinned",), 1),
     "missing nv": {k: v for k, v in BASE.items() if k != "nv"},
+    "obstacles": {**BASE, "bx": [[1.0, 1.5]], "bv": [[0.0, 0.5]]},
+    "reference": {**BASE, "xr": [3.0, 4.0], "vr": [0.5, 0.0]},
+    "int in a beta-agent": {**BASE, "bx": [[1, 1.5]], "bv": [[0.0, 0.5]]},
+    "missing bx": {k: v for k, v in BASE.items() if k != "bx"},
+    "fewer beta velocities": {**BASE, "bx": [[1.0, 1.5]], "bv": []},
+    "nan in a beta-agent": {**BASE, "bx": [[math.nan, 1.5]], "bv": [[0.0, 0.5]]},
+    "xr without vr": {**BASE, "xr": [3.0, 4.0]},
+    "short xr": {**BASE, "xr": [3.0], "vr": [0.5, 0.0]},
 }
+
+
+ACCEPTED = (
+    "plain",
+    "no neighbours",
+    "int coordinate",
+    "int in a neighbour",
+    "obstacles",
+    "reference",
+    "int in a beta-agent",
+)
 
 
 def _decode(msg: dict[str, Any]) -> Any:
@@ -75,7 +96,7 @@ def test_fast_check_agrees_with_the_field_by_field_checks(
     slow = _decode(CASES[name])
     # same verdict, same reason, same decoded numbers (nan != nan, so compare their repr)
     assert repr(fast) == repr(slow)
-    if name in ("plain", "no neighbours", "int coordinate", "int in a neighbour"):
+    if name in ACCEPTED:
         assert isinstance(fast, dict)
         assert all(type(c) is float for c in fast["x"] + [c for r in fast["nx"] for c in r])
     else:

@@ -173,7 +173,12 @@ def test_observation_has_only_neighbours_ordered_by_id() -> None:
 
 def test_observation_carries_nothing_else() -> None:
     names = {f.name for f in dataclasses.fields(Observation)}
-    assert names == {"step", "x", "v", "pinned", "ids", "xs", "vs"}
+    # the obstacles as beta-agents (bx, bv) and the moving reference (x_r, v_r): issue 16
+    assert names == {"step", "x", "v", "pinned", "ids", "xs", "vs", "bx", "bv", "x_r", "v_r"}
+    w = World(WorldParams())  # open space: no beta-agent and no reference, the paper's law
+    w.add(0, [0.0, 0.0], [0.0, 0.0], 13.0)
+    o = w.observe()[0][0]
+    assert o.bx == [] and o.bv == [] and o.x_r is None and o.v_r is None
 
 
 def test_observation_respects_asymmetric_ranges() -> None:

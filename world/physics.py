@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from protocol.config import WorldParams
+from protocol.environment import Environment
 from protocol.geometry import norm, pair_distances
 from protocol.observation import Observation
 
@@ -94,21 +95,34 @@ class World:
     join and leave between steps with :meth:`add` and :meth:`remove`.
     """
 
-    def __init__(self, params: WorldParams) -> None:
+    def __init__(self, params: WorldParams, environment: Environment | None = None) -> None:
         self.params = params
+        self.environment = environment if environment is not None else Environment()
         self.k = 0
         dim = params.dim
         self._ids: list[int] = []
         self._x = np.zeros((0, dim))
         self._v = np.zeros((0, dim))
         self._r = np.zeros(0)
+        # per-agent limits u_max_i, v_max_i (robots that differ); inf: the world's alone
+        self._u_lim = np.zeros(0)
+        self._v_lim = np.zeros(0)
         self.pins: set[int] = set()
 
     def __contains__(self, i: int) -> bool:
         return i in self._ids
 
-    def add(self, i: int, x: Iterable[float], v: Iterable[float], r: float) -> None:
-        """Add agent i (it is sensed from the next observation on)."""
+    def add(
+        self,
+        i: int,
+        x: Iterable[float],
+        v: Iterable[float],
+        r: float,
+        u_max: float = math.inf,
+        v_max: float = math.inf,
+    ) -> None:
+        """Add agent i (it is sensed from the next observation on); ``u_max``, ``v_max`` are
+        its own limits u_max_i, v_max_i (the world's u_max, v_max hold as well)."""
         dim = self.params.dim
         xa = np.asarray(x, dtype=float)
         va = np.asarray(v, dtype=float)
@@ -121,6 +135,8 @@ class World:
         self._x = np.insert(self._x, a, xa, axis=0)
         self._v = np.insert(self._v, a, va, axis=0)
         self._r = np.insert(self._r, a, float(r))
+        self._u_lim = np.insert(self._u_lim, a, float(u_max))
+        self._v_lim = np.insert(self._v_lim, a, float(v_max))
 
     def remove(self, i: int) -> None:
         """Remove agent i: nobody senses it from the next observation on."""
@@ -130,6 +146,8 @@ class World:
             self._x = np.delete(self._x, a, axis=0)
             self._v = np.delete(self._v, a, axis=0)
             self._r = np.delete(self._r, a)
+            self._u_lim = np.delete(self._u_lim, a)
+            self._v_lim = np.delete(self._v_lim, a)
         self.pins.discard(i)
 
     @property
@@ -170,7 +188,22 @@ class World:
                 xs=x[nb],
                 vs=v[nb],
             )
+        if self.environment:
+            for i, (bx, bv, ref) in self.surroundings().items():
+                o = obs[i]
+                o.bx, o.bv = bx, bv
+                if ref is not None:
+                    o.x_r, o.v_r = ref
         return obs, s, dist
+
+    def surroundings(self) -> dict[int, tuple[list, list, tuple[list, list] | None]]:
+        """Per live agent at step k: (bx, bv, reference), its beta-agents (the obstacles
+        within its r_i, ``protocol.environment.Environment.sense``) and (x_r(k ts),
+        v_r(k ts)) when the run has a target trajectory (else None)."""
+        env = self.environment
+        bx, bv = env.sense(self._x, self._v, self._r)
+        ref = env.reference(self.k * self.params.ts, self.params.dim)
+        return {i: (bx[a], bv[a], ref) for a, i in enumerate(self._ids)}
 
     def integrate(self, commands: Mapping[int, Any]) -> None:
         """Model step 8 for every live agent, then k += 1; a missing command counts as zero.
@@ -183,30 +216,46 @@ class World:
             c = commands.get(i)
             if c is not None:
                 u[a] = c
-        self._x, self._v = integrate_rows(self._x, self._v, u, self.params)
+        self._x, self._v = integrate_rows(
+            self._x, self._v, u, self.params, self._u_lim, self._v_lim
+        )
         self.k += 1
 
 
 def integrate_rows(
-    x: np.ndarray, v: np.ndarray, u: np.ndarray, p: WorldParams
+    x: np.ndarray,
+    v: np.ndarray,
+    u: np.ndarray,
+    p: WorldParams,
+    u_lim: np.ndarray | None = None,
+    v_lim: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Model step 8 on rows (one per agent): the new (x, v).
 
     u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
     v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
+    ``u_lim``, ``v_lim`` (rows): per-agent limits u_max_i, v_max_i; the bound of row i is
+    min(u_max, u_max_i) (and likewise v), the world's alone where they are inf.
     """
-    if not math.isinf(p.u_max):
-        u = _limit_rows(u, p.u_max)
-    return x + p.ts * v, _limit_rows(v + p.ts * u, p.v_max)
+    u_max: float | np.ndarray = p.u_max
+    v_max: float | np.ndarray = p.v_max
+    if u_lim is not None and not np.isinf(u_lim).all():
+        u_max = np.minimum(p.u_max, u_lim)
+    if v_lim is not None and not np.isinf(v_lim).all():
+        v_max = np.minimum(p.v_max, v_lim)
+    if not np.isinf(u_max).all():
+        u = _limit_rows(u, u_max)
+    return x + p.ts * v, _limit_rows(v + p.ts * u, v_max)
 
 
-def _limit_rows(vec: np.ndarray, bound: float) -> np.ndarray:
-    """:func:`limit` applied to every row."""
+def _limit_rows(vec: np.ndarray, bound: float | np.ndarray) -> np.ndarray:
+    """:func:`limit` applied to every row (``bound`` one for all, or one per row)."""
     n = norm(vec)
     over = n > bound
     if over.any():
         vec = vec.copy()
-        vec[over] = vec[over] * (bound / n[over])[:, None]
+        b = bound[over] if isinstance(bound, np.ndarray) else bound
+        vec[over] = vec[over] * (b / n[over])[:, None]
     return vec
 
 

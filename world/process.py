@@ -98,7 +98,7 @@ class WorldProcess:
         self.sc, self.config = cli.resolve_args(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
-        self.world = World(self.config.world)
+        self.world = World(self.config.world, self.config.environment)
         self.stop = Stopper()
         self.rejects = m.RejectLog(log)
         self.lock = threading.Lock()
@@ -357,14 +357,15 @@ class WorldProcess:
             if pub is not None:
                 pub.undeclare()
         for i in new:
-            r = r_of.get(i, draws.params_for(self.sc, cfg, i).r)
+            par = draws.params_for(self.sc, cfg, i)
+            r = r_of.get(i, par.r)
             if k == 0 and i < cfg.n:
                 x, v = cfg.x0[i], cfg.v0[i]
             else:
                 _, xs, _, _ = w.arrays()
                 x, v = draws.joiner_position(cfg, i, xs), (0.0,) * self.dim
                 self.log.info("agent %d enters at step %d", i, k)
-            w.add(i, x, v, r)
+            w.add(i, x, v, r, par.u_max_i, par.v_max_i)
             self.beacon_pub[i] = publisher(self.session, self.keys.beacon(i), self.beacon_kind)
             self.stats["joined"].append([i, k])
 
@@ -431,8 +432,10 @@ class WorldProcess:
     ) -> None:
         """Model step 4: each agent's own state, pin flag and sensed neighbours, by id."""
         pins = self.world.pins
+        env = self.world.surroundings() if self.world.environment else {}
         for a, rows in enumerate(neighbours(s)):
             i = ids[a]
+            bx, bv, ref = env.get(i, (None, None, None))
             self.beacon_pub[i].put(
                 m.beacon(
                     k,
@@ -443,6 +446,9 @@ class WorldProcess:
                     [ids[b] for b in rows],
                     [xl[b] for b in rows],
                     [vl[b] for b in rows],
+                    bx,
+                    bv,
+                    ref,
                 )
             )
 
