@@ -18,7 +18,7 @@ from typing import Any
 
 from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
 from protocol.environment import Environment
-from runconfig import roles
+from runconfig import classes, roles
 from runconfig.draws import draw_params, place_all, rngs
 from runconfig.run import RunConfig
 
@@ -26,6 +26,7 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
 FILE_ONLY = ("spread_for_n",)  # top-level keys of a file that are not overrides
 ENV_FIELDS = ("obstacles", "target")  # the environment's tables (protocol/environment.py)
+CLASS_FIELD = "classes"  # robot classes ([[classes]], runconfig/classes.py)
 AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
 WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
 
@@ -50,6 +51,8 @@ class Scenario:
     adversaries: dict[str, Any] = field(default_factory=dict)  # see runconfig/roles.py
     # [[obstacles]] and [target] (protocol/environment.py), checked when resolved
     environment: dict[str, Any] = field(default_factory=dict)
+    # [[classes]]: robot classes by id (runconfig/classes.py)
+    classes: list[dict[str, Any]] = field(default_factory=list)
 
 
 def available() -> list[str]:
@@ -76,7 +79,7 @@ def load(name_or_path: str) -> Scenario:
 def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     """Build a Scenario from a parsed TOML map, refusing unknown keys."""
     known = set(TOP_FIELDS) | set(FILE_ONLY) | {"name", "agent", "world", "draw", "adversaries"}
-    known |= set(ENV_FIELDS)
+    known |= set(ENV_FIELDS) | {CLASS_FIELD}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
@@ -109,6 +112,7 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         draw=dict(data.get("draw", {})),
         adversaries=dict(data.get("adversaries", {})),
         environment={k: data[k] for k in ENV_FIELDS if k in data},
+        classes=classes.check(data.get(CLASS_FIELD, []), AGENT_FIELDS, set(data.get("draw", {}))),
     )
     sc = override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
     if "spread_for_n" in data:
@@ -187,6 +191,8 @@ def resolve(sc: Scenario) -> RunConfig:
         spread = sc.spread * (sc.n / sc.spread_for_n) ** (1.0 / sc.dim)
     x0 = place_all(rng_pos, sc.n, spread, sc.dim)
     agents = [draw_params(sc, base, rng_par) for _ in range(sc.n)]
+    if sc.classes:
+        agents = classes.apply(sc.classes, agents)
     run = RunConfig(
         name=sc.name,
         seed=sc.seed,
