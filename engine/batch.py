@@ -22,12 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import law
+from engine.environment import BatchEnvironment
 from engine.runner import RunResult, StepState
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
 from runconfig.kinds import HONEST, kind_params
 from runconfig.run import RunConfig
 from world import physics
+from world.envmetrics import ENV_METRIC_NAMES
 from world.metrics import METRIC_NAMES
 
 DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
@@ -221,6 +223,7 @@ class Batch:
         self._moves = cols.honest & cols.negotiate  # rows whose d_ij negotiates
         self._filters = self._moves | ~cols.honest  # rows whose dhat_ji is filtered
         self.x_r0 = self.cols.x_r[:: self.n] if self.n else np.zeros((self.B, self.dim))
+        self.env = BatchEnvironment(configs)  # obstacles, moving target, per-agent limits
 
     def _adversary_rows(self) -> list[tuple[int, object, int, int]]:
         """(row, kind's parameters, seed, id) of every adversary."""
@@ -297,7 +300,9 @@ class Batch:
             d_all[slot[adv]] = s[i[adv]]
         u = self.command(pr, slot)
         self.negotiate(pr, slot)
-        self.x, self.v = physics.integrate_rows(self.x, self.v, u, self.world)
+        self.x, self.v = physics.integrate_rows(
+            self.x, self.v, u, self.world, self.env.u_lim, self.env.v_lim
+        )
         self.k += 1
 
     def command(self, pr: Pairs, slot: np.ndarray) -> np.ndarray:
@@ -312,9 +317,13 @@ class Batch:
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
+        if self.env.env.obstacles:
+            u = self.env.add_beta_terms(u, x, v)
         p = self.pins
         if p.any():
-            u[p] = u[p] - law.navigation(x[p], v[p], c.x_r[p], c.v_r[p], c.k_nx[p], c.k_nv[p])
+            ref = self.env.reference(self.k)
+            x_r, v_r = (c.x_r[p], c.v_r[p]) if ref is None else ref
+            u[p] = u[p] - law.navigation(x[p], v[p], x_r, v_r, c.k_nx[p], c.k_nv[p])
         return u
 
     def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
@@ -493,10 +502,13 @@ def run_batch(
     pins = np.zeros((B, shape, n), dtype=bool)
     ds, dhs = np.zeros((B, shape, n, n)), np.zeros((B, shape, n, n))
     mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
+    envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None
     t0 = last = time.perf_counter()
     for k in range(steps + 1):
         pr = batch.sense()
         mets[:, k] = m = batch.metrics(pr)
+        if envm is not None:
+            envm[:, k] = batch.env.metrics(batch.x, k)
         if record:
             xs[:, k] = batch.x.reshape(B, n, dim)
             vs[:, k] = batch.v.reshape(B, n, dim)
@@ -516,8 +528,12 @@ def run_batch(
     if progress is not None:
         progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
     t = np.arange(steps + 1) * c0.world.ts
+    extra = [
+        {} if envm is None else {nm: envm[f, :, col] for col, nm in enumerate(ENV_METRIC_NAMES)}
+        for f in range(B)
+    ]
     return [
-        RunResult(c, t, xs[f], vs[f], pins[f], ds[f], dhs[f], mets[f])
+        RunResult(c, t, xs[f], vs[f], pins[f], ds[f], dhs[f], mets[f], extra[f])
         for f, c in enumerate(configs)
     ]
 
