@@ -54,6 +54,7 @@ import numpy as np
 import pyarrow as pa
 
 from protocol.config import AgentParams
+from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
@@ -297,6 +298,8 @@ class RunRecorder:
             target = rr.Points2D([self._x_r], radii=[0.5], labels=["x_r"], colors=[(0, 0, 0)])
             agents = rr.Points2D.from_fields(show_labels=True)
         rec.log("/world/target", target, **static)
+        if cfg.environment:  # obstacles, walls, the target's path (recorder/environment.py)
+            log_environment(rec, cfg)
         rec.log("/world/agents", agents, **static)
         for name in METRIC_NAMES:
             rec.log(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -241,3 +242,29 @@ def test_run_configs_with_an_environment_round_trip() -> None:
         assert RunConfig.from_dict(cfg.to_dict()) == cfg
     plain = scenario.resolve(scenario.load("heterogeneous"))
     assert "environment" not in plain.to_dict()  # open space: the map of before
+
+
+@pytest.mark.parametrize(
+    ("name", "drawn"),
+    [
+        ("obstacles", {"/world/obstacles"}),
+        ("corridor", {"/world/obstacles"}),
+        ("tracking", {"/world/target_path"}),
+    ],
+)
+def test_the_recording_draws_obstacles_walls_and_the_target_path(
+    name: str, drawn: set[str], tmp_path: Path
+) -> None:
+    from rerun.chunk import RrdReader
+
+    from recorder.inprocess import record_run
+
+    cfg = scenario.resolve(scenario.override(scenario.load(name), {"steps": 20}))
+    _, path = record_run(cfg, tmp_path / f"{name}.rrd")
+    entities = {ch.entity_path for ch in RrdReader(path).stream()}
+    assert drawn <= entities and "/world/agents" in entities
+    wall = dataclasses.replace(
+        cfg, environment=Environment((Wall((0.0, -30.0), (0.0, 1.0)),)), name="wall"
+    )
+    _, path = record_run(wall, tmp_path / "wall.rrd")
+    assert "/world/walls" in {ch.entity_path for ch in RrdReader(path).stream()}
