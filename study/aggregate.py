@@ -21,6 +21,9 @@ SUMMARY = (
     ("honest_sep_error", "honest sep. error at end (m)", "{:.2f}"),
     ("closest_adv", "closest honest-adversary (m)", "{:.2f}"),
     ("centroid_end", "centroid to target at end (m)", "{:.2f}"),
+    ("obstacle_min", "closest to an obstacle (m)", "{:.2f}"),
+    ("collisions_max", "agents inside obstacles (max)", "{:.1f}"),
+    ("track_mean", "centroid tracking error, mean (m)", "{:.2f}"),
 )
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from runconfig.roles import honest_mask
 from runconfig.run import RunConfig
+from world.envmetrics import run_environment_metrics
 from world.metrics import METRIC_NAMES, settled_time, step_metrics
 from world.physics import components, graph, sense
 
@@ -101,4 +102,5 @@ def metrics_from_arrays(
             x[k], v[k], s, dist, pins[k], d[k], dhat[k], d_min, d_max, x_r
         ).as_tuple()
         tracker.update(s, dist, d[k], dhat[k])
-    return {**flock_metrics(np.asarray(t), mets), **tracker.result()}
+    env = run_environment_metrics(config.environment, np.asarray(t), np.asarray(x), config.dim)
+    return {**flock_metrics(np.asarray(t), mets), **tracker.result(), **env}

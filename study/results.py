@@ -21,6 +21,9 @@ METRIC_COLS = (
     "honest_sep_error",
     "closest_adv",
     "centroid_end",
+    "obstacle_min",  # issue 16 (world/envmetrics.py RUN_ENV_COLUMNS): NaN in open space
+    "collisions_max",
+    "track_mean",
     "wall_s",
 )
 COLUMNS = KEY_COLS + METRIC_COLS

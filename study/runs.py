@@ -26,6 +26,7 @@ from runconfig.run import RunConfig
 from study.grid import Task, config_key, onoff
 from study.honest import HonestTracker, flock_metrics, metrics_from_arrays
 from study.results import ResultsFile, read_rows
+from world.envmetrics import summarise
 from world.export import export_arrays, write_npz
 
 RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
@@ -56,7 +57,7 @@ def run_inprocess(
         tracker.update(st.s, st.dist, st.d, st.dhat)
 
     res = run_function(engine)(config, record=False, on_step=on_step)
-    return {**flock_metrics(res.t, res.metrics), **tracker.result()}
+    return {**flock_metrics(res.t, res.metrics), **tracker.result(), **summarise(res.extra)}
 
 
 def run_batch_inprocess(configs: list[RunConfig]) -> list[dict[str, Any]]:
@@ -71,7 +72,7 @@ def run_batch_inprocess(configs: list[RunConfig]) -> list[dict[str, Any]]:
 
     results = run_batch(configs, record=False, on_step=on_step)
     return [
-        {**flock_metrics(r.t, r.metrics), **tr.result()}
+        {**flock_metrics(r.t, r.metrics), **tr.result(), **summarise(r.extra)}
         for r, tr in zip(results, trackers, strict=True)
     ]
 

@@ -22,6 +22,10 @@ agents H, adversaries A):
 - ``honest_sep_error``: mean over i in H, j in N_i of |dhat_ji - d_ij| at K, m.
 - ``closest_adv``: min over k, i in H, j in A of D_ij, m (empty without adversaries).
 - ``centroid_end``: world.metrics ``centroid_dist`` (all agents) at K, m.
+- ``obstacle_min``, ``collisions_max``, ``track_mean`` (runs with obstacles or a target,
+  world/envmetrics.py; empty otherwise): the smallest signed distance of any agent to any
+  obstacle (m, < 0 inside), the most agents inside obstacles at one step, the mean over k of
+  ||mean x - x_r(k ts)|| (m).
 """
 
 from __future__ import annotations

@@ -37,3 +37,28 @@ def environment_metrics(
     if ref is not None:
         track = float(norm(x.mean(axis=0) - np.asarray(ref[0])))
     return (float(clear.min()), float(np.sum(clear < 0.0)), track)
+
+
+RUN_ENV_COLUMNS = ("obstacle_min", "collisions_max", "track_mean")  # trials' results columns
+
+
+def run_environment_metrics(
+    env: Environment, t: np.ndarray, x: np.ndarray, dim: int
+) -> dict[str, float]:
+    """Over a run (x (K+1, n, dim) at the times t): the smallest obstacle clearance, the most
+    agents inside obstacles at once and the mean tracking error; NaN where not defined."""
+    rows = np.array([environment_metrics(env, x[k], float(t[k]), dim) for k in range(len(t))])
+    return summarise(dict(zip(ENV_METRIC_NAMES, rows.T, strict=True)) if len(t) else {})
+
+
+def summarise(extra: dict[str, np.ndarray]) -> dict[str, float]:
+    """The run's :data:`RUN_ENV_COLUMNS` from its per-step ``extra`` arrays (a RunResult's)."""
+    od = extra.get("obstacle_dist")
+    col = extra.get("collisions")
+    tr = extra.get("track_error")
+    obstacles = od is not None and np.isfinite(od).any()
+    return {
+        "obstacle_min": float(np.min(od)) if obstacles else math.nan,
+        "collisions_max": float(np.max(col)) if obstacles else math.nan,
+        "track_mean": float(np.mean(tr)) if tr is not None and np.isfinite(tr).any() else math.nan,
+    }
