@@ -193,13 +193,16 @@ def write_figures(
 
     out.mkdir(parents=True, exist_ok=True)
     with plt.rc_context(FIGURE_STYLE):
-        return [
+        figs = [
             _fig_flock(plt, rec, out / "flock.png"),
             _fig_connectivity(plt, rec, out / "connectivity.png"),
             _fig_violations(plt, rec, out / "violations.png"),
             _fig_heatmap(plt, rec, out / "sep_error_heatmap.png"),
             _fig_bump(plt, bounds, p, out / "bump.png"),
         ]
+        if rec.config.environment and rec.config.dim == 2:  # issue 16: obstacles, target
+            figs.append(_fig_paths(plt, rec, out / "paths.png"))
+        return figs
 
 
 def _fig_flock(plt: Any, rec: Recording, path: Path) -> Path:
@@ -332,6 +335,47 @@ def _draw_flock(ax: object, rec: Recording, a: int, role_color: object) -> None:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4, frameon=False)
+
+
+def _fig_paths(plt: Any, rec: Recording, path: Path) -> Path:
+    """Every agent's path among the obstacles (2D), the target's path, flock at a few times."""
+    from matplotlib.patches import Circle
+
+    from protocol.environment import Segment, Sphere, Wall
+
+    cfg = rec.config
+    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    for ob in cfg.environment.obstacles:
+        if isinstance(ob, Sphere):
+            ax.add_patch(Circle(ob.centre, ob.radius, color="0.55", zorder=1))
+        elif isinstance(ob, Segment):
+            ax.plot(*np.array([ob.a, ob.b]).T, color="0.55", linewidth=2.5, solid_capstyle="round")
+        elif isinstance(ob, Wall):
+            t = np.array([-ob.normal[1], ob.normal[0]])
+            pts = np.array([np.asarray(ob.point) - 200 * t, np.asarray(ob.point) + 200 * t])
+            ax.plot(*pts.T, color="0.55", linewidth=2.5)
+    if cfg.environment.target is not None:
+        path_t = np.arange(0.0, float(rec.t[-1]) + 0.25, 0.5)
+        xr = np.array([cfg.environment.target.at(float(t), 2)[0] for t in path_t])
+        ax.plot(xr[:, 0], xr[:, 1], "k--", linewidth=0.8, label="target path x_r(t)")
+    else:
+        x_r = cfg.agents[0].x_r
+        ax.scatter([x_r[0]], [x_r[1]], marker="x", color="k", s=40, zorder=4, label="target x_r")
+    x = rec.x
+    for i in range(x.shape[1]):
+        ax.plot(x[:, i, 0], x[:, i, 1], linewidth=0.7, color="tab:blue", alpha=0.6, zorder=2)
+    every = max(1, int(round(4.0 / cfg.world.ts)))  # the flock every 4 s for 16 s, and at the end
+    snaps = sorted({*range(0, min(rec.steps, 4 * every + 1), every), rec.steps - 1})
+    for a in snaps:
+        ax.scatter(x[a, :, 0], x[a, :, 1], s=12, color="tab:blue", zorder=3)
+        ax.annotate(f"{rec.t[a]:.0f} s", (np.nanmean(x[a, :, 0]), np.nanmin(x[a, :, 1])),
+                    xytext=(0, -10), textcoords="offset points", fontsize=7, ha="center")  # fmt: skip
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{cfg.name}, seed {cfg.seed}: paths among the obstacles")
+    ax.legend(loc="upper left", frameon=False)
+    return _save(fig, path)
 
 
 def _save(fig: object, path: Path) -> Path:
