@@ -368,8 +368,11 @@ def _fig_paths(plt: Any, rec: Recording, path: Path) -> Path:
     snaps = sorted({*range(0, min(rec.steps, 4 * every + 1), every), rec.steps - 1})
     for a in snaps:
         ax.scatter(x[a, :, 0], x[a, :, 1], s=12, color="tab:blue", zorder=3)
-        ax.annotate(f"{rec.t[a]:.0f} s", (np.nanmean(x[a, :, 0]), np.nanmin(x[a, :, 1])),
-                    xytext=(0, -10), textcoords="offset points", fontsize=7, ha="center")  # fmt: skip
+        at = (np.nanmean(x[a, :, 0]), np.nanmin(x[a, :, 1]))
+        ax.annotate(
+            f"{rec.t[a]:.0f} s", at, xytext=(0, -10), textcoords="offset points", fontsize=7,
+            ha="center",
+        )  # fmt: skip
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
