@@ -28,7 +28,7 @@ FOREIGN = ROOT / "tests" / "foreign_agent.py"
 STEPS = 300
 RUN = "foreign"
 SCEN = ("--n", "2", "--seed", "1", "--steps", str(STEPS))  # seed 1: the two start in range
-BEACON_FIELDS = {"v", "type", "step", "id", "x", "vel", "pinned", "nb", "nx", "nv"}
+BEACON_FIELDS = {"v", "type", "step", "id", "x", "vel", "pinned", "nb", "nx", "nv", "bx", "bv"}
 
 
 def test_foreign_agent_imports_only_zenoh_msgpack_and_the_stdlib() -> None:
