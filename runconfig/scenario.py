@@ -205,10 +205,29 @@ def resolve(sc: Scenario) -> RunConfig:
         environment=Environment.from_dict(sc.environment, sc.dim),
     )
     run.validate()
+    _check_clear(run)
     if sc.adversaries:
         run = roles.from_scenario_table(run, sc.adversaries)
         run.validate()
     return run
+
+
+def _check_clear(run: RunConfig) -> None:
+    """Refuse a run whose agents start inside an obstacle (the box overlaps one)."""
+    if not run.environment.obstacles:
+        return
+    import numpy as np
+
+    from protocol.environment import signed_distance
+
+    x0 = np.array(run.x0, dtype=float)
+    for k, ob in enumerate(run.environment.obstacles):
+        inside = np.flatnonzero(signed_distance(ob, x0) < 0.0)
+        if inside.size:
+            raise ConfigError(
+                f"scenario: agent {int(inside[0])} starts inside obstacle {k} ({ob.kind}); "
+                "move the obstacle out of the initial box (side spread, centred at 0)"
+            )
 
 
 def of_config(config: RunConfig) -> Scenario:

@@ -268,3 +268,20 @@ def test_the_recording_draws_obstacles_walls_and_the_target_path(
     )
     _, path = record_run(wall, tmp_path / "wall.rrd")
     assert "/world/walls" in {ch.entity_path for ch in RrdReader(path).stream()}
+
+
+def test_a_scenario_whose_agents_would_start_inside_an_obstacle_is_refused() -> None:
+    data = {"name": "x", "obstacles": [{"kind": "sphere", "centre": [0.0, 0.0], "radius": 9.0}]}
+    with pytest.raises(ConfigError, match="starts inside obstacle 0"):
+        scenario.resolve(scenario.from_dict(data))
+
+
+def test_the_export_of_a_run_with_obstacles_has_its_environment_metrics(tmp_path: Path) -> None:
+    from procs import tool
+
+    out = tmp_path / "run.npz"
+    flags = ["--in-process", "--no-record", "--scenario", "obstacles", "--steps", "300"]
+    assert tool("spawn").main([*flags, "--export", str(out)]) == 0
+    with np.load(out) as z:
+        assert z["obstacle_dist"].shape == (301,) and z["obstacle_dist"].min() > 0.0
+        assert z["collisions"].max() == 0 and np.isnan(z["track_error"]).all()
