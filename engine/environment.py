@@ -22,7 +22,6 @@ from protocol.config import ConfigError
 from protocol.environment import beta_agents
 from protocol.geometry import norm
 from runconfig.run import RunConfig
-from world.envmetrics import environment_metrics
 
 
 class BatchEnvironment:
@@ -67,7 +66,16 @@ class BatchEnvironment:
         return None if ref is None else (np.asarray(ref[0]), np.asarray(ref[1]))
 
     def metrics(self, x: np.ndarray, k: int) -> np.ndarray:
-        """(B, len(ENV_METRIC_NAMES)): ``world.envmetrics.environment_metrics`` per flock."""
-        xb = x.reshape(-1, self.n, self.dim)
-        t = k * self.ts
-        return np.array([environment_metrics(self.env, xf, t, self.dim) for xf in xb])
+        """(B, len(ENV_METRIC_NAMES)): ``world.envmetrics.environment_metrics`` of every
+        flock, all rows at once (the clearance per row, then per flock)."""
+        clear = self.env.clearance(x).reshape(-1, self.n)
+        out = np.empty((clear.shape[0], 3))
+        out[:, 0] = clear.min(axis=1)
+        out[:, 1] = np.sum(clear < 0.0, axis=1)
+        ref = self.env.reference(k * self.ts, self.dim)
+        if ref is None:
+            out[:, 2] = np.nan
+        else:
+            centroid = x.reshape(-1, self.n, self.dim).mean(axis=1)
+            out[:, 2] = norm(centroid - np.asarray(ref[0]))
+        return out
