@@ -108,5 +108,11 @@ def params_for(sc: Scenario, config: RunConfig, agent_id: int) -> AgentParams:
 
 def joiner_position(config: RunConfig, agent_id: int, others: np.ndarray) -> np.ndarray:
     """Where agent ``agent_id`` enters when it joins late (or beyond n): drawn from
-    :func:`joiner_rng`, at least MIN_GAP from ``others`` (the live agents), at rest."""
-    return place(joiner_rng(config.seed, agent_id), others, config.spread, config.dim)
+    :func:`joiner_rng`, at least MIN_GAP from ``others`` (the live agents), at rest; in a run
+    with obstacles, redrawn (from the same generator) until outside every obstacle."""
+    rng = joiner_rng(config.seed, agent_id)
+    for _ in range(MAX_TRIES):
+        x = place(rng, others, config.spread, config.dim)
+        if not config.environment.obstacles or config.environment.clearance(x[None])[0] >= 0:
+            return x
+    raise ConfigError(f"agent {agent_id}: no place outside the obstacles in the initial box")

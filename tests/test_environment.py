@@ -285,3 +285,17 @@ def test_the_export_of_a_run_with_obstacles_has_its_environment_metrics(tmp_path
     with np.load(out) as z:
         assert z["obstacle_dist"].shape == (301,) and z["obstacle_dist"].min() > 0.0
         assert z["collisions"].max() == 0 and np.isnan(z["track_error"]).all()
+
+
+def test_a_late_joiner_never_enters_inside_an_obstacle() -> None:
+    from runconfig.draws import joiner_position, joiner_rng, place
+
+    cfg = scenario.resolve(scenario.load("heterogeneous"))
+    env = Environment((Sphere((0.0, 0.0), 8.0),))
+    blocked = dataclasses.replace(cfg, environment=env)
+    for i in range(7, 40):
+        x = joiner_position(blocked, i, np.zeros((0, 2)))
+        assert env.clearance(x[None])[0] >= 0.0
+    # without obstacles the draw is the one of before
+    before = place(joiner_rng(cfg.seed, 9), np.zeros((0, 2)), cfg.spread, 2)
+    assert np.array_equal(joiner_position(cfg, 9, np.zeros((0, 2))), before)
