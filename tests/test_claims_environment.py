@@ -5,6 +5,8 @@ within 1e-9: tests/test_batch_environment.py), printed with ``pytest -rA``:
   centroid within TARGET_AREA of x_r) and settles (world.metrics.settled_time) within the
   scenario's 90 s in at least 7 of 10 seeds; no honest d_ij outside its agent's bounds;
 - ``corridor``: the same claims for the two walls narrowing to a gap;
+- ``mixed-robots``: no robot faster than its own v_max,i; at least 7 of 10 settle in the
+  target area; no honest d_ij outside its bounds;
 - ``tracking``: the centroid's tracking error ||mean x - x_r(t)|| over t in [20, 90] s has a
   mean below TRACK_MEAN in at least 8 of 10 seeds and never exceeds TRACK_MAX in any (the
   bounds measured, docs/model.md "Results measured").
@@ -95,3 +97,20 @@ def test_tracking_error_of_the_lemniscate_stays_within_the_measured_bound() -> N
     print(f"\ntracking: centroid error over 20-90 s ({report})")
     assert sum(m < TRACK_MEAN for m in means) >= 8, report
     assert max(maxes) < TRACK_MAX, report
+
+
+def test_mixed_robots_settle_at_the_target_within_each_robots_limits() -> None:
+    cfgs = configs("mixed-robots")
+    count, hook = outside_bounds(cfgs)
+    res = run_batch(cfgs, record=True, on_step=hook)
+    vmax = np.array([min(a.v_max_i, cfgs[0].world.v_max) for a in cfgs[0].agents])
+    times = {}
+    for seed, r in enumerate(res):
+        assert np.all(np.sqrt((r.v**2).sum(axis=2)) <= vmax + 1e-12)  # every robot's own
+        st = settled_time(r.t, r.metric("max_speed"), r.metric("components"))
+        times[seed] = st if float(r.metric("centroid_dist")[-1]) < TARGET_AREA else None
+    report = ", ".join(f"{s}: {'never' if t is None else f'{t:.1f} s'}" for s, t in times.items())
+    n_ok = sum(t is not None for t in times.values())
+    print(f"\nmixed-robots: settled in the target area {n_ok}/10 ({report})")
+    assert n_ok >= 7, report
+    assert count[0] == 0
