@@ -299,3 +299,20 @@ def test_a_late_joiner_never_enters_inside_an_obstacle() -> None:
     # without obstacles the draw is the one of before
     before = place(joiner_rng(cfg.seed, 9), np.zeros((0, 2)), cfg.spread, 2)
     assert np.array_equal(joiner_position(cfg, 9, np.zeros((0, 2))), before)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("d_obs", 0.0), ("h_obs", 1.0), ("k_bx", -1.0), ("k_bv", -0.5), ("u_max_i", 0.0),
+     ("v_max_i", -2.0), ("d_obs", math.inf)],
+)  # fmt: skip
+def test_bad_obstacle_gains_and_limits_are_refused_by_name(field: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=field):
+        dataclasses.replace(AgentParams(), **{field: value}).validate(0.02, 2)
+
+
+def test_unlimited_per_agent_limits_travel_as_nil_and_come_back() -> None:
+    a = dataclasses.replace(AgentParams(), u_max_i=3.0)
+    d = a.to_dict()
+    assert d["v_max_i"] is None and d["u_max_i"] == 3.0
+    assert AgentParams.from_dict(d) == a
