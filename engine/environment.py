@@ -48,16 +48,29 @@ class BatchEnvironment:
         self.v_lim = None if np.isinf(v_lim).all() else v_lim
 
     def add_beta_terms(self, u: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """u (N, dim) plus every sensed beta-agent's term, obstacle by obstacle in order."""
+        """u (N, dim) plus every sensed beta-agent's term: the beta-agents of every obstacle,
+        then one pass of the term over all of them, summed per agent in obstacle order
+        (``np.bincount`` adds in input order; the reference adds them one by one, so the
+        two agree to the last bits, not in every bit)."""
+        rows, rel, dv = [], [], []
         for ob in self.env.obstacles:
             qh, ph, ok = beta_agents(ob, x, v)
-            rows = np.flatnonzero(ok & (norm(qh - x) < self.r))
-            if rows.size:
-                t = beta_terms(
-                    qh[rows] - x[rows], ph[rows] - v[rows], self.k_bx[rows], self.k_bv[rows],
-                    self.eps[rows], self.d_beta[rows], self.h_obs[rows],
-                )  # fmt: skip
-                u[rows] = u[rows] + t
+            seen = np.flatnonzero(ok & (norm(qh - x) < self.r))
+            if seen.size:
+                rows.append(seen)
+                rel.append(qh[seen] - x[seen])
+                dv.append(ph[seen] - v[seen])
+        if not rows:
+            return u
+        i = np.concatenate(rows)
+        order = np.argsort(i, kind="stable")  # per agent, obstacles in the run's order
+        i = i[order]
+        t = beta_terms(
+            np.concatenate(rel)[order], np.concatenate(dv)[order], self.k_bx[i], self.k_bv[i],
+            self.eps[i], self.d_beta[i], self.h_obs[i],
+        )  # fmt: skip
+        for c in range(u.shape[1]):
+            u[:, c] = u[:, c] + np.bincount(i, weights=t[:, c], minlength=u.shape[0])
         return u
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
