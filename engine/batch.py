@@ -22,12 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import law
+from engine.environment import BatchEnvironment
 from engine.runner import RunResult, StepState
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
 from runconfig.kinds import HONEST, kind_params
 from runconfig.run import RunConfig
 from world import physics
+from world.envmetrics import ENV_METRIC_NAMES
 from world.metrics import METRIC_NAMES
 from world.pairs import SensedPairs, recorded, sparse, sparse_export
 
@@ -232,6 +234,7 @@ class Batch:
         self._moves = cols.honest & cols.negotiate  # rows whose d_ij negotiates
         self._filters = self._moves | ~cols.honest  # rows whose dhat_ji is filtered
         self.x_r0 = self.cols.x_r[:: self.n] if self.n else np.zeros((self.B, self.dim))
+        self.env = BatchEnvironment(configs)  # obstacles, moving target, per-agent limits
 
     def _adversary_rows(self) -> list[tuple[int, object, int, int]]:
         """(row, kind's parameters, seed, id) of every adversary."""
@@ -309,7 +312,9 @@ class Batch:
             d_all[slot[adv]] = s[i[adv]]
         u = self.command(pr, slot)
         self.negotiate(pr, slot)
-        self.x, self.v = physics.integrate_rows(self.x, self.v, u, self.world)
+        self.x, self.v = physics.integrate_rows(
+            self.x, self.v, u, self.world, self.env.u_lim, self.env.v_lim
+        )
         self.k += 1
 
     def command(self, pr: Pairs, slot: np.ndarray) -> np.ndarray:
@@ -324,12 +329,17 @@ class Batch:
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
+        if self.env.env.obstacles:
+            u = self.env.add_beta_terms(u, x, v)
         p = np.flatnonzero(self.pins)  # rows, then take: cheaper than seven boolean masks
         if p.size:
-            xp, vp, xr, vr, kx, kv = (
-                np.take(a, p, axis=0) for a in (x, v, c.x_r, c.v_r, c.k_nx, c.k_nv)
-            )
-            u[p] = np.take(u, p, axis=0) - law.navigation(xp, vp, xr, vr, kx, kv)
+            ref = self.env.reference(self.k)
+            if ref is None:
+                x_r, v_r = np.take(c.x_r, p, axis=0), np.take(c.v_r, p, axis=0)
+            else:
+                x_r, v_r = ref
+            xp, vp, kx, kv = (np.take(a, p, axis=0) for a in (x, v, c.k_nx, c.k_nv))
+            u[p] = np.take(u, p, axis=0) - law.navigation(xp, vp, x_r, v_r, kx, kv)
         return u
 
     def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
@@ -544,11 +554,14 @@ def run_batch(
     ds, dhs = np.zeros((B, shape, dn, dn)), np.zeros((B, shape, dn, dn))
     kept: list[list[SensedPairs]] = [[] for _ in range(B)]
     mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
+    envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None
     t0 = last = time.perf_counter()
     row = 0
     for k in range(steps + 1):
         pr = batch.sense()
         mets[:, k] = m = batch.metrics(pr)
+        if envm is not None:
+            envm[:, k] = batch.env.metrics(batch.x, k)
         if record and recorded(k, steps, every):
             xs[:, row] = batch.x.reshape(B, n, dim)
             vs[:, row] = batch.v.reshape(B, n, dim)
@@ -577,6 +590,8 @@ def run_batch(
     out = []
     for f, c in enumerate(configs):
         extra = {"k": np.asarray(ks, dtype=np.int64)} if record and every > 1 else {}
+        if envm is not None:  # per step, as the metrics (issue 16)
+            extra.update({nm: envm[f, :, col] for col, nm in enumerate(ENV_METRIC_NAMES)})
         if record and big:
             extra.update(sparse_export(kept[f]))
         d, dh = (None, None) if big else (ds[f], dhs[f])

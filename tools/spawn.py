@@ -195,6 +195,7 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
     all; ``extra`` has ``k`` when every > 1 and a large flock's sparse pairs."""
     import numpy as np
 
+    from world.envmetrics import ENV_METRIC_NAMES
     from world.pairs import recorded
 
     k = res.extra.get("k")
@@ -207,6 +208,9 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
     extra = dict(res.extra)
     if every > 1:
         extra["k"] = k
+        for name in ENV_METRIC_NAMES:  # per step, like t: the exported steps' (issue 16)
+            if name in extra and len(extra[name]) == len(res.t):
+                extra[name] = extra[name][k]
     return config, res.t[k], res.x, res.v, res.pins, res.d, res.dhat, extra
 
 
