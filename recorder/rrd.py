@@ -258,9 +258,12 @@ class RunRecorder:
         total = max(config.steps + 1, 1)
         self._bin = max(1, math.ceil(total / HEATMAP_COLUMNS))
         nbins = math.ceil(total / self._bin)
-        self._hsum = np.zeros((nbins, side, side), dtype=np.float64)
-        self._hcnt = np.zeros((nbins, side, side), dtype=np.int32)
-        self._hist = np.zeros((nbins, ERROR_BINS), dtype=np.int64) if self.large else None
+        # np.full, not np.zeros: committed now, not page by page as the run fills the bins
+        # (lazily mapped zeros made the recorder's RSS grow through the run by the heatmap's
+        # whole size, 6.5 MB at n = 30, which looked like a leak in issue 15's memory figure)
+        self._hsum = np.full((nbins, side, side), 0.0)
+        self._hcnt = np.full((nbins, side, side), 0, dtype=np.int32)
+        self._hist = np.full((nbins, ERROR_BINS), 0, dtype=np.int64) if self.large else None
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
 
