@@ -16,6 +16,7 @@ something an agent says about itself.
 from __future__ import annotations
 
 from agent.law import Agent
+from agent.trust import TrustAgent
 from protocol.config import AgentParams
 from protocol.observation import Observation
 from runconfig.kinds import HONEST, Kind, kind_params
@@ -72,9 +73,12 @@ def law_for(
     adversary: dict | None = None,
     seed: int = 0,
 ) -> Agent:
-    """The law of one agent: an honest :class:`Agent`, or the :class:`Adversary` its role
-    names (``adversary`` the kind's parameters)."""
+    """The law of one agent: an honest :class:`Agent` (a :class:`agent.trust.TrustAgent`
+    with ``trust`` on), or the :class:`Adversary` its role names (``adversary`` the kind's
+    parameters; an adversary ignores ``trust``)."""
     if role == HONEST:
+        if params.trust:  # the trust extension (agent/trust.py), opt-in
+            return TrustAgent(agent_id, params, ts)
         return Agent(agent_id, params, ts)
     return Adversary(agent_id, params, ts, kind_params(role, adversary), seed=seed)
 

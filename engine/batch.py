@@ -22,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import law
+from agent.trust import W0
 from engine.runner import RunResult, StepState
+from engine.trust_batch import BatchTrust, weighted_terms
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
 from runconfig.kinds import HONEST, kind_params
@@ -204,7 +206,14 @@ class Batch:
         self.x = np.array([r for c in configs for r in c.x0], dtype=float).reshape(self.N, -1)
         self.v = np.array([r for c in configs for r in c.v0], dtype=float).reshape(self.N, -1)
         self.cols = Columns.of(configs)
-        self.memory = PairMemory(self.B * self.n * self.n)
+        agents = [a for c in configs for a in c.agents]
+        self.trust = (  # the trust extension (agent/trust.py), when any honest agent has it
+            BatchTrust(agents, self.cols.honest, self.world.ts, self.dim)
+            if any(a.trust for a in agents)
+            else None
+        )
+        names = ("d", "dhat", "w") if self.trust is not None else ("d", "dhat")
+        self.memory = PairMemory(self.B * self.n * self.n, names)
         self.pins = np.zeros(self.N, dtype=bool)
         self.labels = np.arange(self.N)
         if index not in ("auto", "dense", "kdtree"):
@@ -288,13 +297,19 @@ class Batch:
             init = (
                 c.d0[i[new]] if s is None else np.where(c.honest[i[new]], c.d0[i[new]], s[i[new]])
             )
-            mem.insert(pr.keys[new], {"d": init, "dhat": init})
+            values = {"d": init, "dhat": init}
+            if self.trust is not None:
+                values["w"] = np.full(init.size, W0)
+            mem.insert(pr.keys[new], values)
             if not mem.dense:
                 slot, _ = mem.find(pr.keys)
         d_all = mem.state["d"]
         if s is not None:  # an adversary keeps d_ij := s(t) for every neighbour
             adv = ~c.honest[i]
             d_all[slot[adv]] = s[i[adv]]
+        if self.trust is not None:  # eq. T1 of the trust extension, before the command
+            self.trust.update(self.k, self.v, i, pr.j, found, slot, mem.state)
+            self.trust.remember(self.k, self.x, self.v, i, pr.j)
         u = self.command(pr, slot)
         self.negotiate(pr, slot)
         self.x, self.v = physics.integrate_rows(self.x, self.v, u, self.world)
@@ -309,6 +324,12 @@ class Batch:
             d, dist, rel, np.take(v, j, axis=0) - np.take(v, i, axis=0),
             c.at("k_c", i), c.at("k_a", i), c.at("eps", i), c.at("sigma_r", i), c.at("h", i),
         )  # fmt: skip
+        if self.trust is not None:  # eq. T2: trusted terms, safety repulsion otherwise
+            t = np.flatnonzero(self.trust.on[i])
+            w = self.memory.state["w"][slot[t]]
+            terms[t] = weighted_terms(
+                terms[t], w, dist[t], rel[t], self.trust.d_s[i[t]], c.at("k_c", i[t])
+            )
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
@@ -339,6 +360,9 @@ class Batch:
             if use is not False:
                 bump = law.bump(dhm, c.at("d_min", im), c.at("d_max", im), c.at("p", im))
                 vb = bump if use is True else np.where(use, bump, 1.0)
+            if self.trust is not None:  # eq. T3: untrusted neighbours leave the negotiation
+                on = self.trust.on[im]
+                vb = vb * np.where(on, self.memory.state["w"][np.where(on, slm, 0)], 1.0)
             d_all[slm] = law.negotiated(d_all[slm], dhm, c.at("g", im), vb)
         dh_all[sl] = dh
 

@@ -59,6 +59,32 @@ class AgentParams:
         True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed"
     )
     bump: bool = param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
+    # The trust extension (agent/trust.py, docs/model.md "Trust"): off by default, the paper's law.
+    trust: bool = param(
+        False, "-", "-", "weight each neighbour by a trust w_ij in [0, 1] (agent/trust.py)"
+    )
+    trust_residual: bool = param(
+        True,
+        "-",
+        "-",
+        "trust evidence from the motion residual; off: from dhat_ji outside the widened bounds",
+    )
+    trust_tol: float = param(
+        4.0, "a_0", "m/s^2", "residual tolerance: no evidence below a_0, full evidence at 2 a_0"
+    )
+    trust_margin: float = param(
+        1.0, "delta", "m", "widening of i's bounds [d_min - delta, d_max + delta] as j's stand-in"
+    )
+    trust_decay: float = param(2.0, "T_d", "s", "time constant of the loss of trust under evidence")
+    trust_recover: float = param(
+        60.0, "T_r", "s", "time constant of the recovery of trust without evidence"
+    )
+    trust_safe: float = param(
+        2.5, "d_s", "m", "safety distance: an untrusted neighbour is still repelled below it"
+    )
+    trust_speed: float = param(
+        5.0, "v_w", "m/s", "the neighbours' speed limit (the world's v_max) the residual allows for"
+    )
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:
         """Refuse invalid values; ``ts`` and ``dim`` come from the world."""
@@ -88,6 +114,15 @@ class AgentParams:
             raise ConfigError(
                 f"{who}: ts * k_d = {ts * self.k_d} > 1 makes the d_ij update overshoot its target"
             )
+        if self.trust:
+            for name in ("trust_tol", "trust_decay", "trust_recover", "trust_speed"):
+                _positive(self, name, who)
+            for name in ("trust_margin", "trust_safe"):
+                if getattr(self, name) < 0:
+                    raise ConfigError(f"{who}: {name} must be >= 0, got {getattr(self, name)}")
+            for name in ("trust_decay", "trust_recover"):
+                if ts / getattr(self, name) > 1:
+                    raise ConfigError(f"{who}: ts / {name} > 1 makes the trust update overshoot")
         for name in ("x_r", "v_r"):
             if len(getattr(self, name)) != dim:
                 raise ConfigError(f"{who}: {name} must have {dim} components (dim = {dim})")
