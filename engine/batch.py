@@ -23,6 +23,7 @@ import numpy as np
 
 from agent import law
 from agent.trust import W0
+from agent.trust import gate as trust_gate
 from engine.runner import RunResult, StepState
 from engine.trust_batch import BatchTrust, weighted_terms
 from protocol.config import ConfigError
@@ -326,7 +327,7 @@ class Batch:
         )  # fmt: skip
         if self.trust is not None:  # eq. T2: trusted terms, safety repulsion otherwise
             t = np.flatnonzero(self.trust.on[i])
-            w = self.memory.state["w"][slot[t]]
+            w = trust_gate(self.memory.state["w"][slot[t]])
             terms[t] = weighted_terms(
                 terms[t], w, dist[t], rel[t], self.trust.d_s[i[t]], c.at("k_c", i[t])
             )
@@ -362,7 +363,8 @@ class Batch:
                 vb = bump if use is True else np.where(use, bump, 1.0)
             if self.trust is not None:  # eq. T3: untrusted neighbours leave the negotiation
                 on = self.trust.on[im]
-                vb = vb * np.where(on, self.memory.state["w"][np.where(on, slm, 0)], 1.0)
+                w = trust_gate(self.memory.state["w"][np.where(on, slm, 0)])
+                vb = vb * np.where(on, w, 1.0)
             d_all[slm] = law.negotiated(d_all[slm], dhm, c.at("g", im), vb)
         dh_all[sl] = dh
 
@@ -434,10 +436,20 @@ class Batch:
         a, b = np.searchsorted(pr.i, [lo, lo + n])  # the pairs are sorted by i
         s[pr.i[a:b] - lo, pr.j[a:b] - lo] = True
         d, dh = self.memory.rows(f, n, "d"), self.memory.rows(f, n, "dhat")
+        w = self.trust_rows(f)
         return StepState(
             self.k, self.k * self.world.ts, x, v, self.pins[lo : lo + n].copy(), s,
-            pair_distances(x), d, dh, tuple(float(m) for m in mets[f]),
+            pair_distances(x), d, dh, tuple(float(m) for m in mets[f]), w,
         )  # fmt: skip
+
+    def trust_rows(self, f: int) -> np.ndarray | None:
+        """Flock f's (n, n) trust w_ij (NaN where never seen and in rows without trust), or
+        None without the trust extension."""
+        if self.trust is None:
+            return None
+        w = self.memory.rows(f, self.n, "w")
+        w[~self.trust.on[f * self.n : (f + 1) * self.n]] = math.nan
+        return w
 
 
 def _nonzero(dist: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
@@ -516,6 +528,7 @@ def run_batch(
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))
     pins = np.zeros((B, shape, n), dtype=bool)
     ds, dhs = np.zeros((B, shape, n, n)), np.zeros((B, shape, n, n))
+    ws = np.zeros((B, shape, n, n)) if record and batch.trust is not None else None
     mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
     t0 = last = time.perf_counter()
     for k in range(steps + 1):
@@ -528,6 +541,8 @@ def run_batch(
             for f in range(B):
                 ds[f, k] = batch.memory.rows(f, n, "d")
                 dhs[f, k] = batch.memory.rows(f, n, "dhat")
+                if ws is not None:
+                    ws[f, k] = batch.trust_rows(f)
         if on_step is not None:
             on_step(k, batch, pr, m)
         if k == steps:
@@ -541,7 +556,17 @@ def run_batch(
         progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
     t = np.arange(steps + 1) * c0.world.ts
     return [
-        RunResult(c, t, xs[f], vs[f], pins[f], ds[f], dhs[f], mets[f])
+        RunResult(
+            c,
+            t,
+            xs[f],
+            vs[f],
+            pins[f],
+            ds[f],
+            dhs[f],
+            mets[f],
+            {} if ws is None else {"trust": ws[f]},
+        )  # fmt: skip
         for f, c in enumerate(configs)
     ]
 

@@ -33,6 +33,7 @@ class StepState:
     d: np.ndarray  # (n, n), NaN where never seen
     dhat: np.ndarray  # (n, n)
     metrics: tuple[float, ...] = ()  # step_metrics(...).as_tuple(), in METRIC_NAMES order
+    w: np.ndarray | None = None  # (n, n) trust w_ij (agent/trust.py), NaN where none; None: off
 
 
 @dataclass
@@ -67,6 +68,15 @@ def memory(agents: list[Agent], n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 
+def trust_matrix(agents: list[Agent], n: int) -> np.ndarray | None:
+    """(n, n) w_ij of the agents with the trust extension (NaN rows for the others); None
+    when no agent has it."""
+    if not any(hasattr(a, "trust_row") for a in agents):
+        return None
+    nan = np.full(n, np.nan)
+    return np.stack([a.trust_row(n) if hasattr(a, "trust_row") else nan for a in agents])
+
+
 def run(
     config: RunConfig,
     record: bool = True,
@@ -92,18 +102,24 @@ def run(
     ds = np.zeros((shape, n, n))
     dhs = np.zeros((shape, n, n))
     mets = np.zeros((steps + 1, len(METRIC_NAMES)))
+    has_trust = trust_matrix(agents, n) is not None
+    ws = np.zeros((shape, n, n)) if has_trust else None
     for k in range(steps + 1):
         obs, s, dist = world.observe()
         _, x, v, _ = world.arrays()
         pin = np.array([obs[i].pinned for i in range(n)], dtype=bool)
         d, dh = memory(agents, n)
         mets[k] = step_metrics(x, v, s, dist, pin, d, dh, d_min, d_max, x_r).as_tuple()
+        w = trust_matrix(agents, n) if has_trust else None
         if record:
             xs[k], vs[k], pins[k], ds[k], dhs[k] = x, v, pin, d, dh
+            if ws is not None:
+                ws[k] = w
         if on_step is not None:
-            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh, tuple(mets[k])))
+            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh, tuple(mets[k]), w))
         if k == steps:
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
     t = np.arange(steps + 1) * ts
-    return RunResult(config, t, xs, vs, pins, ds, dhs, mets)
+    extra = {"trust": ws} if ws is not None and record else {}
+    return RunResult(config, t, xs, vs, pins, ds, dhs, mets, extra)

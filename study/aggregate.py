@@ -13,6 +13,7 @@ from study.grid import Cell, onoff
 # (column, header, format) of the summary, in order
 SUMMARY = (
     ("settled_time", "settled time (s)", "{:.1f}"),
+    ("honest_settled_time", "honest settled time (s)", "{:.1f}"),
     ("honest_viol", "honest bound violations (pair-steps)", "{:.0f}"),
     ("honest_excursion", "max honest excursion (m)", "{:.2f}"),
     ("paper_viol_end", "paper violations at end", "{:.1f}"),
@@ -21,6 +22,10 @@ SUMMARY = (
     ("honest_sep_error", "honest sep. error at end (m)", "{:.2f}"),
     ("closest_adv", "closest honest-adversary (m)", "{:.2f}"),
     ("centroid_end", "centroid to target at end (m)", "{:.2f}"),
+    ("honest_speed_end", "honest max speed at end (m/s)", "{:.3f}"),
+    ("false_distrust_end", "false distrust at end (pairs)", "{:.1f}"),
+    ("false_distrust_max", "false distrust max (pairs)", "{:.1f}"),
+    ("distrust_time", "time to distrust every adversary (s)", "{:.1f}"),
 )
 
 
@@ -44,6 +49,7 @@ class CellSummary:
     settled: int
     honest_viol_runs: int  # runs with at least one honest bound violation
     stats: dict[str, tuple[float, float, int]]
+    honest_settled: int = 0  # runs whose honest agents settled (study/honest.py)
 
 
 def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary]:
@@ -57,6 +63,7 @@ def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary
             and int(r["adversaries"]) == cell.adversaries
             and r["negotiate"] == onoff(cell.negotiate)
             and r["bump"] == onoff(cell.bump)
+            and r.get("trust", "off") == onoff(cell.trust)
         ]
         stats = {col: mean_sd(num(r[col]) for r in mine) for col, _, _ in SUMMARY}
         out.append(
@@ -66,6 +73,7 @@ def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary
                 sum(1 for r in mine if r["settled_time"] != ""),
                 sum(1 for r in mine if num(r["honest_viol"]) > 0),
                 stats,
+                sum(1 for r in mine if r.get("honest_settled_time", "") != ""),
             )
         )
     return out

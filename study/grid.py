@@ -28,15 +28,19 @@ class Cell:
     adversaries: int
     negotiate: bool
     bump: bool
+    trust: bool = False  # the trust extension (agent/trust.py)
 
     @property
     def label(self) -> str:
         adv = "honest" if not self.adversaries else f"{self.adversaries} {self.kind}"
-        return f"{adv}, neg {onoff(self.negotiate)}, bump {onoff(self.bump)}"
+        tr = ", trust on" if self.trust else ""
+        return f"{adv}, neg {onoff(self.negotiate)}, bump {onoff(self.bump)}{tr}"
 
     @property
     def slug(self) -> str:
-        return f"{self.kind}{self.adversaries}-neg{onoff(self.negotiate)}-bump{onoff(self.bump)}"
+        tr = "-trust" if self.trust else ""
+        neg, bump = onoff(self.negotiate), onoff(self.bump)
+        return f"{self.kind}{self.adversaries}-neg{neg}-bump{bump}{tr}"
 
 
 @dataclass(frozen=True)
@@ -98,15 +102,20 @@ def parse_kinds(text: str) -> list[str]:
 
 
 def grid(
-    kinds: list[str], counts: list[int], negotiate: list[bool], bump: list[bool]
+    kinds: list[str],
+    counts: list[int],
+    negotiate: list[bool],
+    bump: list[bool],
+    trust: list[bool] | None = None,
 ) -> list[Cell]:
     """Every cell, in table order; a count of 0 is one cell (kind ``none``) whatever the kinds."""
     cells: list[Cell] = []
-    for neg in negotiate:
-        for b in bump:
-            for c in counts:
-                for k in [NONE_KIND] if c == 0 else kinds:
-                    cells.append(Cell(k, c, neg, b))
+    for tr in trust or [False]:
+        for neg in negotiate:
+            for b in bump:
+                for c in counts:
+                    for k in [NONE_KIND] if c == 0 else kinds:
+                        cells.append(Cell(k, c, neg, b, tr))
     return list(dict.fromkeys(cells))
 
 
@@ -126,7 +135,10 @@ def build_tasks(
     """Resolve every (cell, seed) into a run (validated; adversaries by runconfig.roles.assign)."""
     tasks = []
     for cell in cells:
-        sc = scenario.override(base, {"negotiate": cell.negotiate, "bump": cell.bump})
+        sw = {"negotiate": cell.negotiate, "bump": cell.bump}
+        if cell.trust:
+            sw["trust"] = True
+        sc = scenario.override(base, sw)
         for seed in seeds:
             config = scenario.resolve(replace(sc, seed=seed))
             if cell.adversaries:

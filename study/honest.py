@@ -11,9 +11,16 @@ from typing import Any
 
 import numpy as np
 
+from protocol.geometry import norm
 from runconfig.roles import honest_mask
 from runconfig.run import RunConfig
-from world.metrics import METRIC_NAMES, settled_time, step_metrics
+from world.metrics import (
+    METRIC_NAMES,
+    distrusted_by_all,
+    false_distrust,
+    settled_time,
+    step_metrics,
+)
 from world.physics import components, graph, sense
 
 
@@ -29,9 +36,44 @@ class HonestTracker:
         self.excursion = 0.0
         self.closest = math.inf
         self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # honest settling (max honest speed < 0.05 m/s, honest-only graph one component, to
+        # the end) and the trust extension's metrics (w: NaN rows where trust is off)
+        self.ts = config.world.ts
+        self.k = 0
+        self.ok_from: int | None = None
+        self.speed_end = math.nan
+        self.false_max = 0
+        self.false_end = 0
+        self.adv_ids = [int(j) for j in np.flatnonzero(self.a)]
+        self.distrust_k: dict[int, int] = {}
 
-    def update(self, s: np.ndarray, dist: np.ndarray, d: np.ndarray, dhat: np.ndarray) -> None:
-        """One step's sensing S, distances D and memories d, dhat (NaN where never seen)."""
+    def update(
+        self,
+        s: np.ndarray,
+        dist: np.ndarray,
+        d: np.ndarray,
+        dhat: np.ndarray,
+        v: np.ndarray | None = None,
+        w: np.ndarray | None = None,
+    ) -> None:
+        """One step's sensing S, distances D and memories d, dhat (NaN where never seen);
+        with ``v`` the honest settling, with ``w`` (trust, NaN where none) the trust metrics."""
+        k = self.k
+        self.k += 1
+        if v is not None and self.h.any():
+            self.speed_end = float(norm(v[self.h]).max())
+            hh = np.ix_(self.h, self.h)
+            ok = self.speed_end < 0.05 and len(components(graph(s)[hh])) == 1
+            if not ok:
+                self.ok_from = None
+            elif self.ok_from is None:
+                self.ok_from = k
+        if w is not None:
+            self.false_end = false_distrust(w, self.h)
+            self.false_max = max(self.false_max, self.false_end)
+            for j in self.adv_ids:
+                if j not in self.distrust_k and distrusted_by_all(w, s, self.h, j):
+                    self.distrust_k[j] = k
         dh = d[self.h]
         with np.errstate(invalid="ignore"):
             below = np.where(dh < self.d_min, self.d_min - dh, 0.0)
@@ -52,6 +94,15 @@ class HonestTracker:
             "closest_adv": self.closest if math.isfinite(self.closest) else math.nan,
             "honest_components": math.nan,
             "honest_sep_error": math.nan,
+            "honest_settled_time": (math.nan if self.ok_from is None else self.ok_from * self.ts),
+            "honest_speed_end": self.speed_end,
+            "false_distrust_end": self.false_end,
+            "false_distrust_max": self.false_max,
+            "distrust_time": (
+                max(self.distrust_k[j] * self.ts for j in self.adv_ids)
+                if self.adv_ids and len(self.distrust_k) == len(self.adv_ids)
+                else math.nan
+            ),
         }
         if self.last is not None and self.h.any():
             s, d, dhat = self.last
@@ -84,8 +135,10 @@ def metrics_from_arrays(
     pins: np.ndarray,
     d: np.ndarray,
     dhat: np.ndarray,
+    trust: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """The per-run metrics from a run's export arrays (world/export.py), e.g. of a recording.
+    """The per-run metrics from a run's export arrays (world/export.py), e.g. of a recording
+    (``trust``: the export's (K+1, n, n) trust, when the run has it).
 
     The same numbers as the in-process tracker: a multi-process runner can plug in here.
     """
@@ -100,5 +153,5 @@ def metrics_from_arrays(
         mets[k] = step_metrics(
             x[k], v[k], s, dist, pins[k], d[k], dhat[k], d_min, d_max, x_r
         ).as_tuple()
-        tracker.update(s, dist, d[k], dhat[k])
+        tracker.update(s, dist, d[k], dhat[k], v[k], None if trust is None else trust[k])
     return {**flock_metrics(np.asarray(t), mets), **tracker.result()}

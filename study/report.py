@@ -22,21 +22,24 @@ def _pm(stat: tuple[float, float, int], fmt: str) -> str:
 
 def markdown(summaries: list[CellSummary]) -> str:
     """The summary table: one row per cell, mean ± sample sd over its seeds."""
-    head = ["adversaries", "negotiate", "bump", "runs", "settled", "runs with honest violations"]
+    head = ["adversaries", "negotiate", "bump", "trust", "runs", "settled", "honest settled"]
+    head += ["runs with honest violations"]
     head += [h for _, h, _ in SUMMARY]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summaries:
         c = s.cell
         adv = "0" if not c.adversaries else f"{c.adversaries} {c.kind}"
-        vals = [adv, onoff(c.negotiate), onoff(c.bump), str(s.runs)]
-        vals += [f"{s.settled}/{s.runs}", f"{s.honest_viol_runs}/{s.runs}"]
+        vals = [adv, onoff(c.negotiate), onoff(c.bump), onoff(c.trust), str(s.runs)]
+        vals += [f"{s.settled}/{s.runs}", f"{s.honest_settled}/{s.runs}"]
+        vals += [f"{s.honest_viol_runs}/{s.runs}"]
         vals += [_pm(s.stats[col], fmt) for col, _, fmt in SUMMARY]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
 
 def write_summary_csv(path: Path, summaries: list[CellSummary]) -> None:
-    cols = ["kind", "adversaries", "negotiate", "bump", "runs", "settled", "honest_viol_runs"]
+    cols = ["kind", "adversaries", "negotiate", "bump", "trust", "runs", "settled"]
+    cols += ["honest_settled", "honest_viol_runs"]
     for col, _, _ in SUMMARY:
         cols += [f"{col}_mean", f"{col}_sd", f"{col}_n"]
     with path.open("w", newline="") as f:
@@ -45,7 +48,7 @@ def write_summary_csv(path: Path, summaries: list[CellSummary]) -> None:
         for s in summaries:
             c = s.cell
             row: list[Any] = [c.kind, c.adversaries, onoff(c.negotiate), onoff(c.bump)]
-            row += [s.runs, s.settled, s.honest_viol_runs]
+            row += [onoff(c.trust), s.runs, s.settled, s.honest_settled, s.honest_viol_runs]
             for col, _, _ in SUMMARY:
                 row += [fmt_cell(v) for v in s.stats[col]]
             w.writerow(row)

@@ -10,7 +10,7 @@ from typing import Any
 
 from protocol.config import ConfigError
 
-KEY_COLS = ("key", "scenario", "kind", "adversaries", "negotiate", "bump", "seed", "steps")
+KEY_COLS = ("key", "scenario", "kind", "adversaries", "negotiate", "bump", "trust", "seed", "steps")
 METRIC_COLS = (
     "settled_time",
     "honest_viol",
@@ -21,6 +21,11 @@ METRIC_COLS = (
     "honest_sep_error",
     "closest_adv",
     "centroid_end",
+    "honest_settled_time",
+    "honest_speed_end",
+    "false_distrust_end",
+    "false_distrust_max",
+    "distrust_time",
     "wall_s",
 )
 COLUMNS = KEY_COLS + METRIC_COLS

@@ -43,7 +43,9 @@ def run_inprocess(
     """
     if record is not None:
         res, _ = record_run(config, record + ".rrd", Path(record).name, record=True, engine=engine)
-        out = metrics_from_arrays(config, res.t, res.x, res.v, res.pins, res.d, res.dhat)
+        out = metrics_from_arrays(
+            config, res.t, res.x, res.v, res.pins, res.d, res.dhat, res.extra.get("trust")
+        )
         extra = {**res.extra, "role": role_array(config)}
         write_npz(
             record + ".npz",
@@ -53,7 +55,7 @@ def run_inprocess(
     tracker = HonestTracker(config)
 
     def on_step(st: StepState) -> None:
-        tracker.update(st.s, st.dist, st.d, st.dhat)
+        tracker.update(st.s, st.dist, st.d, st.dhat, st.v, st.w)
 
     res = run_function(engine)(config, record=False, on_step=on_step)
     return {**flock_metrics(res.t, res.metrics), **tracker.result()}
@@ -67,7 +69,7 @@ def run_batch_inprocess(configs: list[RunConfig]) -> list[dict[str, Any]]:
     def on_step(k: int, b: Batch, pr: Pairs, mets: Any) -> None:
         for f, tracker in enumerate(trackers):
             st = b.flock_state(f, pr, mets)
-            tracker.update(st.s, st.dist, st.d, st.dhat)
+            tracker.update(st.s, st.dist, st.d, st.dhat, st.v, st.w)
 
     results = run_batch(configs, record=False, on_step=on_step)
     return [
@@ -146,6 +148,7 @@ def task_row(task: Task, metrics: dict[str, Any], wall: float) -> dict[str, Any]
         "adversaries": cell.adversaries,
         "negotiate": onoff(cell.negotiate),
         "bump": onoff(cell.bump),
+        "trust": onoff(cell.trust),
         "seed": task.seed,
         "steps": task.config.steps,
         **metrics,

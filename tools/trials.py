@@ -22,6 +22,13 @@ agents H, adversaries A):
 - ``honest_sep_error``: mean over i in H, j in N_i of |dhat_ji - d_ij| at K, m.
 - ``closest_adv``: min over k, i in H, j in A of D_ij, m (empty without adversaries).
 - ``centroid_end``: world.metrics ``centroid_dist`` (all agents) at K, m.
+- ``honest_settled_time``: the first t after which the honest agents' max speed stays below
+  0.05 m/s and the graph restricted to H stays one component, to the end (empty if never).
+- ``honest_speed_end``: the honest agents' max speed at K, m/s.
+- ``false_distrust_end`` / ``false_distrust_max``: ordered honest pairs (i, j) with trust
+  w_ij < 0.5 at K, and the most at any step (0 without ``--trust on``).
+- ``distrust_time``: the first t by which every adversary has been distrusted (w < 0.5) by
+  every honest agent sensing it at some step (empty if one never was, or without trust).
 """
 
 from __future__ import annotations
@@ -71,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="on,off",
         help="bump V_b (off: V_b = 1): on, off or on,off (default: on,off)",
     )
+    g.add_argument(
+        "--trust",
+        default="off",
+        help="the trust extension (agent/trust.py): on, off or on,off (default: off); its "
+        "parameters are the --trust-* flags",
+    )
     r = p.add_argument_group("running")
     r.add_argument("--out", default="trials", help="output folder (default: %(default)s)")
     r.add_argument(
@@ -116,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             counts,
             parse_switch(args.negotiate, "negotiate"),
             parse_switch(args.bump, "bump"),
+            parse_switch(args.trust, "trust"),
         )
         bad = cli.unused_kind_flags(kinds, args)
         if bad:

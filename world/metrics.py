@@ -185,3 +185,25 @@ class RunSummary:
     def metric(self, name: str) -> float:
         """The last row's value of metric ``name`` (NaN before any row)."""
         return math.nan if self.last is None else float(self.last[METRIC_NAMES.index(name)])
+
+
+# -- the trust extension's metrics (agent/trust.py; honest agents apart, see study/honest.py) --
+
+DISTRUST = 0.5  # w_ij below this: i distrusts j
+
+
+def false_distrust(w: np.ndarray, honest: np.ndarray) -> int:
+    """Ordered honest pairs (i, j), i != j, with w_ij < 0.5 (NaN, never seen: not counted)."""
+    hh = w[np.ix_(honest, honest)]
+    with np.errstate(invalid="ignore"):
+        return int(np.count_nonzero(hh < DISTRUST))
+
+
+def distrusted_by_all(w: np.ndarray, s: np.ndarray, honest: np.ndarray, j: int) -> bool:
+    """Whether every honest agent that senses j holds w_ij < 0.5 (and at least one senses j)."""
+    who = honest & s[:, j]
+    who[j] = False
+    if not who.any():
+        return False
+    with np.errstate(invalid="ignore"):
+        return bool((w[who, j] < DISTRUST).all())

@@ -1,0 +1,216 @@
+"""The trust extension (``agent/trust.py``) in the batched engine's array form.
+
+:class:`BatchTrust` holds what the trust of every pair needs besides the pair memory's ``w``:
+the previous step's positions, velocities and sensed pairs (what each agent saw at k - 1).
+``engine.batch.Batch`` calls :meth:`BatchTrust.update` before the command, then weights the
+command's pair terms (:func:`weighted_terms`) and the negotiation by w_ij.  Every formula is
+the array form of the scalar one in ``agent/trust.py``, evaluated in the same order (the
+neighbours l of the residual in ascending id, coordinate-descent sweeps rank by rank), so a
+flock's w_ij is the reference's to ~1e-12.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from agent import law, trust
+from protocol.geometry import norm
+
+
+class BatchTrust:
+    """Trust state of a batch: rows with trust on, their parameters, and step k - 1."""
+
+    def __init__(self, agents: list[Any], honest: np.ndarray, ts: float, dim: int) -> None:
+        self.ts = ts
+        self.on = np.array([bool(a.trust) for a in agents], dtype=bool) & honest
+        self.residual_on = np.array([bool(a.trust_residual) for a in agents], dtype=bool)
+
+        def col(f: Any) -> np.ndarray:
+            return np.array([f(a) for a in agents], dtype=float)
+
+        lohi = [trust.bounds_of(a) for a in agents]
+        self.d_lo = np.array([b[0] for b in lohi])
+        self.d_hi = np.array([b[1] for b in lohi])
+        self.tol = col(lambda a: a.trust_tol)
+        self.a_r = col(lambda a: ts / a.trust_recover)
+        self.a_d = col(lambda a: ts / a.trust_decay)
+        self.d_s = col(lambda a: a.trust_safe)
+        self.v_w = col(lambda a: a.trust_speed)
+        self.r = col(lambda a: a.r)
+        self.k_c = col(lambda a: a.k_c)
+        self.k_a = col(lambda a: a.k_a)
+        self.eps = col(lambda a: a.eps)
+        self.h = col(lambda a: a.h)
+        self.sigma_r = col(lambda a: law.sigma1(a.r, a.eps))
+        self.k_nx = col(lambda a: a.k_nx)
+        self.k_nv = col(lambda a: a.k_nv)
+        self.x_r = np.array([a.x_r for a in agents], dtype=float).reshape(len(agents), dim)
+        self.v_r = np.array([a.v_r for a in agents], dtype=float).reshape(len(agents), dim)
+        self.prev: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def remember(self, k: int, x: np.ndarray, v: np.ndarray, i: np.ndarray, j: np.ndarray) -> None:
+        """Step k's positions, velocities and sensed pairs (sorted by (i, j)), for step k + 1."""
+        self.prev = (k, x.copy(), v.copy(), i.copy(), j.copy())
+
+    def update(
+        self,
+        k: int,
+        v: np.ndarray,
+        i: np.ndarray,
+        j: np.ndarray,
+        found: np.ndarray,
+        slot: np.ndarray,
+        state: dict[str, np.ndarray],
+    ) -> None:
+        """eq. T1 for the pairs (i, j) of step k (sorted) with trust on; new pairs keep w = 1.
+
+        ``found``: remembered before this step; ``slot``: their place in ``state`` (the pair
+        memory's arrays, ``w`` updated in place)."""
+        sel = self.on[i] & found
+        if not sel.any():
+            return
+        w_all = state["w"]
+        dist_rows = sel & ~self.residual_on[i]
+        if dist_rows.any():
+            p = np.flatnonzero(dist_rows)
+            ip, sp = i[p], slot[p]
+            e = trust.distance_evidence(state["dhat"][sp], self.d_lo[ip], self.d_hi[ip])
+            w_all[sp] = trust.trust_update(w_all[sp], e, self.a_r[ip], self.a_d[ip])
+        res_rows = sel & self.residual_on[i]
+        if not res_rows.any() or self.prev is None or self.prev[0] != k - 1:
+            return
+        _, xp, vp, pi, pj = self.prev
+        n_all = xp.shape[0]
+        prev_keys = pi * n_all + pj  # ascending: sorted by (i, j)
+        cand = np.flatnonzero(res_rows)
+        ck = i[cand] * n_all + j[cand]
+        pos = np.minimum(np.searchsorted(prev_keys, ck), max(prev_keys.size - 1, 0))
+        seen = (prev_keys[pos] == ck) if prev_keys.size else np.zeros(ck.size, dtype=bool)
+        pidx = cand[seen]
+        if pidx.size == 0:
+            return
+        res = self.residuals(v, xp, vp, pi, pj, i[pidx], j[pidx])
+        ip, sp = i[pidx], slot[pidx]
+        e = trust.evidence(res, self.tol[ip])
+        w_all[sp] = trust.trust_update(w_all[sp], e, self.a_r[ip], self.a_d[ip])
+
+    def residuals(
+        self,
+        v: np.ndarray,
+        xp: np.ndarray,
+        vp: np.ndarray,
+        pi: np.ndarray,
+        pj: np.ndarray,
+        ia: np.ndarray,
+        ja: np.ndarray,
+    ) -> np.ndarray:
+        """res_ij of ``TrustAgent.residual`` for the pairs (ia, ja): their candidates l are
+        what ia saw at k - 1 (pairs (pi, pj)) and ia itself, in ascending id."""
+        ts = self.ts
+        P = ia.size
+        n_all = xp.shape[0]
+        start = np.searchsorted(pi, np.arange(n_all))
+        count = np.bincount(pi, minlength=n_all)
+        cnt = count[ia] + 1  # the neighbours i saw at k - 1, and i itself
+        tp = np.repeat(np.arange(P), cnt)  # triple -> pair
+        off = np.arange(tp.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        own = off == count[ia][tp]  # the last of each pair's block: i itself
+        idx = np.minimum(start[ia][tp] + off, max(pj.size - 1, 0))
+        tl = np.where(own, ia[tp], pj[idx] if pj.size else 0)
+        order = np.lexsort((tl, tp))  # l ascending within each pair
+        tp, tl = tp[order], tl[order]
+        ti = ia[tp]
+        tj = ja[tp]
+        rel = xp[tj] - xp[tl]
+        dist = norm(rel)
+        keep = (tl != tj) & (dist != 0.0) & (dist < self.r[ti])
+        tp, tl, ti, tj, rel, dist = (a[keep] for a in (tp, tl, ti, tj, rel, dist))
+        vjp = vp[ja]
+        target = (v[ja] - vjp) / ts
+        al = self.k_a[ti] * law.rho(law.sigma(dist, self.eps[ti]) / self.sigma_r[ti], self.h[ti])
+        dv = vp[tl] - vjp[tp]
+        fs = trust.safety(dist, self.d_s[ti], self.k_c[ti])
+        clo = np.minimum(law.cohesion_factor(self.d_lo[ti], dist, self.k_c[ti]), fs)
+        chi = np.maximum(law.cohesion_factor(self.d_hi[ti], dist, self.k_c[ti]), fs)
+        # two columns per l, in the scalar form's order: cohesion e_l, then alignment dv_l
+        T = tp.size
+        tp = np.repeat(tp, 2)
+        es = np.empty((2 * T, rel.shape[1]))
+        es[0::2], es[1::2] = rel, dv
+        lo, hi = np.empty(2 * T), np.empty(2 * T)
+        lo[0::2], lo[1::2] = clo, 0.0
+        hi[0::2], hi[1::2] = chi, al
+        first = np.ones(tp.size, dtype=bool)
+        first[1:] = tp[1:] != tp[:-1]
+        grp = np.cumsum(first) - 1
+        rank = np.arange(tp.size) - np.flatnonzero(first)[grp]
+        ranks = [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1 if rank.size else 0)]
+        # a neighbour at the speed limit: the ray of larger commanded accelerations, last
+        vj = v[ja]
+        clipped = norm(vj) >= trust.CLIPPED * self.v_w[ia]
+        cp = np.flatnonzero(clipped)
+        if cp.size:
+            nrank = np.bincount(tp, minlength=P)
+            tp = np.concatenate([tp, cp])
+            es = np.concatenate([es, -vj[cp] / ts])
+            lo = np.concatenate([lo, np.zeros(cp.size)])
+            hi = np.concatenate([hi, np.full(cp.size, math.inf)])
+            extra = np.arange(tp.size - cp.size, tp.size)
+            rk = nrank[cp]
+            ranks = ranks + [np.array([], dtype=np.int64)] * (int(rk.max()) + 1 - len(ranks))
+            for r in np.unique(rk):
+                ranks[int(r)] = np.concatenate([ranks[int(r)], extra[rk == r]])
+        free = _box_lsq(target, tp, es, lo, hi, ranks)
+        nx = self.k_nx[ia, None] * (xp[ja] - self.x_r[ia])
+        nav = target + (nx + self.k_nv[ia, None] * (vjp - self.v_r[ia]))
+        return np.minimum(free, _box_lsq(nav, tp, es, lo, hi, ranks))
+
+
+def _box_lsq(
+    target: np.ndarray,
+    tp: np.ndarray,
+    es: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    ranks: list[np.ndarray],
+) -> np.ndarray:
+    """:func:`agent.trust.residual1` for many pairs at once: triples (tp, es, lo, hi), each
+    pair's triples visited in rank order (at most one triple of a pair per rank)."""
+    res = target.copy()
+    dim = res.shape[1]
+    c = np.minimum(hi, np.maximum(lo, 0.0))
+    for sel in ranks:
+        q = tp[sel]
+        res[q] = res[q] - c[sel, None] * es[sel]
+    for _ in range(trust.SWEEPS):
+        for sel in ranks:
+            q = tp[sel]
+            e, rq = es[sel], res[q]
+            qq = np.zeros(sel.size)
+            g = np.zeros(sel.size)
+            for k in range(dim):
+                qq = qq + e[:, k] * e[:, k]
+                g = g + rq[:, k] * e[:, k]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = np.where(qq == 0.0, 0.0, g / qq)  # a zero column: nothing to move
+            cn = np.where(
+                qq == 0.0, c[sel], np.minimum(hi[sel], np.maximum(lo[sel], c[sel] + step))
+            )
+            dc = cn - c[sel]
+            res[q] = rq - dc[:, None] * e
+            c[sel] = cn
+    s = np.zeros(res.shape[0])
+    for k in range(dim):
+        s = s + res[:, k] * res[:, k]
+    return np.sqrt(s)
+
+
+def weighted_terms(
+    terms: np.ndarray, w: np.ndarray, dist: np.ndarray, rel: np.ndarray, d_s: np.ndarray, k_c: Any
+) -> np.ndarray:
+    """eq. T2 on the pair terms of ``agent.law.interaction_terms``: w terms + (1 - w) safety."""
+    fs = trust.safety(dist, d_s, k_c)
+    return w[:, None] * terms + (1.0 - w)[:, None] * (fs[:, None] * rel)
