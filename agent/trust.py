@@ -52,9 +52,10 @@ def evidence1(res: float, tol: float) -> float:
     return min(1.0, max(0.0, res / tol - 1.0))
 
 
-def distance_evidence1(dh: float, d_lo: float, d_hi: float) -> float:
-    """Distance evidence: 1 while dhat_ji is outside [d_lo, d_hi], else 0."""
-    return 0.0 if d_lo <= dh <= d_hi else 1.0
+def distance_evidence1(dh: float, d_min: float, delta: float) -> float:
+    """Distance evidence: clip((d_min_i - delta - dhat_ji) / delta, 0, 1): none while j is
+    at least d_min_i - delta away, full from d_min_i - 2 delta (j stays too close)."""
+    return min(1.0, max(0.0, (d_min - delta - dh) / delta))
 
 
 def trust_update1(w: float, e: float, a_r: float, a_d: float) -> float:
@@ -110,8 +111,8 @@ def residual1(
 
 
 def bounds_of(p: AgentParams) -> tuple[float, float]:
-    """(d_lo, d_hi): i's bounds widened by delta, the stand-in for a neighbour's d_jl."""
-    return max(p.d_min - p.trust_margin, 1e-3), p.d_max + p.trust_margin
+    """(d_lo, d_hi) = (d_min_i, d_max_i): i's bounds, the stand-in for a neighbour's d_jl."""
+    return p.d_min, p.d_max
 
 
 # -- array forms ---------------------------------------------------------------------------
@@ -122,9 +123,11 @@ def evidence(res: np.ndarray, tol: np.ndarray | float) -> np.ndarray:
     return np.minimum(1.0, np.maximum(0.0, res / tol - 1.0))
 
 
-def distance_evidence(dh: np.ndarray, d_lo: np.ndarray, d_hi: np.ndarray) -> np.ndarray:
+def distance_evidence(
+    dh: np.ndarray, d_min: np.ndarray | float, delta: np.ndarray | float
+) -> np.ndarray:
     """:func:`distance_evidence1` on arrays."""
-    return np.where((d_lo <= dh) & (dh <= d_hi), 0.0, 1.0)
+    return np.minimum(1.0, np.maximum(0.0, (d_min - delta - dh) / delta))
 
 
 def trust_update(
@@ -188,21 +191,18 @@ class TrustAgent(Agent):
         p = self.params
         a_r, a_d = self.ts / p.trust_recover, self.ts / p.trust_decay
         prev = self._prev[1] if self._prev is not None and self._prev[0] == k - 1 else None
-        d_lo, d_hi = bounds_of(p)
         for j, vj in zip(ids, vs, strict=True):
             w = self.w.get(j)
             if w is None:
                 self.w[j] = W0
                 continue
-            if not p.trust_residual:
-                if j in self.dhat:
-                    e = distance_evidence1(self.dhat[j], d_lo, d_hi)
-                    self.w[j] = trust_update1(w, e, a_r, a_d)
-                continue
-            if prev is None or j not in prev:
-                continue
-            res = self.residual(j, vj, prev)
-            self.w[j] = trust_update1(w, evidence1(res, p.trust_tol), a_r, a_d)
+            e = -1.0  # no evidence computed
+            if p.trust_distance:
+                e = distance_evidence1(self.dhat[j], p.d_min, p.trust_margin)
+            if p.trust_residual and prev is not None and j in prev:
+                e = max(e, evidence1(self.residual(j, vj, prev), p.trust_tol))
+            if e >= 0.0:
+                self.w[j] = trust_update1(w, e, a_r, a_d)
 
     def residual(
         self, j: int, vj: list[float], prev: dict[int, tuple[list[float], list[float]]]

@@ -27,6 +27,9 @@ class BatchTrust:
         self.ts = ts
         self.on = np.array([bool(a.trust) for a in agents], dtype=bool) & honest
         self.residual_on = np.array([bool(a.trust_residual) for a in agents], dtype=bool)
+        self.distance_on = np.array([bool(a.trust_distance) for a in agents], dtype=bool)
+        self.d_min = np.array([a.d_min for a in agents], dtype=float)
+        self.delta = np.array([a.trust_margin for a in agents], dtype=float)
 
         def col(f: Any) -> np.ndarray:
             return np.array([f(a) for a in agents], dtype=float)
@@ -73,12 +76,29 @@ class BatchTrust:
         if not sel.any():
             return
         w_all = state["w"]
-        dist_rows = sel & ~self.residual_on[i]
-        if dist_rows.any():
-            p = np.flatnonzero(dist_rows)
-            ip, sp = i[p], slot[p]
-            e = trust.distance_evidence(state["dhat"][sp], self.d_lo[ip], self.d_hi[ip])
-            w_all[sp] = trust.trust_update(w_all[sp], e, self.a_r[ip], self.a_d[ip])
+        e_all = np.full(i.size, -1.0)  # no evidence computed
+        dist_rows = np.flatnonzero(sel & self.distance_on[i])
+        if dist_rows.size:
+            ip = i[dist_rows]
+            e_all[dist_rows] = trust.distance_evidence(
+                state["dhat"][slot[dist_rows]], self.d_min[ip], self.delta[ip]
+            )
+        self._residual_evidence(k, v, i, j, sel, e_all)
+        upd = np.flatnonzero(e_all >= 0.0)
+        if upd.size:
+            ip, sp = i[upd], slot[upd]
+            w_all[sp] = trust.trust_update(w_all[sp], e_all[upd], self.a_r[ip], self.a_d[ip])
+
+    def _residual_evidence(
+        self,
+        k: int,
+        v: np.ndarray,
+        i: np.ndarray,
+        j: np.ndarray,
+        sel: np.ndarray,
+        e_all: np.ndarray,
+    ) -> None:
+        """max(e, residual evidence) into ``e_all`` for the pairs seen at k - 1 too."""
         res_rows = sel & self.residual_on[i]
         if not res_rows.any() or self.prev is None or self.prev[0] != k - 1:
             return
@@ -93,9 +113,7 @@ class BatchTrust:
         if pidx.size == 0:
             return
         res = self.residuals(v, xp, vp, pi, pj, i[pidx], j[pidx])
-        ip, sp = i[pidx], slot[pidx]
-        e = trust.evidence(res, self.tol[ip])
-        w_all[sp] = trust.trust_update(w_all[sp], e, self.a_r[ip], self.a_d[ip])
+        e_all[pidx] = np.maximum(e_all[pidx], trust.evidence(res, self.tol[i[pidx]]))
 
     def residuals(
         self,

@@ -64,20 +64,20 @@ class AgentParams:
         False, "-", "-", "weight each neighbour by a trust w_ij in [0, 1] (agent/trust.py)"
     )
     trust_residual: bool = param(
-        True,
-        "-",
-        "-",
-        "trust evidence from the motion residual; off: from dhat_ji outside the widened bounds",
+        True, "-", "-", "trust evidence from the motion residual (j's acceleration vs i's law)"
+    )
+    trust_distance: bool = param(
+        True, "-", "-", "trust evidence from the distance (dhat_ji below d_min_i - delta)"
     )
     trust_tol: float = param(
         4.0, "a_0", "m/s^2", "residual tolerance: no evidence below a_0, full evidence at 2 a_0"
     )
     trust_margin: float = param(
-        1.0, "delta", "m", "widening of i's bounds [d_min - delta, d_max + delta] as j's stand-in"
+        1.0, "delta", "m", "distance evidence from d_min_i - delta, full at d_min_i - 2 delta"
     )
     trust_decay: float = param(2.0, "T_d", "s", "time constant of the loss of trust under evidence")
     trust_recover: float = param(
-        60.0, "T_r", "s", "time constant of the recovery of trust without evidence"
+        120.0, "T_r", "s", "time constant of the recovery of trust without evidence"
     )
     trust_safe: float = param(
         2.5, "d_s", "m", "safety distance: an untrusted neighbour is still repelled below it"
@@ -115,11 +115,16 @@ class AgentParams:
                 f"{who}: ts * k_d = {ts * self.k_d} > 1 makes the d_ij update overshoot its target"
             )
         if self.trust:
-            for name in ("trust_tol", "trust_decay", "trust_recover", "trust_speed"):
+            for name in (
+                "trust_tol",
+                "trust_decay",
+                "trust_recover",
+                "trust_speed",
+                "trust_margin",
+            ):
                 _positive(self, name, who)
-            for name in ("trust_margin", "trust_safe"):
-                if getattr(self, name) < 0:
-                    raise ConfigError(f"{who}: {name} must be >= 0, got {getattr(self, name)}")
+            if self.trust_safe < 0:
+                raise ConfigError(f"{who}: trust_safe must be >= 0, got {self.trust_safe}")
             for name in ("trust_decay", "trust_recover"):
                 if ts / getattr(self, name) > 1:
                     raise ConfigError(f"{who}: ts / {name} > 1 makes the trust update overshoot")
