@@ -68,6 +68,7 @@ class Recording:
     complete_bytes: int = 0
     file_bytes: int = 0
     agent_params: dict[str, list[Any]] = field(default_factory=dict)
+    trust: np.ndarray | None = None  # (K, N, N) w_ij of the trust extension; None: not recorded
 
     @property
     def steps(self) -> int:
@@ -245,7 +246,7 @@ def _state(
     """(steps, live ids per step, the arrays x, v, pins, d, dhat by agent id) of ``/state``."""
     state: dict[str, dict[int, np.ndarray]] = {}
     for batch in batches:
-        for name in ("ids", "pins", "x", "v", "d", "dhat"):
+        for name in ("ids", "pins", "x", "v", "d", "dhat", "trust"):
             rows = _column_rows(batch, name)
             if rows:
                 state.setdefault(name, {}).update(rows)
@@ -263,6 +264,7 @@ def _state(
     pins = np.zeros((K, nmax), dtype=bool)
     d = np.full((K, nmax, nmax), math.nan)
     dhat = np.full((K, nmax, nmax), math.nan)
+    trust = np.full((K, nmax, nmax), math.nan) if state.get("trust") else None
     for a, (k, g) in enumerate(zip(ks, ids, strict=True)):
         m = len(g)
         x[a, g] = np.asarray(state["x"][k], dtype=float).reshape(m, dim)
@@ -272,7 +274,9 @@ def _state(
             d[a][np.ix_(g, g)] = np.asarray(state["d"][k], dtype=float).reshape(m, m)
         if k in state.get("dhat", {}):
             dhat[a][np.ix_(g, g)] = np.asarray(state["dhat"][k], dtype=float).reshape(m, m)
-    return ks, ids, {"x": x, "v": v, "pins": pins, "d": d, "dhat": dhat}
+        if trust is not None and k in state["trust"]:
+            trust[a][np.ix_(g, g)] = np.asarray(state["trust"][k], dtype=float).reshape(m, m)
+    return ks, ids, {"x": x, "v": v, "pins": pins, "d": d, "dhat": dhat, "trust": trust}
 
 
 def _metrics(ks: list[int], by_entity: dict[str, list[Any]]) -> np.ndarray:

@@ -54,6 +54,7 @@ import numpy as np
 import pyarrow as pa
 
 from protocol.config import AgentParams
+from recorder import trust_rrd
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
@@ -128,19 +129,22 @@ def software_versions() -> dict[str, str]:
     return out
 
 
-def blueprint(dim: int = 2) -> rrb.Blueprint:
-    """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap."""
+def blueprint(dim: int = 2, trust: bool = False) -> rrb.Blueprint:
+    """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap (and
+    with ``trust`` the trust heatmap and series, ``recorder.trust_rrd``)."""
     flock_view = rrb.Spatial3DView if dim == 3 else rrb.Spatial2DView
     series = rrb.TimeSeriesView
+    heat = rrb.TensorView(
+        name="separation error |e_ij| (pairs x time)",
+        origin="/separation/error",
+        scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
+    )
+    extra = trust_rrd.views() if trust else []
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 flock_view(name="flock", origin="/world", contents="/world/**"),
-                rrb.TensorView(
-                    name="separation error |e_ij| (pairs x time)",
-                    origin="/separation/error",
-                    scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
-                ),
+                rrb.Tabs(heat, *extra[:1]) if trust else heat,
                 row_shares=[3, 2],
             ),
             rrb.Vertical(
@@ -163,7 +167,9 @@ def blueprint(dim: int = 2) -> rrb.Blueprint:
                     series(name="separation error (m)", contents=["/metrics/sep_error"]),
                     series(name="centroid to x_r (m)", contents=["/metrics/centroid_dist"]),
                 ),
-                series(name="d_ij per agent (m)", contents=["/agents/d"]),
+                rrb.Tabs(series(name="d_ij per agent (m)", contents=["/agents/d"]), *extra[1:])
+                if trust
+                else series(name="d_ij per agent (m)", contents=["/agents/d"]),
             ),
             column_shares=[3, 2],
         ),
@@ -233,9 +239,14 @@ class RunRecorder:
         self._hcnt = np.zeros((nbins, self.slots, self.slots), dtype=np.int32)
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
+        self.trust = (  # w_ij of the trust extension (recorder/trust_rrd.py), when on
+            trust_rrd.TrustTrack(self.slots, config.steps, HEATMAP_COLUMNS)
+            if trust_rrd.has_trust(config)
+            else None
+        )
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
-        bp = blueprint(self.dim)
+        bp = blueprint(self.dim, trust=self.trust is not None)
         if serve:
             self.rec.set_sinks(
                 rr.FileSink(str(self.path)),
@@ -331,13 +342,15 @@ class RunRecorder:
         s: np.ndarray | None = None,
         dist: np.ndarray | None = None,
         metrics: Sequence[float] | None = None,
+        w: np.ndarray | None = None,
     ) -> None:
         """Record the state at the start of step k (before its commands), t = k t_s.
 
         ``ids`` are the live agents in ascending order; ``x``, ``v`` (m, dim); ``pins`` (m,)
         bool; ``d[a, b]`` is agent ids[a]'s d_ij to ids[b] and ``dhat[a, b]`` its dhat_ji,
         NaN where never seen.  ``s``, ``dist`` (from :func:`world.physics.sense`) and
-        ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given.
+        ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given;
+        ``w[a, b]`` is agent ids[a]'s trust in ids[b] (the trust extension; NaN where none).
         """
         # about 60 lines: one step copied, its metrics, and the buffering rule, kept together
         if self._closed:
@@ -372,6 +385,8 @@ class RunRecorder:
             np.asarray(metrics, dtype=float),
             s,
         )
+        if w is not None and self.trust is not None:
+            row.w = np.array(w, dtype=float, copy=True).reshape(m, m)
         self._prev_ids = ids_t
         self._prev_pins = pins
         if k % self.trail_stride == 0:
@@ -404,6 +419,7 @@ class RunRecorder:
             s=state.s,
             dist=state.dist,
             metrics=getattr(state, "metrics", None) or None,
+            w=getattr(state, "w", None),
         )
 
     def _trail_strips(self, ids_t: tuple[int, ...]) -> np.ndarray:
@@ -475,6 +491,8 @@ class RunRecorder:
             "/separation/error",
             rr.Tensor(img.astype(np.float32), dim_names=["pair", "time bin"]),
         )
+        if self.trust is not None:
+            self.trust.log_heatmap(self.rec)
         self._heatmap_dirty = False
         self._last_heatmap_k = k
 
@@ -483,6 +501,8 @@ class RunRecorder:
         if self._buf:
             self._send(self._buf)
             self._accumulate_heatmap(self._buf)
+            if self.trust is not None:
+                self.trust.accumulate(self._buf)
             self._heatmap_dirty = True
             last = self._buf[-1].k
             self._buf = []
@@ -502,6 +522,8 @@ class RunRecorder:
         self._send_pins(b)
         self._send_edges(b)
         self._send_trails(b)
+        if self.trust is not None:
+            self.trust.send(self.rec, b.rows, b.index())
         self._send_state(b)
 
     def _points(self) -> Any:
@@ -652,6 +674,10 @@ class RunRecorder:
             *raw("d", [r.d.ravel() for r in rows], lens * lens),
             *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
         ]
+        if self.trust is not None:  # the trust extension's w_ij, NaN where none
+            nan = [np.full(n * n, np.nan) for n in lens]
+            ws = [nan[a] if r.w is None else r.w.ravel() for a, r in enumerate(rows)]
+            cols += raw("trust", ws, lens * lens)
         self.rec.send_columns("/state", indexes=b.index(), columns=cols)
 
     def close(self) -> None:
@@ -681,7 +707,7 @@ class _Row:
     """One buffered step."""
 
     __slots__ = ("k", "t", "ids", "new_ids", "new_pins", "x", "v", "pins", "d", "dhat")
-    __slots__ += ("metrics", "s", "trail")
+    __slots__ += ("metrics", "s", "trail", "w")
 
     def __init__(self, *values: Any) -> None:
         (
@@ -699,6 +725,7 @@ class _Row:
             self.s,
         ) = values
         self.trail: np.ndarray | None = None
+        self.w: np.ndarray | None = None  # the trust extension's w_ij (recorder/trust_rrd.py)
 
 
 class _Batch:

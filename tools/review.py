@@ -143,7 +143,11 @@ def export(rec: Recording) -> dict[str, np.ndarray]:
         rec.pins,
         rec.d,
         rec.dhat,
-        extra={"role": np.array(rec.roles, dtype=str), "k": rec.k},
+        extra={
+            "role": np.array(rec.roles, dtype=str),
+            "k": rec.k,
+            **({} if rec.trust is None else {"trust": rec.trust}),
+        },
     )
 
 

@@ -159,7 +159,14 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
     )
     if args.export:
         arrays = export_arrays(
-            config, res.t, res.x, res.v, res.pins, res.d, res.dhat, {"role": role_array(config)}
+            config,
+            res.t,
+            res.x,
+            res.v,
+            res.pins,
+            res.d,
+            res.dhat,
+            {**res.extra, "role": role_array(config)},  # res.extra: "trust" with trust on
         )
         print(f"export: {write_npz(args.export, arrays)}")
     if path is not None:

@@ -1,0 +1,223 @@
+"""The trust extension (agent/trust.py, docs/model.md "Trust"): its dynamics, that it is off
+by default and then the paper's law bit for bit, the batch engine's array form (equal to the
+reference within 1e-9), lockstep processes (equal to the in-process run bit for bit) and the
+claim of the issue over fixed seeds (batch engine: seconds)."""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from procs import Procs
+
+from agent import trust
+from agent.adversary import law_for
+from agent.law import Agent
+from engine import batch, runner
+from protocol.config import AgentParams, ConfigError
+from protocol.observation import Observation
+from runconfig import roles, scenario
+from runconfig.run import RunConfig
+from study.runs import run_batch_inprocess
+from world.metrics import false_distrust
+
+TS = 0.02
+unit = st.floats(0.0, 1.0, allow_nan=False)
+rate = st.floats(1e-6, 1.0, allow_nan=False)
+
+
+@functools.cache
+def config(seed: int, kind: str | None, count: int, steps: int, **kw: object) -> RunConfig:
+    sc = scenario.override(scenario.load("heterogeneous"), {"seed": seed, "steps": steps, **kw})
+    cfg = scenario.resolve(sc)
+    return roles.assign(cfg, count, kind) if count else cfg
+
+
+# -- dynamics -------------------------------------------------------------------------------
+
+
+def test_trust_decays_under_evidence_and_recovers_slowly_without() -> None:
+    a_r, a_d = TS / 120.0, TS / 2.0
+    w = 1.0
+    for _ in range(100):  # 2 s of full evidence: about e^-1
+        w = trust.trust_update1(w, 1.0, a_r, a_d)
+    assert w == pytest.approx((1 - a_d) ** 100) and 0.3 < w < 0.4
+    for _ in range(500):  # 10 s without: a twelfth of the way back
+        w = trust.trust_update1(w, 0.0, a_r, a_d)
+    assert 0.4 < w < 0.5
+    assert trust.trust_update1(0.7, 0.0, a_r, a_d) > 0.7 > trust.trust_update1(0.7, 0.5, a_r, a_d)
+
+
+@settings(max_examples=300, deadline=None)
+@given(unit, unit, rate, rate)
+def test_trust_stays_in_the_unit_interval(w: float, e: float, a_r: float, a_d: float) -> None:
+    out = trust.trust_update1(w, e, a_r, a_d)
+    assert 0.0 <= out <= 1.0
+    arr = trust.trust_update(np.array([w]), np.array([e]), a_r, a_d)
+    assert arr[0] == pytest.approx(out, abs=1e-15)
+    assert 0.0 <= trust.gate1(out) <= 1.0
+
+
+def test_evidence_has_a_dead_band_and_saturates() -> None:
+    assert trust.evidence1(3.9, 4.0) == 0.0
+    assert trust.evidence1(6.0, 4.0) == 0.5
+    assert trust.evidence1(100.0, 4.0) == 1.0
+    assert trust.distance_evidence1(4.6, 5.5, 1.0) == 0.0  # at least d_min - delta away
+    assert trust.distance_evidence1(3.0, 5.5, 1.0) == 1.0  # below d_min - 2 delta
+
+
+def test_residual_is_zero_inside_the_set_and_the_distance_outside() -> None:
+    es = [[1.0, 0.0], [0.0, 1.0]]
+    assert trust.residual1([0.5, -0.5], es, [0.0, -1.0], [1.0, 0.0]) == 0.0
+    assert trust.residual1([3.0, 0.0], es, [0.0, -1.0], [1.0, 0.0]) == pytest.approx(2.0)
+    assert trust.residual1([0.0, 0.0], [], [], []) == 0.0
+
+
+def obs(step: int, x: list[float], nb: dict[int, list[float]], pinned: bool = False) -> Observation:
+    ids = sorted(nb)
+    return Observation(
+        step, x, [0.0, 0.0], pinned, ids, [nb[j] for j in ids], [[0.0, 0.0]] * len(ids)
+    )
+
+
+def test_a_distrusted_neighbour_is_ignored_but_still_repelled_below_d_s() -> None:
+    p = replace(AgentParams(), trust=True)
+    a = trust.TrustAgent(0, p, TS)
+    a.step(obs(0, [0.0, 0.0], {1: [4.0, 0.0]}))
+    a.w[1] = 0.0
+    assert a.step(obs(1, [0.0, 0.0], {1: [4.0, 0.0]})) == [0.0, 0.0]  # beyond d_s: nothing
+    d_before = a.d[1]
+    a.w[1] = 0.0
+    u = a.step(obs(2, [0.0, 0.0], {1: [1.0, 0.0]}))
+    assert u[0] < 0.0 and u[1] == 0.0  # below d_s = 2.5 m: pushed away from it
+    assert a.d[1] == d_before  # and it takes no part in the negotiation
+
+
+def test_with_full_trust_the_command_is_the_papers() -> None:
+    nb = {1: [4.0, 1.0], 2: [-6.0, 3.0], 5: [0.5, 9.0]}
+    plain = Agent(0, AgentParams(), TS)
+    tr = trust.TrustAgent(0, replace(AgentParams(), trust=True), TS)
+    for p in (False, True):
+        assert tr.step(obs(0, [0.1, 0.2], nb, p)) == plain.step(obs(0, [0.1, 0.2], nb, p))
+        tr.w = dict.fromkeys(tr.w, 1.0)
+
+
+def test_law_for_gives_the_trust_agent_only_when_asked() -> None:
+    assert type(law_for(0, AgentParams(), TS)) is Agent
+    assert type(law_for(0, replace(AgentParams(), trust=True), TS)) is trust.TrustAgent
+    assert not isinstance(
+        law_for(0, replace(AgentParams(), trust=True), TS, "close"), trust.TrustAgent
+    )
+
+
+def test_invalid_trust_parameters_are_refused() -> None:
+    for bad in (
+        {"trust_decay": 0.01},
+        {"trust_recover": 0.0},
+        {"trust_tol": -1.0},
+        {"trust_safe": -1.0},
+    ):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            replace(AgentParams(), trust=True, **bad).validate(TS, 2)
+    replace(AgentParams(), trust_decay=0.0).validate(TS, 2)  # not checked with trust off
+
+
+# -- off by default: the paper's law bit for bit -------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.5, 5.0), st.floats(1.0, 100.0), st.booleans(), st.booleans())
+def test_trust_off_is_the_papers_law_bit_for_bit(
+    tol: float, rec: float, res: bool, dist: bool
+) -> None:
+    """Whatever the trust_* parameters, with trust off every command is the paper law's."""
+    p = replace(
+        AgentParams(), trust_tol=tol, trust_recover=rec, trust_residual=res, trust_distance=dist
+    )
+    a, b = law_for(0, AgentParams(), TS), law_for(0, p, TS)
+    rng = np.random.default_rng(int(tol * 1000))
+    for k in range(20):
+        nb = {j: list(rng.uniform(-10, 10, 2)) for j in range(1, 5)}
+        assert a.step(obs(k, [0.0, 0.0], nb)) == b.step(obs(k, [0.0, 0.0], nb))
+        assert a.d == b.d and a.dhat == b.dhat
+
+
+def test_a_run_with_trust_off_is_the_default_run_bit_for_bit() -> None:
+    ref = runner.run(config(0, "close", 1, 200))
+    got = runner.run(config(0, "close", 1, 200, trust=False, trust_tol=0.5, trust_margin=3.0))
+    assert np.array_equal(ref.x, got.x) and np.array_equal(ref.v, got.v)
+    assert "trust" not in got.extra
+
+
+# -- the batch engine -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kind", "count", "seed"), [("close", 1, 0), ("drift", 2, 3), (None, 0, 1)]
+)
+def test_batch_equals_the_reference_with_trust_on(kind: str | None, count: int, seed: int) -> None:
+    cfg = config(seed, kind, count, 400, trust=True)
+    ref, got = runner.run(cfg), batch.run(cfg)
+    for name in ("x", "v", "d", "dhat"):
+        np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=0, atol=1e-9)
+    a, b = got.extra["trust"], ref.extra["trust"]
+    assert a.shape == (401, 7, 7) and np.array_equal(np.isnan(a), np.isnan(b))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    assert np.nanmin(a) >= 0.0 and np.nanmax(a) <= 1.0
+
+
+def test_the_distance_only_mechanism_in_the_batch_equals_the_reference() -> None:
+    cfg = config(2, "close", 1, 300, trust=True, trust_residual=False)
+    ref, got = runner.run(cfg), batch.run(cfg)
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.extra["trust"], ref.extra["trust"], rtol=0, atol=1e-9)
+
+
+# -- lockstep processes ---------------------------------------------------------------------------
+
+
+def test_lockstep_with_trust_equals_in_process_bit_for_bit(procs: Procs, router: str) -> None:
+    from test_processes import start_flock
+
+    steps = 300
+    scen = ("--trust", "on", "--adversaries", "1", "--adversary-kind", "close")
+    w, agents, trace = start_flock(procs, router, "trust", steps, range(7), scen=scen)
+    assert w.wait(120) == 0, w.text()[-3000:]
+    for a in agents.values():
+        assert a.wait(10) == 0, a.text()[-2000:]
+    got = np.load(trace)
+    ref = runner.run(config(0, "close", 1, steps, trust=True))
+    assert got["x"].shape == ref.x.shape == (steps + 1, 7, 2)
+    assert np.array_equal(got["x"], ref.x) and np.array_equal(got["v"], ref.v)
+
+
+# -- the claim ------------------------------------------------------------------------------------
+
+
+def test_trust_settles_the_honest_flock_despite_a_close_adversary() -> None:
+    """Seeds 0-9, 90 s, 1 close adversary: the honest agents settle (max honest speed < 0.05
+    m/s, honest graph one component, to the end) in >= 8 seeds with trust on, <= 3 off."""
+    counts = {}
+    for on in (True, False):
+        cfgs = [config(s, "close", 1, 4500, trust=on) for s in range(10)]
+        rows = run_batch_inprocess(cfgs)
+        counts[on] = sum(not math.isnan(r["honest_settled_time"]) for r in rows)
+        assert all(r["honest_viol"] == 0 for r in rows)
+        if on:
+            assert all(r["false_distrust_end"] == 0 for r in rows), [
+                r["false_distrust_end"] for r in rows
+            ]
+    print(
+        f"honest settled within 90 s, 1 close adversary: trust on {counts[True]}/10, off {counts[False]}/10"
+    )
+    assert counts[True] >= 8 and counts[False] <= 3, counts
+
+
+def test_false_distrust_counts_honest_pairs_below_one_half() -> None:
+    w = np.array([[np.nan, 0.4, 0.1], [0.9, np.nan, 0.2], [np.nan, 0.3, np.nan]])
+    assert false_distrust(w, np.array([True, True, False])) == 1
