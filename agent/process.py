@@ -241,7 +241,8 @@ class AgentProcess:
                 self.tel_params = self.law.params.to_dict()
             if not self.tel_buf:
                 self.tel_since = now
-            self.tel_buf.append((k + 1, self.law.d.copy(), self.law.dhat.copy()))
+            w = getattr(self.law, "w", None)  # the trust extension's w_ij (agent/trust.py)
+            self.tel_buf.append((k + 1, self.law.d.copy(), self.law.dhat.copy(), w and w.copy()))
             if len(self.tel_buf) >= TELEMETRY_BATCH or now - self.tel_since >= TELEMETRY_AGE:
                 self.flush_telemetry()
             self.steps_done += 1
@@ -251,11 +252,13 @@ class AgentProcess:
         if not self.tel_buf:
             return
         entries = []
-        for step, d, dhat in self.tel_buf:
+        for step, d, dhat, w in self.tel_buf:
             ids = sorted(d)
             entries.append(
                 {"step": step, "nb": ids, "d": [d[j] for j in ids], "dhat": [dhat[j] for j in ids]}
             )
+            if w is not None:
+                entries[-1]["w"] = [w.get(j, 1.0) for j in ids]
         tel = m.telemetry_batch(self.id, entries, self.tel_params)
         self.tel_buf, self.tel_params = [], None
         self.tel_pub.put(tel)

@@ -16,7 +16,8 @@ from typing import Any
 
 import msgpack
 
-VERSION = 2  # 2: the join reply carries the agent's parameters (docs/protocol.md, 3)
+VERSION = 3  # 2: the join reply carries the agent's parameters (docs/protocol.md, 3); 3: the
+# trust extension's parameters in it, and telemetry's optional ``w`` (trust w_ij per neighbour)
 MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
 MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
 MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
@@ -280,6 +281,10 @@ def _check_telemetry(msg: dict[str, Any], key_id: int | None) -> dict[str, Any]:
     nb = _ids(msg.get("nb"), "nb")
     msg["d"] = _nums(msg.get("d"), "d", len(nb))
     msg["dhat"] = _nums(msg.get("dhat"), "dhat", len(nb))
+    if "w" in msg:  # the trust extension's w_ij (version 3), each in [0, 1]
+        msg["w"] = _nums(msg.get("w"), "w", len(nb))
+        if not all(0.0 <= x <= 1.0 for x in msg["w"]):
+            raise ProtocolError("w must be numbers in [0, 1]")
     if "params" in msg and type(msg["params"]) is not dict:
         raise ProtocolError("params must be a map")
     return msg

@@ -118,6 +118,7 @@ class RecorderProcess:
         self.came: dict[int, float] = {}  # when each state came
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
+        self.trust_mem: dict[int, tuple[list[int], list[float]]] = {}  # trust w_ij (version 3)
         self.next_k = 0
         # the summary's figures, in constant memory (the steps themselves go to the file)
         self.totals = RunSummary()
@@ -258,6 +259,8 @@ class RecorderProcess:
         prev = self.states.get(k - 1)
         for i, msg in tel.items():
             self.memory[i] = (msg["nb"], msg["d"], msg["dhat"])
+            if "w" in msg:  # the trust extension (version 3)
+                self.trust_mem[i] = (msg["nb"], msg["w"])
         if prev is not None:
             missing = (set(ids) & set(prev["ids"])) - set(tel)
             self.counts["telemetry_missing"] += len(missing)
@@ -282,8 +285,16 @@ class RecorderProcess:
         s, dist = sense(x, r)
         met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
         self.totals.add(float(st["t"]), met)
+        w = None
+        if self.trust_mem:  # the trust extension's w_ij, NaN where an agent sent none
+            w = np.full((n, n), np.nan)
+            for a, i in enumerate(ids):
+                for j, wj in zip(*self.trust_mem.get(i, ((), ())), strict=True):
+                    b = index.get(j)
+                    if b is not None:
+                        w[a, b] = wj
         if self.rec is not None:
-            self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met)
+            self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met, w=w)
 
     # -- main -----------------------------------------------------------------------------
     def run(self) -> int:

@@ -29,7 +29,7 @@ import uuid
 import msgpack
 import zenoh
 
-VERSION = 2
+VERSION = 3
 MAX_AGENTS = 10_000
 MAX_STEP = 1 << 40
 MAX_BYTES = 4 << 20

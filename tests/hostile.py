@@ -31,7 +31,7 @@ import zenoh
 
 
 def pack(msg: dict) -> bytes:
-    return msgpack.packb({"v": 2, **msg}, use_bin_type=True)  # docs/protocol.md, version 2
+    return msgpack.packb({"v": 3, **msg}, use_bin_type=True)  # docs/protocol.md, version 3
 
 
 def main() -> int:
