@@ -165,62 +165,51 @@ class BatchTrust:
         first[1:] = tp[1:] != tp[:-1]
         grp = np.cumsum(first) - 1
         rank = np.arange(tp.size) - np.flatnonzero(first)[grp]
-        ranks = [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1 if rank.size else 0)]
+        ncol = np.bincount(tp, minlength=P)
         # a neighbour at the speed limit: the ray of larger commanded accelerations, last
         vj = v[ja]
-        clipped = norm(vj) >= trust.CLIPPED * self.v_w[ia]
-        cp = np.flatnonzero(clipped)
-        if cp.size:
-            nrank = np.bincount(tp, minlength=P)
-            tp = np.concatenate([tp, cp])
-            es = np.concatenate([es, -vj[cp] / ts])
-            lo = np.concatenate([lo, np.zeros(cp.size)])
-            hi = np.concatenate([hi, np.full(cp.size, math.inf)])
-            extra = np.arange(tp.size - cp.size, tp.size)
-            rk = nrank[cp]
-            ranks = ranks + [np.array([], dtype=np.int64)] * (int(rk.max()) + 1 - len(ranks))
-            for r in np.unique(rk):
-                ranks[int(r)] = np.concatenate([ranks[int(r)], extra[rk == r]])
-        free = _box_lsq(target, tp, es, lo, hi, ranks)
+        cp = np.flatnonzero(norm(vj) >= trust.CLIPPED * self.v_w[ia])
+        R = int(max(ncol.max(initial=0), (ncol[cp] + 1).max(initial=0)))
+        dim = v.shape[1]
+        E = np.zeros((P, R, dim))  # every pair's columns in order, zero-padded
+        LO, HI = np.zeros((P, R)), np.zeros((P, R))
+        E[tp, rank], LO[tp, rank], HI[tp, rank] = es, lo, hi
+        E[cp, ncol[cp]], HI[cp, ncol[cp]] = -vj[cp] / ts, math.inf
         nx = self.k_nx[ia, None] * (xp[ja] - self.x_r[ia])
         nav = target + (nx + self.k_nv[ia, None] * (vjp - self.v_r[ia]))
-        return np.minimum(free, _box_lsq(nav, tp, es, lo, hi, ranks))
+        both = _box_lsq(
+            np.concatenate([target, nav]),
+            np.concatenate([E, E]),
+            np.concatenate([LO, LO]),
+            np.concatenate([HI, HI]),
+        )
+        return np.minimum(both[:P], both[P:])
 
 
-def _box_lsq(
-    target: np.ndarray,
-    tp: np.ndarray,
-    es: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    ranks: list[np.ndarray],
-) -> np.ndarray:
-    """:func:`agent.trust.residual1` for many pairs at once: triples (tp, es, lo, hi), each
-    pair's triples visited in rank order (at most one triple of a pair per rank)."""
+def _box_lsq(target: np.ndarray, E: np.ndarray, LO: np.ndarray, HI: np.ndarray) -> np.ndarray:
+    """:func:`agent.trust.residual1` for many pairs at once: target (Q, dim), columns E
+    (Q, R, dim) in order with their bounds LO, HI (Q, R); zero columns (the padding, equal
+    velocities) never move, as in the scalar form."""
     res = target.copy()
-    dim = res.shape[1]
-    c = np.minimum(hi, np.maximum(lo, 0.0))
-    for sel in ranks:
-        q = tp[sel]
-        res[q] = res[q] - c[sel, None] * es[sel]
+    Q, R, dim = E.shape
+    c = np.minimum(HI, np.maximum(LO, 0.0))
+    for r in range(R):
+        res = res - c[:, r, None] * E[:, r]
+    zero = np.zeros(Q)
     for _ in range(trust.SWEEPS):
-        for sel in ranks:
-            q = tp[sel]
-            e, rq = es[sel], res[q]
-            qq = np.zeros(sel.size)
-            g = np.zeros(sel.size)
+        for r in range(R):
+            e = E[:, r]
+            qq, g = zero, zero
             for k in range(dim):
                 qq = qq + e[:, k] * e[:, k]
-                g = g + rq[:, k] * e[:, k]
+                g = g + res[:, k] * e[:, k]
+            cr = c[:, r]
             with np.errstate(divide="ignore", invalid="ignore"):
-                step = np.where(qq == 0.0, 0.0, g / qq)  # a zero column: nothing to move
-            cn = np.where(
-                qq == 0.0, c[sel], np.minimum(hi[sel], np.maximum(lo[sel], c[sel] + step))
-            )
-            dc = cn - c[sel]
-            res[q] = rq - dc[:, None] * e
-            c[sel] = cn
-    s = np.zeros(res.shape[0])
+                cn = np.minimum(HI[:, r], np.maximum(LO[:, r], cr + g / qq))
+            cn = np.where(qq == 0.0, cr, cn)  # a zero column: nothing to move
+            res = res - (cn - cr)[:, None] * e
+            c[:, r] = cn
+    s = zero
     for k in range(dim):
         s = s + res[:, k] * res[:, k]
     return np.sqrt(s)

@@ -201,21 +201,16 @@ def test_lockstep_with_trust_equals_in_process_bit_for_bit(procs: Procs, router:
 
 def test_trust_settles_the_honest_flock_despite_a_close_adversary() -> None:
     """Seeds 0-9, 90 s, 1 close adversary: the honest agents settle (max honest speed < 0.05
-    m/s, honest graph one component, to the end) in >= 8 seeds with trust on, <= 3 off."""
-    counts = {}
-    for on in (True, False):
-        cfgs = [config(s, "close", 1, 4500, trust=on) for s in range(10)]
-        rows = run_batch_inprocess(cfgs)
-        counts[on] = sum(not math.isnan(r["honest_settled_time"]) for r in rows)
-        assert all(r["honest_viol"] == 0 for r in rows)
-        if on:
-            assert all(r["false_distrust_end"] == 0 for r in rows), [
-                r["false_distrust_end"] for r in rows
-            ]
-    print(
-        f"honest settled within 90 s, 1 close adversary: trust on {counts[True]}/10, off {counts[False]}/10"
-    )
-    assert counts[True] >= 8 and counts[False] <= 3, counts
+    m/s, honest graph one component, to the end) in >= 8 seeds with trust on, <= 3 off (one
+    batch of 20 flocks: trust is per agent)."""
+    cfgs = [config(s, "close", 1, 4500, trust=on) for on in (True, False) for s in range(10)]
+    rows = run_batch_inprocess(cfgs)
+    settled = [not math.isnan(r["honest_settled_time"]) for r in rows]
+    on, off = sum(settled[:10]), sum(settled[10:])
+    print(f"honest flock settled within 90 s, 1 close adversary: trust on {on}/10, off {off}/10")
+    assert all(r["honest_viol"] == 0 for r in rows)
+    assert all(r["false_distrust_end"] == 0 for r in rows[:10])
+    assert on >= 8 and off <= 3, (on, off)
 
 
 def test_false_distrust_counts_honest_pairs_below_one_half() -> None:
