@@ -9,7 +9,8 @@ The work is done by the ``study`` package (grid, runs, results, aggregate, repor
 its command line.  Every run appends one row to ``OUT/results.csv``, keyed by a hash of its
 resolved configuration (so a re-run skips finished runs, and a changed flag reruns them); then
 ``OUT/summary.md`` (mean +/- sample standard deviation per grid cell), ``OUT/summary.csv`` and
-``OUT/cells.png`` are rewritten from the rows of this grid.  Columns per run (k = 0..K, honest
+``OUT/cells.png`` (and ``OUT/trust.png`` with ``--trust on,off``) are rewritten from the rows
+of this grid.  Columns per run (k = 0..K, honest
 agents H, adversaries A):
 
 - ``settled_time``: world.metrics.settled_time of the whole flock (empty if never).
@@ -49,6 +50,7 @@ from study.aggregate import aggregate  # noqa: E402
 from study.grid import build_tasks, grid, parse_ints, parse_kinds, parse_switch  # noqa: E402
 from study.report import markdown, plot, write_summary_csv  # noqa: E402
 from study.runs import run_grid  # noqa: E402
+from study.trust_report import plot_trust  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.md").write_text(table + "\n")
     write_summary_csv(out / "summary.csv", summaries)
     msg = plot(out / "cells.png", summaries)
+    if len({c.trust for c in cells}) == 2:  # trust on and off: the trust extension's figure
+        msg += "\n" + plot_trust(out / "trust.png", summaries)
     print(table)
     print(
         f"\n{res.executed} run(s) in {wall:.1f} s on {args.jobs} job(s), {res.skipped} skipped; "
