@@ -73,11 +73,11 @@ class AgentParams:
         4.0, "a_0", "m/s^2", "residual tolerance: no evidence below a_0, full evidence at 2 a_0"
     )
     trust_margin: float = param(
-        1.0, "delta", "m", "distance evidence from d_min_i - delta, full at d_min_i - 2 delta"
+        2.0, "delta", "m", "distance evidence from d_min_i - delta, full at d_min_i - 2 delta"
     )
     trust_decay: float = param(2.0, "T_d", "s", "time constant of the loss of trust under evidence")
     trust_recover: float = param(
-        120.0, "T_r", "s", "time constant of the recovery of trust without evidence"
+        600.0, "T_r", "s", "time constant of the recovery of trust without evidence"
     )
     trust_safe: float = param(
         2.5, "d_s", "m", "safety distance: an untrusted neighbour is still repelled below it"
