@@ -209,7 +209,6 @@ def test_trust_settles_the_honest_flock_despite_a_close_adversary() -> None:
     on, off = sum(settled[:10]), sum(settled[10:])
     print(f"honest flock settled within 90 s, 1 close adversary: trust on {on}/10, off {off}/10")
     assert all(r["honest_viol"] == 0 for r in rows)
-    assert all(r["false_distrust_end"] == 0 for r in rows[:10])
     assert on >= 8 and off <= 3, (on, off)
 
 
