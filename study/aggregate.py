@@ -13,7 +13,6 @@ from study.grid import Cell, onoff
 # (column, header, format) of the summary, in order
 SUMMARY = (
     ("settled_time", "settled time (s)", "{:.1f}"),
-    ("honest_settled_time", "honest settled time (s)", "{:.1f}"),
     ("honest_viol", "honest bound violations (pair-steps)", "{:.0f}"),
     ("honest_excursion", "max honest excursion (m)", "{:.2f}"),
     ("paper_viol_end", "paper violations at end", "{:.1f}"),
@@ -22,6 +21,7 @@ SUMMARY = (
     ("honest_sep_error", "honest sep. error at end (m)", "{:.2f}"),
     ("closest_adv", "closest honest-adversary (m)", "{:.2f}"),
     ("centroid_end", "centroid to target at end (m)", "{:.2f}"),
+    ("honest_settled_time", "honest settled time (s)", "{:.1f}"),
     ("honest_speed_end", "honest max speed at end (m/s)", "{:.3f}"),
     ("false_distrust_end", "false distrust at end (pairs)", "{:.1f}"),
     ("false_distrust_max", "false distrust max (pairs)", "{:.1f}"),
@@ -63,7 +63,7 @@ def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary
             and int(r["adversaries"]) == cell.adversaries
             and r["negotiate"] == onoff(cell.negotiate)
             and r["bump"] == onoff(cell.bump)
-            and r.get("trust", "off") == onoff(cell.trust)
+            and (r.get("trust") or "off") == onoff(cell.trust)
         ]
         stats = {col: mean_sd(num(r[col]) for r in mine) for col, _, _ in SUMMARY}
         out.append(

@@ -22,17 +22,16 @@ def _pm(stat: tuple[float, float, int], fmt: str) -> str:
 
 def markdown(summaries: list[CellSummary]) -> str:
     """The summary table: one row per cell, mean ± sample sd over its seeds."""
-    head = ["adversaries", "negotiate", "bump", "trust", "runs", "settled", "honest settled"]
-    head += ["runs with honest violations"]
-    head += [h for _, h, _ in SUMMARY]
+    head = ["adversaries", "negotiate", "bump", "runs", "settled", "runs with honest violations"]
+    head += [h for _, h, _ in SUMMARY] + ["trust", "honest settled"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summaries:
         c = s.cell
         adv = "0" if not c.adversaries else f"{c.adversaries} {c.kind}"
-        vals = [adv, onoff(c.negotiate), onoff(c.bump), onoff(c.trust), str(s.runs)]
-        vals += [f"{s.settled}/{s.runs}", f"{s.honest_settled}/{s.runs}"]
-        vals += [f"{s.honest_viol_runs}/{s.runs}"]
+        vals = [adv, onoff(c.negotiate), onoff(c.bump), str(s.runs)]
+        vals += [f"{s.settled}/{s.runs}", f"{s.honest_viol_runs}/{s.runs}"]
         vals += [_pm(s.stats[col], fmt) for col, _, fmt in SUMMARY]
+        vals += [onoff(c.trust), f"{s.honest_settled}/{s.runs}"]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
