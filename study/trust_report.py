@@ -47,7 +47,7 @@ def plot_trust(path: Path, summaries: list[CellSummary], export: Path | None = N
     ax.set_xticklabels(["none" if a == 0 else f"{a} {k}" for a, k, *_ in keys], rotation=30)
     ax.set_ylabel("runs whose honest agents settle")
     ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper center", ncols=3, bbox_to_anchor=(0.5, -0.22))
     ax.set_title("honest flock at rest and connected within 90 s", fontsize=10)
     if export is not None:
         z = np.load(export)
