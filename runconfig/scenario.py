@@ -17,13 +17,16 @@ from pathlib import Path
 from typing import Any
 
 from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
-from runconfig import roles
+from protocol.environment import Environment
+from runconfig import classes, roles
 from runconfig.draws import draw_params, place_all, rngs
 from runconfig.run import RunConfig
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
 FILE_ONLY = ("spread_for_n",)  # top-level keys of a file that are not overrides
+ENV_FIELDS = ("obstacles", "target")  # the environment's tables (protocol/environment.py)
+CLASS_FIELD = "classes"  # robot classes ([[classes]], runconfig/classes.py)
 AGENT_FIELDS = tuple(f.name for f in fields(AgentParams))
 WORLD_FIELDS = tuple(f.name for f in fields(WorldParams) if f.name != "dim")
 
@@ -46,6 +49,10 @@ class Scenario:
     world: dict[str, Any] = field(default_factory=dict)
     draw: dict[str, dict[str, Any]] = field(default_factory=dict)
     adversaries: dict[str, Any] = field(default_factory=dict)  # see runconfig/roles.py
+    # [[obstacles]] and [target] (protocol/environment.py), checked when resolved
+    environment: dict[str, Any] = field(default_factory=dict)
+    # [[classes]]: robot classes by id (runconfig/classes.py)
+    classes: list[dict[str, Any]] = field(default_factory=list)
 
 
 def available() -> list[str]:
@@ -72,6 +79,7 @@ def load(name_or_path: str) -> Scenario:
 def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     """Build a Scenario from a parsed TOML map, refusing unknown keys."""
     known = set(TOP_FIELDS) | set(FILE_ONLY) | {"name", "agent", "world", "draw", "adversaries"}
+    known |= set(ENV_FIELDS) | {CLASS_FIELD}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
@@ -103,6 +111,8 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         world=dict(data.get("world", {})),
         draw=dict(data.get("draw", {})),
         adversaries=dict(data.get("adversaries", {})),
+        environment={k: data[k] for k in ENV_FIELDS if k in data},
+        classes=classes.check(data.get(CLASS_FIELD, []), AGENT_FIELDS, set(data.get("draw", {}))),
     )
     sc = override(sc, {k: data[k] for k in TOP_FIELDS if k in data})
     if "spread_for_n" in data:
@@ -181,6 +191,8 @@ def resolve(sc: Scenario) -> RunConfig:
         spread = sc.spread * (sc.n / sc.spread_for_n) ** (1.0 / sc.dim)
     x0 = place_all(rng_pos, sc.n, spread, sc.dim)
     agents = [draw_params(sc, base, rng_par) for _ in range(sc.n)]
+    if sc.classes:
+        agents = classes.apply(sc.classes, agents)
     run = RunConfig(
         name=sc.name,
         seed=sc.seed,
@@ -190,12 +202,32 @@ def resolve(sc: Scenario) -> RunConfig:
         agents=tuple(agents),
         x0=tuple(tuple(r) for r in x0.tolist()),
         v0=tuple((0.0,) * sc.dim for _ in range(sc.n)),
+        environment=Environment.from_dict(sc.environment, sc.dim),
     )
     run.validate()
+    _check_clear(run)
     if sc.adversaries:
         run = roles.from_scenario_table(run, sc.adversaries)
         run.validate()
     return run
+
+
+def _check_clear(run: RunConfig) -> None:
+    """Refuse a run whose agents start inside an obstacle (the box overlaps one)."""
+    if not run.environment.obstacles:
+        return
+    import numpy as np
+
+    from protocol.environment import signed_distance
+
+    x0 = np.array(run.x0, dtype=float)
+    for k, ob in enumerate(run.environment.obstacles):
+        inside = np.flatnonzero(signed_distance(ob, x0) < 0.0)
+        if inside.size:
+            raise ConfigError(
+                f"scenario: agent {int(inside[0])} starts inside obstacle {k} ({ob.kind}); "
+                "move the obstacle out of the initial box (side spread, centred at 0)"
+            )
 
 
 def of_config(config: RunConfig) -> Scenario:

@@ -14,6 +14,7 @@ import numpy as np
 from protocol.geometry import norm
 from runconfig.roles import honest_mask
 from runconfig.run import RunConfig
+from world.envmetrics import run_environment_metrics
 from world.metrics import (
     METRIC_NAMES,
     distrusted_by_all,
@@ -154,4 +155,5 @@ def metrics_from_arrays(
             x[k], v[k], s, dist, pins[k], d[k], dhat[k], d_min, d_max, x_r
         ).as_tuple()
         tracker.update(s, dist, d[k], dhat[k], v[k], None if trust is None else trust[k])
-    return {**flock_metrics(np.asarray(t), mets), **tracker.result()}
+    env = run_environment_metrics(config.environment, np.asarray(t), np.asarray(x), config.dim)
+    return {**flock_metrics(np.asarray(t), mets), **tracker.result(), **env}
