@@ -22,8 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import law
+from agent.trust import W0
+from agent.trust import gate as trust_gate
 from engine.environment import BatchEnvironment
 from engine.runner import RunResult, StepState
+from engine.trust_batch import BatchTrust, weighted_terms
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
 from runconfig.kinds import HONEST, kind_params
@@ -207,7 +210,14 @@ class Batch:
         self.x = np.array([r for c in configs for r in c.x0], dtype=float).reshape(self.N, -1)
         self.v = np.array([r for c in configs for r in c.v0], dtype=float).reshape(self.N, -1)
         self.cols = Columns.of(configs)
-        self.memory = PairMemory(self.B * self.n * self.n)
+        agents = [a for c in configs for a in c.agents]
+        self.trust = (  # the trust extension (agent/trust.py), when any honest agent has it
+            BatchTrust(agents, self.cols.honest, self.world.ts, self.dim)
+            if any(a.trust for a in agents)
+            else None
+        )
+        names = ("d", "dhat", "w") if self.trust is not None else ("d", "dhat")
+        self.memory = PairMemory(self.B * self.n * self.n, names)
         self.pins = np.zeros(self.N, dtype=bool)
         self.labels = np.arange(self.N)
         if index not in ("auto", "dense", "kdtree"):
@@ -303,13 +313,19 @@ class Batch:
             init = (
                 c.d0[i[new]] if s is None else np.where(c.honest[i[new]], c.d0[i[new]], s[i[new]])
             )
-            mem.insert(pr.keys[new], {"d": init, "dhat": init})
+            values = {"d": init, "dhat": init}
+            if self.trust is not None:
+                values["w"] = np.full(init.size, W0)
+            mem.insert(pr.keys[new], values)
             if not mem.dense:
                 slot, _ = mem.find(pr.keys)
         d_all = mem.state["d"]
         if s is not None:  # an adversary keeps d_ij := s(t) for every neighbour
             adv = ~c.honest[i]
             d_all[slot[adv]] = s[i[adv]]
+        if self.trust is not None:  # eq. T1 of the trust extension, before the command
+            self.trust.update(self.k, self.v, i, pr.j, found, slot, mem.state)
+            self.trust.remember(self.k, self.x, self.v, i, pr.j)
         u = self.command(pr, slot)
         self.negotiate(pr, slot)
         self.x, self.v = physics.integrate_rows(
@@ -326,6 +342,12 @@ class Batch:
             d, dist, rel, np.take(v, j, axis=0) - np.take(v, i, axis=0),
             c.at("k_c", i), c.at("k_a", i), c.at("eps", i), c.at("sigma_r", i), c.at("h", i),
         )  # fmt: skip
+        if self.trust is not None:  # eq. T2: trusted terms, safety repulsion otherwise
+            t = np.flatnonzero(self.trust.on[i])
+            w = trust_gate(self.memory.state["w"][slot[t]])
+            terms[t] = weighted_terms(
+                terms[t], w, dist[t], rel[t], self.trust.d_s[i[t]], c.at("k_c", i[t])
+            )
         u = np.empty_like(v)
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
@@ -364,6 +386,10 @@ class Batch:
             if use is not False:
                 bump = law.bump(dhm, c.at("d_min", im), c.at("d_max", im), c.at("p", im))
                 vb = bump if use is True else np.where(use, bump, 1.0)
+            if self.trust is not None:  # eq. T3: untrusted neighbours leave the negotiation
+                on = self.trust.on[im]
+                w = trust_gate(self.memory.state["w"][np.where(on, slm, 0)])
+                vb = vb * np.where(on, w, 1.0)
             d_all[slm] = law.negotiated(d_all[slm], dhm, c.at("g", im), vb)
         dh_all[sl] = dh
 
@@ -447,8 +473,9 @@ class Batch:
         s = np.zeros((n, n), dtype=bool)
         s[pr.i[a:b] - lo, pr.j[a:b] - lo] = True
         d, dh = self.memory.rows(f, n, "d"), self.memory.rows(f, n, "dhat")
+        w = self.trust_rows(f)
         return StepState(
-            self.k, self.k * self.world.ts, x, v, pins, s, pair_distances(x), d, dh, mt
+            self.k, self.k * self.world.ts, x, v, pins, s, pair_distances(x), d, dh, mt, w=w,
         )  # fmt: skip
 
     def flock_pairs(self, pr: Pairs, a: int, b: int, lo: int) -> SensedPairs:
@@ -460,6 +487,15 @@ class Batch:
         return SensedPairs(
             pr.i[a:b] - lo, pr.j[a:b] - lo, pr.dist[a:b].copy(), d, dh, pr.edge[a:b].copy()
         )
+
+    def trust_rows(self, f: int) -> np.ndarray | None:
+        """Flock f's (n, n) trust w_ij (NaN where never seen and in rows without trust), or
+        None without the trust extension."""
+        if self.trust is None:
+            return None
+        w = self.memory.rows(f, self.n, "w")
+        w[~self.trust.on[f * self.n : (f + 1) * self.n]] = math.nan
+        return w
 
 
 def _nonzero(dist: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
@@ -553,6 +589,8 @@ def run_batch(
     dn = 0 if big else n
     ds, dhs = np.zeros((B, shape, dn, dn)), np.zeros((B, shape, dn, dn))
     kept: list[list[SensedPairs]] = [[] for _ in range(B)]
+    # trust w_ij a recorded step (a dense flock's: a large one's is not exported)
+    ws = np.zeros((B, shape, n, n)) if record and batch.trust is not None and not big else None
     mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
     envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None
     t0 = last = time.perf_counter()
@@ -574,6 +612,8 @@ def run_batch(
                 else:
                     ds[f, row] = batch.memory.rows(f, n, "d")
                     dhs[f, row] = batch.memory.rows(f, n, "dhat")
+                    if ws is not None:
+                        ws[f, row] = batch.trust_rows(f)
             row += 1
         if on_step is not None:
             on_step(k, batch, pr, m)
@@ -592,6 +632,8 @@ def run_batch(
         extra = {"k": np.asarray(ks, dtype=np.int64)} if record and every > 1 else {}
         if envm is not None:  # per step, as the metrics (issue 16)
             extra.update({nm: envm[f, :, col] for col, nm in enumerate(ENV_METRIC_NAMES)})
+        if ws is not None:
+            extra["trust"] = ws[f]
         if record and big:
             extra.update(sparse_export(kept[f]))
         d, dh = (None, None) if big else (ds[f], dhs[f])

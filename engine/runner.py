@@ -38,6 +38,7 @@ class StepState:
     # a large flock (world.pairs.sparse(n)): its sensed pairs (world.pairs.SensedPairs), and
     # s, dist, d, dhat are None (no (n, n) array)
     pairs: Any = None
+    w: np.ndarray | None = None  # (n, n) trust w_ij (agent/trust.py), NaN where none; None: off
 
 
 @dataclass
@@ -72,6 +73,15 @@ def memory(agents: list[Agent], n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 
+def trust_matrix(agents: list[Agent], n: int) -> np.ndarray | None:
+    """(n, n) w_ij of the agents with the trust extension (NaN rows for the others); None
+    when no agent has it."""
+    if not any(hasattr(a, "trust_row") for a in agents):
+        return None
+    nan = np.full(n, np.nan)
+    return np.stack([a.trust_row(n) if hasattr(a, "trust_row") else nan for a in agents])
+
+
 def run(
     config: RunConfig,
     record: bool = True,
@@ -97,6 +107,8 @@ def run(
     ds = np.zeros((shape, n, n))
     dhs = np.zeros((shape, n, n))
     mets = np.zeros((steps + 1, len(METRIC_NAMES)))
+    has_trust = trust_matrix(agents, n) is not None
+    ws = np.zeros((shape, n, n)) if has_trust else None
     env = config.environment
     envm = np.zeros((steps + 1, len(ENV_METRIC_NAMES))) if env else None
     for k in range(steps + 1):
@@ -105,15 +117,20 @@ def run(
         pin = np.array([obs[i].pinned for i in range(n)], dtype=bool)
         d, dh = memory(agents, n)
         mets[k] = step_metrics(x, v, s, dist, pin, d, dh, d_min, d_max, x_r).as_tuple()
+        w = trust_matrix(agents, n) if has_trust else None
         if envm is not None:
             envm[k] = environment_metrics(env, x, k * ts, dim)
         if record:
             xs[k], vs[k], pins[k], ds[k], dhs[k] = x, v, pin, d, dh
+            if ws is not None:
+                ws[k] = w
         if on_step is not None:
-            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh, tuple(mets[k])))
+            on_step(StepState(k, k * ts, x, v, pin, s, dist, d, dh, tuple(mets[k]), w=w))
         if k == steps:
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
     t = np.arange(steps + 1) * ts
     extra = {} if envm is None else {n: envm[:, c] for c, n in enumerate(ENV_METRIC_NAMES)}
+    if ws is not None and record:
+        extra["trust"] = ws
     return RunResult(config, t, xs, vs, pins, ds, dhs, mets, extra)

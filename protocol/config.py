@@ -75,6 +75,32 @@ class AgentParams:
     v_max_i: float = param(
         math.inf, "v_max,i", "m/s", "this robot's speed limit (the world's v_max also holds)"
     )
+    # The trust extension (agent/trust.py, docs/model.md "Trust"): off by default, the paper's law.
+    trust: bool = param(
+        False, "-", "-", "weight each neighbour by a trust w_ij in [0, 1] (agent/trust.py)"
+    )
+    trust_residual: bool = param(
+        True, "-", "-", "trust evidence from the motion residual (j's acceleration vs i's law)"
+    )
+    trust_distance: bool = param(
+        True, "-", "-", "trust evidence from the distance (dhat_ji below d_min_i - delta)"
+    )
+    trust_tol: float = param(
+        4.0, "a_0", "m/s^2", "residual tolerance: no evidence below a_0, full evidence at 2 a_0"
+    )
+    trust_margin: float = param(
+        2.0, "delta", "m", "distance evidence from d_min_i - delta, full at d_min_i - 2 delta"
+    )
+    trust_decay: float = param(2.0, "T_d", "s", "time constant of the loss of trust under evidence")
+    trust_recover: float = param(
+        600.0, "T_r", "s", "time constant of the recovery of trust without evidence"
+    )
+    trust_safe: float = param(
+        2.5, "d_s", "m", "safety distance: an untrusted neighbour is still repelled below it"
+    )
+    trust_speed: float = param(
+        5.0, "v_w", "m/s", "the neighbours' speed limit (the world's v_max) the residual allows for"
+    )
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:
         """Refuse invalid values; ``ts`` and ``dim`` come from the world."""
@@ -104,6 +130,20 @@ class AgentParams:
             raise ConfigError(
                 f"{who}: ts * k_d = {ts * self.k_d} > 1 makes the d_ij update overshoot its target"
             )
+        if self.trust:
+            for name in (
+                "trust_tol",
+                "trust_decay",
+                "trust_recover",
+                "trust_speed",
+                "trust_margin",
+            ):
+                _positive(self, name, who)
+            if self.trust_safe < 0:
+                raise ConfigError(f"{who}: trust_safe must be >= 0, got {self.trust_safe}")
+            for name in ("trust_decay", "trust_recover"):
+                if ts / getattr(self, name) > 1:
+                    raise ConfigError(f"{who}: ts / {name} > 1 makes the trust update overshoot")
         for name in ("x_r", "v_r"):
             if len(getattr(self, name)) != dim:
                 raise ConfigError(f"{who}: {name} must have {dim} components (dim = {dim})")

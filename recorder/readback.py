@@ -72,6 +72,7 @@ class Recording:
     file_bytes: int = 0
     agent_params: dict[str, list[Any]] = field(default_factory=dict)
     pairs: list[SensedPairs] | None = None  # a large flock's sensed pairs, per step
+    trust: np.ndarray | None = None  # (K, N, N) w_ij of the trust extension; None: not recorded
 
     @property
     def steps(self) -> int:
@@ -249,7 +250,7 @@ def _state(
     """(steps, live ids per step, the arrays x, v, pins, d, dhat by agent id) of ``/state``."""
     state: dict[str, dict[int, np.ndarray]] = {}
     for batch in batches:
-        for name in ("ids", "pins", "x", "v", "d", "dhat", "pair_i", "pair_j"):
+        for name in ("ids", "pins", "x", "v", "d", "dhat", "trust", "pair_i", "pair_j"):
             rows = _column_rows(batch, name)
             if rows:
                 state.setdefault(name, {}).update(rows)
@@ -275,9 +276,11 @@ def _state(
             pi, pj = state["pair_i"].get(k, ()), state["pair_j"].get(k, ())
             pd, ph = state.get("d", {}).get(k, ()), state.get("dhat", {}).get(k, ())
             pairs.append(SensedPairs.of(pi, pj, pd, ph))
-        return ks, ids, {"x": x, "v": v, "pins": pins, "d": None, "dhat": None, "pairs": pairs}
+        arrays = {"x": x, "v": v, "pins": pins, "d": None, "dhat": None, "pairs": pairs}
+        return ks, ids, {**arrays, "trust": None}  # trust: recorded for dense flocks only
     d = np.full((K, nmax, nmax), math.nan)
     dhat = np.full((K, nmax, nmax), math.nan)
+    trust = np.full((K, nmax, nmax), math.nan) if state.get("trust") else None
     for a, (k, g) in enumerate(zip(ks, ids, strict=True)):
         m = len(g)
         x[a, g] = np.asarray(state["x"][k], dtype=float).reshape(m, dim)
@@ -287,7 +290,9 @@ def _state(
             d[a][np.ix_(g, g)] = np.asarray(state["d"][k], dtype=float).reshape(m, m)
         if k in state.get("dhat", {}):
             dhat[a][np.ix_(g, g)] = np.asarray(state["dhat"][k], dtype=float).reshape(m, m)
-    return ks, ids, {"x": x, "v": v, "pins": pins, "d": d, "dhat": dhat}
+        if trust is not None and k in state["trust"]:
+            trust[a][np.ix_(g, g)] = np.asarray(state["trust"][k], dtype=float).reshape(m, m)
+    return ks, ids, {"x": x, "v": v, "pins": pins, "d": d, "dhat": dhat, "trust": trust}
 
 
 def _metrics(ks: list[int], by_entity: dict[str, list[Any]]) -> np.ndarray:

@@ -61,6 +61,7 @@ import numpy as np
 import pyarrow as pa
 
 from protocol.config import AgentParams
+from recorder import trust_rrd
 from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
@@ -145,24 +146,28 @@ def software_versions() -> dict[str, str]:
     return out
 
 
-def blueprint(dim: int = 2, large: bool = False) -> rrb.Blueprint:
+def blueprint(dim: int = 2, large: bool = False, trust: bool = False) -> rrb.Blueprint:
     """The layout ``rerun runs/<id>.rrd`` opens on: flock, connectivity, edges, heatmap
-    (``large``: a flock recorded sparse, the histogram of |e_ij| and no per-agent d_ij)."""
+    (``large``: a flock recorded sparse, the histogram of |e_ij| and no per-agent d_ij; with
+    ``trust`` the trust heatmap and series, ``recorder.trust_rrd``)."""
     flock_view = rrb.Spatial3DView if dim == 3 else rrb.Spatial2DView
     series = rrb.TimeSeriesView
-    heat = "separation error |e_ij| (pairs x time)"
+    heat_name = "separation error |e_ij| (pairs x time)"
     if large:
-        heat = f"separation error: pairs per |e_ij| bin of {ERROR_BIN_WIDTH:g} m (x time)"
-    per_agent = [] if large else [series(name="d_ij per agent (m)", contents=["/agents/d"])]
+        heat_name = f"separation error: pairs per |e_ij| bin of {ERROR_BIN_WIDTH:g} m (x time)"
+    heat = rrb.TensorView(
+        name=heat_name,
+        origin="/separation/error",
+        scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
+    )
+    extra = trust_rrd.views() if trust else []
+    d_ij = series(name="d_ij per agent (m)", contents=["/agents/d"])
+    per_agent = [] if large else [rrb.Tabs(d_ij, *extra[1:]) if trust else d_ij]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 flock_view(name="flock", origin="/world", contents="/world/**"),
-                rrb.TensorView(
-                    name=heat,
-                    origin="/separation/error",
-                    scalar_mapping=rrb.TensorScalarMapping(colormap="plasma"),
-                ),
+                rrb.Tabs(heat, *extra[:1]) if trust else heat,
                 row_shares=[3, 2],
             ),
             rrb.Vertical(
@@ -266,9 +271,14 @@ class RunRecorder:
         self._hist = np.full((nbins, ERROR_BINS), 0, dtype=np.int64) if self.large else None
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
+        self.trust = (  # w_ij of the trust extension (recorder/trust_rrd.py), when on
+            trust_rrd.TrustTrack(self.slots, config.steps, HEATMAP_COLUMNS)
+            if trust_rrd.has_trust(config) and not self.large  # (n, n): dense flocks only
+            else None
+        )
 
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
-        bp = blueprint(self.dim, self.large)
+        bp = blueprint(self.dim, self.large, trust=self.trust is not None)
         if serve:
             self.rec.set_sinks(
                 rr.FileSink(str(self.path)),
@@ -369,15 +379,17 @@ class RunRecorder:
         dist: np.ndarray | None = None,
         metrics: Sequence[float] | None = None,
         pairs: SensedPairs | None = None,
+        w: np.ndarray | None = None,
     ) -> None:
         """Record the state at the start of step k (before its commands), t = k t_s.
 
         ``ids`` are the live agents in ascending order; ``x``, ``v`` (m, dim); ``pins`` (m,)
         bool; ``d[a, b]`` is agent ids[a]'s d_ij to ids[b] and ``dhat[a, b]`` its dhat_ji,
         NaN where never seen.  ``s``, ``dist`` (from :func:`world.physics.sense`) and
-        ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given.
-        A large flock (``self.large``) gives ``pairs`` and ``metrics`` instead (d, dhat, s and
-        dist are ignored).  Steps that ``record_every`` skips are ignored.
+        ``metrics`` (``step_metrics(...).as_tuple()``) are computed here when not given;
+        ``w[a, b]`` is agent ids[a]'s trust in ids[b] (the trust extension; NaN where none).
+        A large flock (``self.large``) gives ``pairs`` and ``metrics`` instead (d, dhat, s,
+        dist and w are ignored).  Steps that ``record_every`` skips are ignored.
         """
         # about 60 lines: one step copied, its metrics, and the buffering rule, kept together
         if self._closed:
@@ -439,6 +451,8 @@ class RunRecorder:
             s,
         )
         row.pairs = pairs
+        if w is not None and self.trust is not None:
+            row.w = np.array(w, dtype=float, copy=True).reshape(m, m)
         self._prev_ids = ids_t
         self._prev_pins = pins
         if k % self.trail_stride == 0 and not self.large:
@@ -472,6 +486,7 @@ class RunRecorder:
             dist=state.dist,
             metrics=getattr(state, "metrics", None) or None,
             pairs=getattr(state, "pairs", None),
+            w=getattr(state, "w", None),
         )
 
     def _trail_strips(self, ids_t: tuple[int, ...]) -> np.ndarray:
@@ -552,6 +567,8 @@ class RunRecorder:
                 dim_names=["|e_ij| bin" if self.large else "pair", "time bin"],
             ),
         )
+        if self.trust is not None:
+            self.trust.log_heatmap(self.rec)
         self._heatmap_dirty = False
         self._last_heatmap_k = k
 
@@ -560,6 +577,8 @@ class RunRecorder:
         if self._buf:
             self._send(self._buf)
             self._accumulate_heatmap(self._buf)
+            if self.trust is not None:
+                self.trust.accumulate(self._buf)
             self._heatmap_dirty = True
             last = self._buf[-1].k
             self._buf = []
@@ -579,6 +598,8 @@ class RunRecorder:
         self._send_pins(b)
         self._send_edges(b)
         self._send_trails(b)
+        if self.trust is not None:
+            self.trust.send(self.rec, b.rows, b.index())
         self._send_state(b)
 
     def _points(self) -> Any:
@@ -743,6 +764,10 @@ class RunRecorder:
                 *raw("d", [r.d.ravel() for r in rows], lens * lens),
                 *raw("dhat", [r.dhat.ravel() for r in rows], lens * lens),
             ]
+        if self.trust is not None:  # the trust extension's w_ij, NaN where none
+            nan = [np.full(n * n, np.nan) for n in lens]
+            ws = [nan[a] if r.w is None else r.w.ravel() for a, r in enumerate(rows)]
+            cols += raw("trust", ws, lens * lens)
         self.rec.send_columns("/state", indexes=b.index(), columns=cols)
 
     def close(self) -> None:
@@ -772,7 +797,7 @@ class _Row:
     """One buffered step."""
 
     __slots__ = ("k", "t", "ids", "new_ids", "new_pins", "x", "v", "pins", "d", "dhat")
-    __slots__ += ("metrics", "s", "trail", "pairs")
+    __slots__ += ("metrics", "s", "trail", "pairs", "w")
 
     def __init__(self, *values: Any) -> None:
         (
@@ -791,6 +816,7 @@ class _Row:
         ) = values
         self.trail: np.ndarray | None = None
         self.pairs: SensedPairs | None = None
+        self.w: np.ndarray | None = None  # the trust extension's w_ij (recorder/trust_rrd.py)
 
 
 class _Batch:

@@ -24,6 +24,11 @@ SUMMARY = (
     ("obstacle_min", "closest to an obstacle (m)", "{:.2f}"),
     ("collisions_max", "agents inside obstacles (max)", "{:.1f}"),
     ("track_mean", "centroid tracking error, mean (m)", "{:.2f}"),
+    ("honest_settled_time", "honest settled time (s)", "{:.1f}"),
+    ("honest_speed_end", "honest max speed at end (m/s)", "{:.3f}"),
+    ("false_distrust_end", "false distrust at end (pairs)", "{:.1f}"),
+    ("false_distrust_max", "false distrust max (pairs)", "{:.1f}"),
+    ("distrust_time", "time to distrust every adversary (s)", "{:.1f}"),
 )
 
 
@@ -47,6 +52,7 @@ class CellSummary:
     settled: int
     honest_viol_runs: int  # runs with at least one honest bound violation
     stats: dict[str, tuple[float, float, int]]
+    honest_settled: int = 0  # runs whose honest agents settled (study/honest.py)
 
 
 def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary]:
@@ -60,6 +66,7 @@ def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary
             and int(r["adversaries"]) == cell.adversaries
             and r["negotiate"] == onoff(cell.negotiate)
             and r["bump"] == onoff(cell.bump)
+            and (r.get("trust") or "off") == onoff(cell.trust)
         ]
         stats = {col: mean_sd(num(r[col]) for r in mine) for col, _, _ in SUMMARY}
         out.append(
@@ -69,6 +76,7 @@ def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary
                 sum(1 for r in mine if r["settled_time"] != ""),
                 sum(1 for r in mine if num(r["honest_viol"]) > 0),
                 stats,
+                sum(1 for r in mine if r.get("honest_settled_time", "") != ""),
             )
         )
     return out

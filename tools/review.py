@@ -140,6 +140,8 @@ def export(rec: Recording) -> dict[str, np.ndarray]:
     extra = {"role": np.array(rec.roles, dtype=str), "k": rec.k}
     if rec.pairs is not None:
         extra.update(sparse_export(rec.pairs))
+    if rec.trust is not None:  # the trust extension's w_ij (issue 13)
+        extra["trust"] = rec.trust
     return export_arrays(
         rec.config,
         rec.t,

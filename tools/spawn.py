@@ -205,6 +205,8 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
             res.x, res.v, res.pins = res.x[k], res.v[k], res.pins[k]
             if res.d is not None:
                 res.d, res.dhat = res.d[k], res.dhat[k]
+            if "trust" in res.extra:  # (K+1, n, n) with trust on (issue 13)
+                res.extra = {**res.extra, "trust": res.extra["trust"][k]}
     extra = dict(res.extra)
     if every > 1:
         extra["k"] = k

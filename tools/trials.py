@@ -9,7 +9,8 @@ The work is done by the ``study`` package (grid, runs, results, aggregate, repor
 its command line.  Every run appends one row to ``OUT/results.csv``, keyed by a hash of its
 resolved configuration (so a re-run skips finished runs, and a changed flag reruns them); then
 ``OUT/summary.md`` (mean +/- sample standard deviation per grid cell), ``OUT/summary.csv`` and
-``OUT/cells.png`` are rewritten from the rows of this grid.  Columns per run (k = 0..K, honest
+``OUT/cells.png`` (and ``OUT/trust.png`` with ``--trust on,off``) are rewritten from the rows
+of this grid.  Columns per run (k = 0..K, honest
 agents H, adversaries A):
 
 - ``settled_time``: world.metrics.settled_time of the whole flock (empty if never).
@@ -26,6 +27,13 @@ agents H, adversaries A):
   world/envmetrics.py; empty otherwise): the smallest signed distance of any agent to any
   obstacle (m, < 0 inside), the most agents inside obstacles at one step, the mean over k of
   ||mean x - x_r(k ts)|| (m).
+- ``honest_settled_time``: the first t after which the honest agents' max speed stays below
+  0.05 m/s and the graph restricted to H stays one component, to the end (empty if never).
+- ``honest_speed_end``: the honest agents' max speed at K, m/s.
+- ``false_distrust_end`` / ``false_distrust_max``: ordered honest pairs (i, j) with trust
+  w_ij < 0.5 at K, and the most at any step (0 without ``--trust on``).
+- ``distrust_time``: the first t by which every adversary has been distrusted (w < 0.5) by
+  every honest agent sensing it at some step (empty if one never was, or without trust).
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from study.aggregate import aggregate  # noqa: E402
 from study.grid import build_tasks, grid, parse_ints, parse_kinds, parse_switch  # noqa: E402
 from study.report import markdown, plot, write_summary_csv  # noqa: E402
 from study.runs import run_grid  # noqa: E402
+from study.trust_report import plot_trust  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--bump",
         default="on,off",
         help="bump V_b (off: V_b = 1): on, off or on,off (default: on,off)",
+    )
+    g.add_argument(
+        "--trust",
+        default="off",
+        help="the trust extension (agent/trust.py): on, off or on,off (default: off); its "
+        "parameters are the --trust-* flags",
     )
     r = p.add_argument_group("running")
     r.add_argument("--out", default="trials", help="output folder (default: %(default)s)")
@@ -120,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             counts,
             parse_switch(args.negotiate, "negotiate"),
             parse_switch(args.bump, "bump"),
+            parse_switch(args.trust, "trust"),
         )
         bad = cli.unused_kind_flags(kinds, args)
         if bad:
@@ -159,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.md").write_text(table + "\n")
     write_summary_csv(out / "summary.csv", summaries)
     msg = plot(out / "cells.png", summaries)
+    if len({c.trust for c in cells}) == 2:  # trust on and off: the trust extension's figure
+        msg += "\n" + plot_trust(out / "trust.png", summaries)
     print(table)
     print(
         f"\n{res.executed} run(s) in {wall:.1f} s on {args.jobs} job(s), {res.skipped} skipped; "
