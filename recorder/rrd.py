@@ -413,13 +413,7 @@ class RunRecorder:
                 )
             d = np.asarray(d, dtype=float).reshape(m, m)
             dhat = np.asarray(dhat, dtype=float).reshape(m, m)
-            r, d_min, d_max = self._bounds(ids_t)
-            if s is None or dist is None:
-                s, dist = sense(x, r)
-            if metrics is None:
-                metrics = step_metrics(
-                    x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r
-                ).as_tuple()
+            s, dist, metrics = self._sensed(ids_t, x, v, pins, d, dhat, s, dist, metrics)
             a, b = np.nonzero(s)
             pairs = SensedPairs(a, b, dist[a, b], d[a, b], dhat[a, b], s[b, a])  # slots
         if self.large:
@@ -429,13 +423,7 @@ class RunRecorder:
         else:
             d = np.array(d, dtype=float, copy=True).reshape(m, m)
             dhat = np.array(dhat, dtype=float, copy=True).reshape(m, m)
-            r, d_min, d_max = self._bounds(ids_t)
-            if s is None or dist is None:
-                s, dist = sense(x, r)
-            if metrics is None:
-                metrics = step_metrics(
-                    x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r
-                ).as_tuple()
+            s, dist, metrics = self._sensed(ids_t, x, v, pins, d, dhat, s, dist, metrics)
         row = _Row(
             int(k),
             float(t),
@@ -465,6 +453,26 @@ class RunRecorder:
             or time.monotonic() - self._last_flush >= self.flush_seconds
         ):
             self.flush()
+
+    def _sensed(
+        self,
+        ids_t: tuple[int, ...],
+        x: np.ndarray,
+        v: np.ndarray,
+        pins: np.ndarray,
+        d: np.ndarray,
+        dhat: np.ndarray,
+        s: np.ndarray | None,
+        dist: np.ndarray | None,
+        metrics: Sequence[float] | None,
+    ) -> tuple[np.ndarray, np.ndarray, Sequence[float]]:
+        """(S, D, metrics) of a dense step: the given ones, or computed from the state."""
+        r, d_min, d_max = self._bounds(ids_t)
+        if s is None or dist is None:
+            s, dist = sense(x, r)
+        if metrics is None:
+            metrics = step_metrics(x, v, s, dist, pins, d, dhat, d_min, d_max, self._x_r).as_tuple()
+        return s, dist, metrics
 
     def on_step(self, state: Any) -> None:
         """Adapter for ``engine.runner.run(config, on_step=recorder.on_step)``.
