@@ -120,7 +120,10 @@ def _ids(val: Any, name: str) -> list[int]:
 def _nums(val: Any, name: str, count: int) -> list[float]:
     if type(val) is not list or len(val) != count:
         raise ProtocolError(f"{name} must be a list of {count} numbers")
-    return [_num(c, name) for c in val]
+    for c in val:  # the common case in one pass: every one a finite float, kept as it is
+        if type(c) is not float or c - c != 0.0:  # inf - inf and nan - nan are nan
+            return [_num(c, name) for c in val]  # ints become floats, or say what is wrong
+    return val
 
 
 def _bool(msg: dict[str, Any], name: str) -> bool:

@@ -101,3 +101,24 @@ def test_fast_check_agrees_with_the_field_by_field_checks(
         assert all(type(c) is float for c in fast["x"] + [c for r in fast["nx"] for c in r])
     else:
         assert fast[0] == "refused"
+
+
+@pytest.mark.parametrize(
+    ("d", "ok"),
+    [
+        ([10.0, 9.5], [10.0, 9.5]),
+        ([10, 9.5], [10.0, 9.5]),  # an int is a number: decoded as a float
+        ([10.0, math.nan], None),
+        ([math.inf, 9.5], None),
+        ([10.0, "9.5"], None),
+        ([10.0], None),  # one per neighbour
+    ],
+)
+def test_telemetry_numbers_are_finite_floats_one_per_neighbour(d: list, ok: list | None) -> None:
+    payload = m.telemetry(3, 1, [0, 2], d, [10.0, 10.0], None)
+    if ok is None:
+        with pytest.raises(m.ProtocolError):
+            m.decode_telemetry(payload, 1)
+    else:
+        got = m.decode_telemetry(payload, 1)["d"]
+        assert got == ok and all(type(c) is float for c in got)
