@@ -127,6 +127,8 @@ def main() -> int:
                         "nb": [],
                         "nx": [],
                         "nv": [],
+                        "bx": [],  # version 3: no obstacle sensed
+                        "bv": [],
                     }
                 ),
             )
