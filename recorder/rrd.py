@@ -62,6 +62,7 @@ import pyarrow as pa
 
 from protocol.config import AgentParams
 from recorder import trust_rrd
+from recorder.bins import pair_image
 from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
@@ -550,16 +551,7 @@ class RunRecorder:
             self.flush()
         if self._hist is not None:  # a large flock: (ERROR_BINS x time bins), no pairs
             return self._hist.T.astype(float), []
-        seen = self._hcnt > 0
-        ever = seen.any(axis=0)
-        ii, jj = np.nonzero(ever)
-        first = np.argmax(seen[:, ii, jj], axis=0)
-        order = np.lexsort((jj, ii, first))
-        ii, jj = ii[order], jj[order]
-        cnt = self._hcnt[:, ii, jj].T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            img = self._hsum[:, ii, jj].T / cnt
-        img[cnt == 0] = np.nan
+        img, ii, jj = pair_image(self._hsum, self._hcnt)
         return img, list(zip(ii.tolist(), jj.tolist(), strict=True))
 
     def _log_heatmap(self, k: int) -> None:

@@ -15,11 +15,17 @@ entity                      content
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
+
+from recorder.bins import pair_image
+
+os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd); before rerun
+
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
 
 HEATMAP = "/trust/w"
 SERIES = "/agents/trust"
@@ -79,17 +85,7 @@ class TrustTrack:
 
     def heatmap(self) -> np.ndarray:
         """(pairs x time bins) mean w_ij per bin over the pairs ever sensed, NaN elsewhere."""
-        seen = self.cnt > 0
-        ever = seen.any(axis=0)
-        ii, jj = np.nonzero(ever)
-        first = np.argmax(seen[:, ii, jj], axis=0)
-        order = np.lexsort((jj, ii, first))
-        ii, jj = ii[order], jj[order]
-        cnt = self.cnt[:, ii, jj].T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            img = self.sum[:, ii, jj].T / cnt
-        img[cnt == 0] = np.nan
-        return img
+        return pair_image(self.sum, self.cnt)[0]
 
     def log_heatmap(self, rec: rr.RecordingStream) -> None:
         img = self.heatmap()
