@@ -199,21 +199,21 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
     from world.pairs import recorded
 
     k = res.extra.get("k")
+    x, v, pins, d, dhat = res.x, res.v, res.pins, res.d, res.dhat
     if k is None:
         k = np.array([a for a in range(len(res.t)) if recorded(a, len(res.t) - 1, every)])
-        if len(k) < len(res.x):  # the reference kept every step: take the exported ones
-            res.x, res.v, res.pins = res.x[k], res.v[k], res.pins[k]
-            if res.d is not None:
-                res.d, res.dhat = res.d[k], res.dhat[k]
-            if "trust" in res.extra:  # (K+1, n, n) with trust on (issue 13)
-                res.extra = {**res.extra, "trust": res.extra["trust"][k]}
+        if len(k) < len(x):  # the reference kept every step: take the exported ones
+            x, v, pins = x[k], v[k], pins[k]
+            if d is not None:
+                d, dhat = d[k], dhat[k]
     extra = dict(res.extra)
     if every > 1:
         extra["k"] = k
-        for name in ENV_METRIC_NAMES:  # per step, like t: the exported steps' (issue 16)
+    if len(k) < len(res.t):  # per-step extras kept for every step, like t: the exported ones
+        for name in (*ENV_METRIC_NAMES, "trust"):  # issue 16's metrics; trust (issue 13)
             if name in extra and len(extra[name]) == len(res.t):
                 extra[name] = extra[name][k]
-    return config, res.t[k], res.x, res.v, res.pins, res.d, res.dhat, extra
+    return config, res.t[k], x, v, pins, d, dhat, extra
 
 
 RECORD_MAX_BYTES_SHARE = 0.5  # a recording's (n, n) buffers may take this much of the memory
