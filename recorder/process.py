@@ -117,8 +117,9 @@ class RecorderProcess:
         self.states: dict[int, dict[str, Any]] = {}
         self.came: dict[int, float] = {}  # when each state came
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
-        self.memory: dict[int, tuple[list[int], list[float], list[float]]] = {}
-        self.trust_mem: dict[int, tuple[list[int], list[float]]] = {}  # trust w_ij (version 3)
+        # each agent's last telemetry: nb, d, dhat, and w (the trust extension's, version 3)
+        self.memory: dict[int, tuple[list[int], list[float], list[float], list[float] | None]] = {}
+        self.trust_seen = False  # some agent sent its w_ij: the recording has trust
         self.next_k = 0
         # the summary's figures, in constant memory (the steps themselves go to the file)
         self.totals = RunSummary()
@@ -258,9 +259,8 @@ class RecorderProcess:
         tel = self.tel.pop(k, {})
         prev = self.states.get(k - 1)
         for i, msg in tel.items():
-            self.memory[i] = (msg["nb"], msg["d"], msg["dhat"])
-            if "w" in msg:  # the trust extension (version 3)
-                self.trust_mem[i] = (msg["nb"], msg["w"])
+            self.memory[i] = (msg["nb"], msg["d"], msg["dhat"], msg.get("w"))
+            self.trust_seen = self.trust_seen or "w" in msg
         if prev is not None:
             missing = (set(ids) & set(prev["ids"])) - set(tel)
             self.counts["telemetry_missing"] += len(missing)
@@ -268,15 +268,20 @@ class RecorderProcess:
         index = {j: a for a, j in enumerate(ids)}
         d = np.full((n, n), np.nan)
         dh = np.full((n, n), np.nan)
+        # the trust extension's w_ij, NaN where an agent sent none
+        w = np.full((n, n), np.nan) if self.trust_seen else None
         for a, i in enumerate(ids):
             mem = self.memory.get(i)
             if mem is None:
                 continue
-            for j, dj, hj in zip(*mem, strict=True):
+            nb, dl, hl, wl = mem
+            for col, (j, dj, hj) in enumerate(zip(nb, dl, hl, strict=True)):
                 b = index.get(j)
                 if b is not None:
                     d[a, b] = dj
                     dh[a, b] = hj
+                    if w is not None and wl is not None:
+                        w[a, b] = wl[col]
         x = np.array(st["x"], dtype=float).reshape(n, self.dim)
         v = np.array(st["vel"], dtype=float).reshape(n, self.dim)
         pinned = set(st["pins"])
@@ -285,14 +290,6 @@ class RecorderProcess:
         s, dist = sense(x, r)
         met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
         self.totals.add(float(st["t"]), met)
-        w = None
-        if self.trust_mem:  # the trust extension's w_ij, NaN where an agent sent none
-            w = np.full((n, n), np.nan)
-            for a, i in enumerate(ids):
-                for j, wj in zip(*self.trust_mem.get(i, ((), ())), strict=True):
-                    b = index.get(j)
-                    if b is not None:
-                        w[a, b] = wj
         if self.rec is not None:
             self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met, w=w)
 
