@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from agent.law import Agent, bump1, cohesion1, rho1, sigma1
+from agent.law import Agent, _rows, bump1, cohesion1, rho1, sigma1
 from protocol.config import AgentParams
 from protocol.observation import Observation
 
@@ -312,7 +312,3 @@ class TrustAgent(Agent):
             if j < n:
                 row[j] = val
         return row
-
-
-def _rows(a: object) -> list[list[float]]:
-    return a.tolist() if isinstance(a, np.ndarray) else a  # type: ignore[return-value]
