@@ -52,7 +52,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     log = setup_logging("router")
     stop = Stopper().install()
-    listen = args.listen or [DEFAULT_ENDPOINT]
     config_file = args.zenoh_config
     if args.secure:
         if config_file:
@@ -60,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         config_file = str(Path(args.secure) / security.ROUTER_FILE)
         if not os.path.exists(config_file):
             parser.error(f"{config_file} does not exist: run python -m protocol.security init")
+    try:  # --listen, else the file's own endpoints (security init --listen writes some)
+        listen = args.listen or file_listen(config_file) or [DEFAULT_ENDPOINT]
+    except Exception as e:
+        parser.error(f"cannot read {config_file}: {e}")
     conf = make_config("router", connect=args.connect, listen=listen, config_file=config_file)
     try:
         if args.users:
@@ -94,6 +97,17 @@ def main(argv: list[str] | None = None) -> int:
         log.info("refusals: %s", denials.summary())
     log.info("stopped")
     return 0
+
+
+def file_listen(config_file: str | None) -> list[str]:
+    """The router endpoints a Zenoh config file listens on ([] without a file or endpoints):
+    ``listen/endpoints`` as a list, or its ``router`` entry when given per mode."""
+    if not config_file:
+        return []
+    eps = json.loads(zenoh.Config.from_file(config_file).get_json("listen/endpoints"))
+    if isinstance(eps, dict):
+        eps = eps.get("router", [])
+    return [str(e) for e in eps] if isinstance(eps, list) else []
 
 
 if __name__ == "__main__":

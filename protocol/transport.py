@@ -41,7 +41,7 @@ def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) ->
         action="append",
         metavar="ENDPOINT",
         help="endpoint to listen on, repeatable"
-        + (f" (default {DEFAULT_ENDPOINT})" if router else ""),
+        + (f" (default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})" if router else ""),
     )
     g.add_argument(
         "--zenoh-config",

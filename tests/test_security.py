@@ -303,6 +303,24 @@ def test_router_config_with_listen_is_a_whole_router_config(tmp_path: Path) -> N
     assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")).endswith("users.txt")
 
 
+def test_router_listens_where_its_config_file_says_without_listen(procs: Procs) -> None:
+    """``protocol.router --zenoh-config F`` (or ``--secure DIR``) without --listen listens on
+    F's endpoints, not on the default one."""
+    import zenoh
+
+    from protocol.transport import make_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = procs.tmp / "router.json5"
+    conf.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [endpoint]}}))
+    p = procs.start("router", ["-m", "protocol.router", "--zenoh-config", str(conf)])
+    wait_for(lambda: "router ready" in p.text() or not p.running(), 15, "the router")
+    assert p.running(), p.text()
+    assert f"listening on {endpoint} " in p.text()
+    with zenoh.open(make_config("client", connect=[endpoint])) as s:
+        assert s.info.routers_zid(), "no router on the file's endpoint"
+
+
 def test_denial_log_reports_attempts_not_cache_evaluations() -> None:
     records: list[str] = []
 
