@@ -110,6 +110,31 @@ def residual1(
     return math.sqrt(s)
 
 
+def nearest1(x: list[float], bx: list[list[float]]) -> float:
+    """Distance from x to the nearest of the beta-agents ``bx`` (inf without any): i's nearest
+    sensed obstacle."""
+    best = math.inf
+    for b in bx:
+        q = 0.0
+        for c in range(len(x)):
+            q += (b[c] - x[c]) * (b[c] - x[c])
+        best = min(best, math.sqrt(q))
+    return best
+
+
+def obstacle_near1(xi: list[float], xj: list[float], b_near: float, d_obs: float) -> bool:
+    """Could j have felt an obstacle at step k - 1 (docs/model.md, T4)?  True while i's
+    nearest sensed obstacle was closer than D_ij + d' (i's d' standing in for j's): every
+    obstacle within d' of j is within D_ij + d' of i.  j's beta term is not in the residual's
+    honest set, so no residual evidence is taken about j then."""
+    if b_near == math.inf:
+        return False
+    q = 0.0
+    for c in range(len(xi)):
+        q += (xi[c] - xj[c]) * (xi[c] - xj[c])
+    return b_near < math.sqrt(q) + d_obs
+
+
 def bounds_of(p: AgentParams) -> tuple[float, float]:
     """(d_lo, d_hi) = (d_min_i, d_max_i): i's bounds, the stand-in for a neighbour's d_jl."""
     return p.d_min, p.d_max
@@ -137,6 +162,17 @@ def trust_update(
     return np.minimum(1.0, np.maximum(0.0, w + ((1.0 - e) * (1.0 - w) * a_r - e * w * a_d)))
 
 
+def obstacle_near(
+    xi: np.ndarray, xj: np.ndarray, b_near: np.ndarray, d_obs: np.ndarray | float
+) -> np.ndarray:
+    """:func:`obstacle_near1` on arrays: xi, xj (P, dim) at k - 1, b_near (P,) (inf: none)."""
+    rel = xi - xj
+    q = rel[:, 0] * rel[:, 0]
+    for c in range(1, rel.shape[1]):
+        q = q + rel[:, c] * rel[:, c]
+    return b_near < np.sqrt(q) + d_obs
+
+
 def gate(w: np.ndarray) -> np.ndarray:
     """:func:`gate1` on arrays."""
     return np.maximum(0.0, 2.0 * w - 1.0)
@@ -162,7 +198,8 @@ class TrustAgent(Agent):
     def __init__(self, agent_id: int, params: AgentParams, ts: float) -> None:
         super().__init__(agent_id, params, ts)
         self.w: dict[int, float] = {}
-        self._prev: tuple[int, dict[int, tuple[list[float], list[float]]]] | None = None
+        # step k - 1: (k - 1, {id: (x, v)} with our own, distance to our nearest obstacle)
+        self._prev: tuple[int, dict[int, tuple[list[float], list[float]]], float] | None = None
         self._wk: list[float] = []
 
     def step(self, obs: Observation) -> list[float]:
@@ -175,7 +212,7 @@ class TrustAgent(Agent):
         self.update_trust(obs.step, obs.ids, x, v, xs, vs)
         snap = {j: (xj, vj) for j, xj, vj in zip(obs.ids, xs, vs, strict=True)}
         snap[self.id] = (x, v)
-        self._prev = (obs.step, snap)
+        self._prev = (obs.step, snap, nearest1(x, _rows(obs.bx)) if obs.bx else math.inf)
         return super().step(obs)
 
     def update_trust(
@@ -190,7 +227,9 @@ class TrustAgent(Agent):
         """eq. T1 for every neighbour with evidence this step (new neighbours: w = 1)."""
         p = self.params
         a_r, a_d = self.ts / p.trust_recover, self.ts / p.trust_decay
-        prev = self._prev[1] if self._prev is not None and self._prev[0] == k - 1 else None
+        prev, b_near = None, math.inf
+        if self._prev is not None and self._prev[0] == k - 1:
+            _, prev, b_near = self._prev
         for j, vj in zip(ids, vs, strict=True):
             w = self.w.get(j)
             if w is None:
@@ -199,7 +238,12 @@ class TrustAgent(Agent):
             e = -1.0  # no evidence computed
             if p.trust_distance:
                 e = distance_evidence1(self.dhat[j], p.d_min, p.trust_margin)
-            if p.trust_residual and prev is not None and j in prev:
+            if (
+                p.trust_residual
+                and prev is not None
+                and j in prev
+                and not obstacle_near1(prev[self.id][0], prev[j][0], b_near, p.d_obs)
+            ):
                 e = max(e, evidence1(self.residual(j, vj, prev), p.trust_tol))
             if e >= 0.0:
                 self.w[j] = trust_update1(w, e, a_r, a_d)

@@ -325,7 +325,8 @@ class Batch:
             d_all[slot[adv]] = s[i[adv]]
         if self.trust is not None:  # eq. T1 of the trust extension, before the command
             self.trust.update(self.k, self.v, i, pr.j, found, slot, mem.state)
-            self.trust.remember(self.k, self.x, self.v, i, pr.j)
+            near = self.env.nearest(self.x, self.v) if self.env.env.obstacles else None
+            self.trust.remember(self.k, self.x, self.v, i, pr.j, near)
         u = self.command(pr, slot)
         self.negotiate(pr, slot)
         self.x, self.v = physics.integrate_rows(

@@ -53,13 +53,10 @@ class BatchEnvironment:
         (``np.bincount`` adds in input order; the reference adds them one by one, so the
         two agree to the last bits, not in every bit)."""
         rows, rel, dv = [], [], []
-        for ob in self.env.obstacles:
-            qh, ph, ok = beta_agents(ob, x, v)
-            seen = np.flatnonzero(ok & (norm(qh - x) < self.r))
-            if seen.size:
-                rows.append(seen)
-                rel.append(qh[seen] - x[seen])
-                dv.append(ph[seen] - v[seen])
+        for seen, qh, ph in self._sensed(x, v):
+            rows.append(seen)
+            rel.append(qh[seen] - x[seen])
+            dv.append(ph[seen] - v[seen])
         if not rows:
             return u
         i = np.concatenate(rows)
@@ -72,6 +69,29 @@ class BatchEnvironment:
         for c in range(u.shape[1]):
             u[:, c] = u[:, c] + np.bincount(i, weights=t[:, c], minlength=u.shape[0])
         return u
+
+    def _sensed(self, x: np.ndarray, v: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+        """Per obstacle in the run's order with some agent sensing it: (rows that sense its
+        beta-agent within their r_i, its beta-agents' positions, their velocities) (N, dim)."""
+        out = []
+        for ob in self.env.obstacles:
+            qh, ph, ok = beta_agents(ob, x, v)
+            seen = np.flatnonzero(ok & (norm(qh - x) < self.r))
+            if seen.size:
+                out.append((seen, qh, ph))
+        return out
+
+    def nearest(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N,) each agent's distance to its nearest sensed beta-agent, inf where none (the
+        trust extension's ``agent.trust.nearest1`` for every row)."""
+        near = np.full(x.shape[0], np.inf)
+        for seen, qh, _ in self._sensed(x, v):
+            rel = qh[seen] - x[seen]
+            q = rel[:, 0] * rel[:, 0]
+            for c in range(1, rel.shape[1]):
+                q = q + rel[:, c] * rel[:, c]
+            near[seen] = np.minimum(near[seen], np.sqrt(q))
+        return near
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(x_r, v_r) at step k, (dim,) each, or None without a target trajectory."""

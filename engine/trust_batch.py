@@ -52,11 +52,23 @@ class BatchTrust:
         self.k_nv = col(lambda a: a.k_nv)
         self.x_r = np.array([a.x_r for a in agents], dtype=float).reshape(len(agents), dim)
         self.v_r = np.array([a.v_r for a in agents], dtype=float).reshape(len(agents), dim)
+        self.d_obs = col(lambda a: a.d_obs)
         self.prev: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.near: np.ndarray | None = None  # step k - 1's distance to the nearest obstacle
 
-    def remember(self, k: int, x: np.ndarray, v: np.ndarray, i: np.ndarray, j: np.ndarray) -> None:
-        """Step k's positions, velocities and sensed pairs (sorted by (i, j)), for step k + 1."""
+    def remember(
+        self,
+        k: int,
+        x: np.ndarray,
+        v: np.ndarray,
+        i: np.ndarray,
+        j: np.ndarray,
+        near: np.ndarray | None = None,
+    ) -> None:
+        """Step k's positions, velocities and sensed pairs (sorted by (i, j)), for step k + 1;
+        ``near``: each row's distance to its nearest sensed obstacle (None: no obstacles)."""
         self.prev = (k, x.copy(), v.copy(), i.copy(), j.copy())
+        self.near = near
 
     def update(
         self,
@@ -110,6 +122,10 @@ class BatchTrust:
         pos = np.minimum(np.searchsorted(prev_keys, ck), max(prev_keys.size - 1, 0))
         seen = (prev_keys[pos] == ck) if prev_keys.size else np.zeros(ck.size, dtype=bool)
         pidx = cand[seen]
+        if self.near is not None and pidx.size:  # T4: j may have felt an obstacle: no evidence
+            ip = i[pidx]
+            near = trust.obstacle_near(xp[ip], xp[j[pidx]], self.near[ip], self.d_obs[ip])
+            pidx = pidx[~near]
         if pidx.size == 0:
             return
         res = self.residuals(v, xp, vp, pi, pj, i[pidx], j[pidx])

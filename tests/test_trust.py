@@ -178,6 +178,43 @@ def test_the_distance_only_mechanism_in_the_batch_equals_the_reference() -> None
     np.testing.assert_allclose(got.extra["trust"], ref.extra["trust"], rtol=0, atol=1e-9)
 
 
+def test_no_residual_evidence_about_a_neighbour_that_may_feel_an_obstacle() -> None:
+    """T4: an obstacle i senses closer than D_ij + d' may push j: no residual evidence."""
+    assert trust.obstacle_near1([0.0, 0.0], [6.0, 0.0], 8.0, 3.0)  # 8 < 6 + 3
+    assert not trust.obstacle_near1([0.0, 0.0], [4.0, 0.0], 8.0, 3.0)  # 8 >= 4 + 3
+    assert not trust.obstacle_near1([0.0, 0.0], [6.0, 0.0], math.inf, 3.0)  # open space
+    assert trust.nearest1([0.0, 0.0], [[3.0, 4.0], [0.0, 2.0]]) == 2.0
+    assert trust.nearest1([0.0, 0.0], []) == math.inf
+    xi, xj = np.array([[0.0, 0.0], [0.0, 0.0]]), np.array([[6.0, 0.0], [4.0, 0.0]])
+    assert trust.obstacle_near(xi, xj, np.array([8.0, 8.0]), 3.0).tolist() == [True, False]
+
+
+@functools.cache
+def obstacle_config(seed: int, count: int, steps: int) -> RunConfig:
+    sc = scenario.override(
+        scenario.load("obstacles"), {"seed": seed, "steps": steps, "trust": True}
+    )
+    cfg = scenario.resolve(sc)
+    return roles.assign(cfg, count, "close") if count else cfg
+
+
+def test_batch_equals_the_reference_with_trust_on_among_obstacles() -> None:
+    cfg = obstacle_config(0, 1, 1200)  # the flock reaches the discs after about 10 s
+    ref, got = runner.run(cfg), batch.run(cfg)
+    assert np.nanmin(ref.extra["obstacle_dist"]) < 5.0  # it came near them
+    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.extra["trust"], ref.extra["trust"], rtol=0, atol=1e-9)
+
+
+def test_obstacles_do_not_make_honest_neighbours_distrusted() -> None:
+    """Seeds 0-9 of ``obstacles``, no adversary, trust on: an obstacle's push on a neighbour
+    is not read as evidence (T4), so no honest pair is ever distrusted and the flock settles
+    as with trust off (before T4: 7/10 settled, up to 10 pairs distrusted)."""
+    rows = run_batch_inprocess([obstacle_config(s, 0, 4500) for s in range(10)])
+    assert [r["false_distrust_max"] for r in rows] == [0] * 10
+    assert sum(not math.isnan(r["honest_settled_time"]) for r in rows) >= 9
+
+
 # -- lockstep processes ---------------------------------------------------------------------------
 
 
