@@ -15,9 +15,11 @@ library's in the last bit); ``tests/test_batch.py`` checks every step.
 from __future__ import annotations
 
 import math
+import mmap
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -539,6 +541,17 @@ def needed_bytes(
     return int(work + mem + rec + flocks * (steps + 1) * len(METRIC_NAMES) * 8)
 
 
+def small_pages(shape: tuple[int, ...]) -> np.ndarray:
+    """``np.zeros(shape)`` in ordinary pages: numpy advises transparent huge pages for large
+    arrays, and on a machine whose memory is fragmented each first touch of a huge page may
+    wait for the kernel to compact memory (the 264 MB of metrics of 1,000 flocks x 3,000
+    steps: 5-6 s of first touches, against 0.1-0.3 s in 4 KiB pages, measured here)."""
+    size = int(np.prod(shape)) * 8
+    if size < 1 << 22:
+        return np.zeros(shape)
+    return np.frombuffer(mmap.mmap(-1, size), dtype=float).reshape(shape)  # zeroed by the OS
+
+
 @dataclass
 class Progress:
     """What a progress callback gets: steps done of ``steps``, flocks, steps per second."""
@@ -557,6 +570,8 @@ def run_batch(
     index: str = "auto",
     memory_limit: int | None = None,
     record_every: int = 1,
+    kernel: str = "auto",
+    on_step_every: int = 1,
 ) -> list[RunResult]:
     """Run B flocks (one ``RunConfig`` each) ``steps`` steps together; one RunResult each.
 
@@ -567,6 +582,10 @@ def run_batch(
     arrays of every K-th step and the last (``world.pairs.recorded``; their steps in
     ``extra["k"]``, the metrics stay every step's); a large flock (``world.pairs.sparse``)
     keeps its sensed pairs (``world.pairs.sparse_export``, in ``extra``), d and dhat None.
+    ``kernel``: "compiled" (``engine.compiled``: the step in numba, many steps a call),
+    "numpy" (:class:`Batch`'s own methods) or "auto", compiled where it covers the batch
+    (``engine.compiled.ineligible``); ``on_step_every`` K calls ``on_step`` only at the
+    steps ``world.pairs.recorded(k, steps, K)`` (the compiled step runs whole in between).
     """
     check_batch(configs)
     c0 = configs[0]
@@ -582,6 +601,11 @@ def run_batch(
             "(fewer flocks or steps, a larger record_every, or record=False / no export)"
         )
     batch = Batch(configs, index=index)
+    step: Batch | Any = batch
+    if kernel != "numpy":
+        from engine.compiled import choose  # numba: imported only when asked for
+
+        step = choose(batch, kernel, Pairs) or batch
     ks = [k for k in range(steps + 1) if recorded(k, steps, every)] if record else []
     shape, big = len(ks), sparse(n)
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))
@@ -591,38 +615,59 @@ def run_batch(
     kept: list[list[SensedPairs]] = [[] for _ in range(B)]
     # trust w_ij a recorded step (a dense flock's: a large one's is not exported)
     ws = np.zeros((B, shape, n, n)) if record and batch.trust is not None and not big else None
-    mets = np.zeros((B, steps + 1, len(METRIC_NAMES)))
+    mets = small_pages((B, steps + 1, len(METRIC_NAMES)))
     envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None
     t0 = last = time.perf_counter()
     row = 0
-    for k in range(steps + 1):
-        pr = batch.sense()
-        mets[:, k] = m = batch.metrics(pr)
-        if envm is not None:
-            envm[:, k] = batch.env.metrics(batch.x, k)
-        if record and recorded(k, steps, every):
-            xs[:, row] = batch.x.reshape(B, n, dim)
-            vs[:, row] = batch.v.reshape(B, n, dim)
-            pins[:, row] = batch.pins.reshape(B, n)
-            for f in range(B):
-                if big:
-                    lo = f * n
-                    a, b = np.searchsorted(pr.i, [lo, lo + n])
-                    kept[f].append(batch.flock_pairs(pr, a, b, lo).compact())
-                else:
-                    ds[f, row] = batch.memory.rows(f, n, "d")
-                    dhs[f, row] = batch.memory.rows(f, n, "dhat")
-                    if ws is not None:
-                        ws[f, row] = batch.trust_rows(f)
-            row += 1
-        if on_step is not None:
-            on_step(k, batch, pr, m)
-        if k == steps:
-            break
-        batch.advance(pr)
+    hook_every = max(1, int(on_step_every))
+
+    def seen(k: int) -> bool:  # a step Python sees: the last, recorded or hooked
+        return (
+            k == steps
+            or (record and recorded(k, steps, every))
+            or (on_step is not None and recorded(k, steps, hook_every))
+        )
+
+    ahead = [k for k in range(steps + 1) if seen(k)] if step is not batch else []
+    chunk, at, k = 8, 0, 0  # whole compiled steps a call, doubled while calls are short
+    while True:
+        if ahead and k < ahead[at]:  # the compiled step, up to the next step seen
+            upto = min(ahead[at], k + chunk)
+            c_at = time.perf_counter()
+            step.run(k, upto, mets)
+            if time.perf_counter() - c_at < PROGRESS_SECONDS / 4:
+                chunk *= 2
+            k = upto
+        else:
+            at += bool(ahead)
+            pr = step.sense()
+            mets[:, k] = m = step.metrics(pr)
+            if envm is not None:
+                envm[:, k] = batch.env.metrics(batch.x, k)
+            if record and recorded(k, steps, every):
+                xs[:, row] = batch.x.reshape(B, n, dim)
+                vs[:, row] = batch.v.reshape(B, n, dim)
+                pins[:, row] = batch.pins.reshape(B, n)
+                for f in range(B):
+                    if big:
+                        lo = f * n
+                        a, b = np.searchsorted(pr.i, [lo, lo + n])
+                        kept[f].append(batch.flock_pairs(pr, a, b, lo).compact())
+                    else:
+                        ds[f, row] = batch.memory.rows(f, n, "d")
+                        dhs[f, row] = batch.memory.rows(f, n, "dhat")
+                        if ws is not None:
+                            ws[f, row] = batch.trust_rows(f)
+                row += 1
+            if on_step is not None and recorded(k, steps, hook_every):
+                on_step(k, batch, pr, m)
+            if k == steps:
+                break
+            step.advance(pr)
+            k += 1
         now = time.perf_counter()
         if progress is not None and now - last >= PROGRESS_SECONDS:
-            progress(Progress(k + 1, steps, B, (k + 1) / (now - t0)))
+            progress(Progress(k, steps, B, k / (now - t0)))
             last = now
     if progress is not None:
         progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
@@ -649,13 +694,17 @@ def run(
     index: str = "auto",
     memory_limit: int | None = None,
     record_every: int = 1,
+    kernel: str = "auto",
 ) -> RunResult:
     """One flock with the batched engine: the interface of :func:`engine.runner.run`;
     ``on_step`` sees the recorded steps (every ``record_every``-th and the last)."""
 
     def each(k: int, batch: Batch, pr: Pairs, m: np.ndarray) -> None:
-        if on_step is not None and recorded(k, config.steps, record_every):
+        if on_step is not None:
             on_step(batch.flock_state(0, pr, m))
 
     hook = each if on_step is not None else None
-    return run_batch([config], record, hook, progress, index, memory_limit, record_every)[0]
+    return run_batch(
+        [config], record, hook, progress, index, memory_limit, record_every, kernel,
+        on_step_every=record_every,
+    )[0]  # fmt: skip

@@ -2,7 +2,9 @@
 
 Every step's positions and velocities within 1e-9 of ``engine.runner.run``, pins identical,
 d and dhat within 1e-9 (NaN in the same places), integer metrics equal and the others within
-1e-9, over 500 steps; the checks of other paths (k-d tree, u_max, trials) over 300.
+1e-9, over 500 steps; the checks of other paths (k-d tree, u_max, trials) over 300.  Each
+check runs with both kernels (the ``kernel`` fixture): the numpy step and the compiled one
+(engine/compiled.py).
 """
 
 from __future__ import annotations
@@ -51,49 +53,67 @@ def assert_same(got: runner.RunResult, ref: runner.RunResult) -> None:
             np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL, equal_nan=True, err_msg=name)
 
 
-def check(cfg: RunConfig, **kw: object) -> None:
-    assert_same(batch.run(cfg, **kw), runner.run(cfg))
+_REFERENCE: dict[str, runner.RunResult] = {}
 
 
-def test_heterogeneous_seeds_as_one_batch_equal_the_reference() -> None:
+def reference(cfg: RunConfig) -> runner.RunResult:
+    """The reference run of ``cfg``, once for both kernels (a RunConfig with adversaries
+    holds dicts: keyed by its repr)."""
+    key = repr(cfg)
+    if key not in _REFERENCE:
+        _REFERENCE[key] = runner.run(cfg)
+    return _REFERENCE[key]
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def kernel(request: pytest.FixtureRequest) -> str:
+    """Both kernels of the batch engine: every check below runs with each."""
+    return request.param
+
+
+def check(cfg: RunConfig, kernel: str = "auto", **kw: object) -> None:
+    assert_same(batch.run(cfg, kernel=kernel, **kw), reference(cfg))
+
+
+def test_heterogeneous_seeds_as_one_batch_equal_the_reference(kernel: str) -> None:
     """Seeds 0-9 of the heterogeneous scenario, stepped as one batch of 10 flocks."""
     cfgs = [config("heterogeneous", s) for s in range(10)]
-    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
-        assert_same(got, runner.run(cfg))
+    for got, cfg in zip(batch.run_batch(cfgs, kernel=kernel), cfgs, strict=True):
+        assert_same(got, reference(cfg))
 
 
-def test_a_batch_is_its_single_runs_bit_for_bit() -> None:
+def test_a_batch_is_its_single_runs_bit_for_bit(kernel: str) -> None:
     """Flocks in a batch never meet: each is, in every bit, the same flock run alone."""
     cfgs = [config("heterogeneous", s, 200) for s in (3, 4, 5)]
-    together = batch.run_batch(cfgs)
+    together = batch.run_batch(cfgs, kernel=kernel)
     for got, cfg in zip(together, cfgs, strict=True):
-        alone = batch.run(cfg)
+        alone = batch.run(cfg, kernel=kernel)
         for name in ("x", "v", "pins", "d", "dhat", "metrics"):
             assert np.array_equal(getattr(got, name), getattr(alone, name), equal_nan=True)
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_fixed_heterogeneous(seed: int) -> None:
-    check(config("fixed-heterogeneous", seed))
+def test_fixed_heterogeneous(seed: int, kernel: str) -> None:
+    check(config("fixed-heterogeneous", seed), kernel)
 
 
-def test_homogeneous_seeds() -> None:
+def test_homogeneous_seeds(kernel: str) -> None:
     """Homogeneous (n = 30) seeds 0-4, one batch, 500 steps."""
     cfgs = [config("homogeneous", s) for s in range(5)]
-    for got, cfg in zip(batch.run_batch(cfgs), cfgs, strict=True):
-        assert_same(got, runner.run(cfg))
+    for got, cfg in zip(batch.run_batch(cfgs, kernel=kernel), cfgs, strict=True):
+        assert_same(got, reference(cfg))
 
 
-def test_three_dimensions() -> None:
-    check(config("heterogeneous", 1, dim=3))
+def test_three_dimensions(kernel: str) -> None:
+    check(config("heterogeneous", 1, dim=3), kernel)
 
 
 @pytest.mark.parametrize("kind", sorted(KINDS))
 @pytest.mark.parametrize("negotiate", [True, False])
 @pytest.mark.parametrize("bump", [True, False])
-def test_adversary_kinds_and_switches(kind: str, negotiate: bool, bump: bool) -> None:
+def test_adversary_kinds_and_switches(kind: str, negotiate: bool, bump: bool, kernel: str) -> None:
     cfg = config("heterogeneous", 2, negotiate=negotiate, bump=bump)
-    check(roles.assign(cfg, 2, kind))
+    check(roles.assign(cfg, 2, kind), kernel)
 
 
 def test_kdtree_index_and_sparse_memory(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -102,16 +122,66 @@ def test_kdtree_index_and_sparse_memory(monkeypatch: pytest.MonkeyPatch) -> None
     check(config("heterogeneous", 6, 300), index="kdtree")
 
 
-def test_actuator_limit_and_pin_period() -> None:
-    check(config("heterogeneous", 7, 300, u_max=3.0, pin_period=7))
+def test_actuator_limit_and_pin_period(kernel: str) -> None:
+    check(config("heterogeneous", 7, 300, u_max=3.0, pin_period=7), kernel)
 
 
-def test_coincident_neighbours_add_nothing() -> None:
+def test_per_robot_limits(kernel: str) -> None:
+    """mixed-robots: every agent's own r_i, u_max,i and v_max,i."""
+    check(config("mixed-robots", 0, 300), kernel)
+
+
+def test_coincident_neighbours_add_nothing(kernel: str) -> None:
     """D = 0 (docs/model.md): agents 0 and 1 at the same place; memory made, no term."""
     cfg = config("heterogeneous", 8, 100)
     x0 = list(cfg.x0)
     x0[1] = x0[0]
-    check(replace(cfg, x0=tuple(x0)))
+    check(replace(cfg, x0=tuple(x0)), kernel)
+
+
+def test_recorded_every_kth_step_and_hooks_with_the_compiled_kernel() -> None:
+    """The compiled step runs whole between the steps Python sees (recorded, hooked): the
+    same arrays, metrics and hooked states as the numpy step."""
+    cfg = config("heterogeneous", 9, 100)
+    got, seen = {}, {}
+    for kern in ("numpy", "compiled"):
+        states: list[object] = []
+        got[kern] = batch.run(cfg, kernel=kern, record_every=7, on_step=states.append)
+        seen[kern] = states
+    a, b = got["numpy"], got["compiled"]
+    assert np.array_equal(a.extra["k"], b.extra["k"])
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=TOL)
+    np.testing.assert_allclose(a.d, b.d, rtol=0, atol=TOL)
+    np.testing.assert_allclose(a.metrics, b.metrics, rtol=TOL, atol=TOL)
+    assert [s.k for s in seen["numpy"]] == [s.k for s in seen["compiled"]] == list(a.extra["k"])
+    for s, t in zip(seen["numpy"], seen["compiled"], strict=True):
+        assert np.array_equal(s.s, t.s) and np.array_equal(s.pins, t.pins)
+        np.testing.assert_allclose(s.dhat, t.dhat, rtol=0, atol=TOL)
+
+
+def test_the_compiled_kernel_is_the_default_where_it_applies(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """heterogeneous runs compiled by default (the numpy step is never called); trust, the
+    k-d tree and obstacles fall back, and asking for "compiled" there is an error."""
+    from engine import compiled
+
+    def numpy_step(*_: object) -> None:
+        raise AssertionError("the numpy step ran")
+
+    cfg = config("heterogeneous", 0, 20)
+    with monkeypatch.context() as m:
+        m.setattr(batch.Batch, "advance", numpy_step)
+        batch.run_batch([cfg, cfg], record=False)
+    assert compiled.ineligible(batch.Batch([cfg])) is None
+    assert "k-d tree" in compiled.ineligible(batch.Batch([cfg], index="kdtree"))
+    trust = config("heterogeneous", 0, 20, trust=True)
+    assert "trust" in compiled.ineligible(batch.Batch([trust]))
+    assert "obstacles" in compiled.ineligible(batch.Batch([config("obstacles", 0, 20)]))
+    with pytest.raises(ConfigError, match="trust"):
+        batch.run(trust, kernel="compiled")
+    with pytest.raises(ConfigError, match="kernel"):
+        batch.run(cfg, kernel="fortran")
 
 
 def test_refuses_mixed_batches_and_batches_too_large() -> None:
