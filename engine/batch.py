@@ -603,9 +603,13 @@ def run_batch(
     batch = Batch(configs, index=index)
     step: Batch | Any = batch
     if kernel != "numpy":
-        from engine.compiled import choose  # numba: imported only when asked for
-
-        step = choose(batch, kernel, Pairs) or batch
+        try:
+            from engine.compiled import choose  # numba: imported only when asked for
+        except ImportError as e:  # numba missing: "auto" is the numpy step
+            if kernel == "compiled":
+                raise ConfigError(f"the compiled kernel needs numba ({e})") from e
+        else:
+            step = choose(batch, kernel, Pairs) or batch
     ks = [k for k in range(steps + 1) if recorded(k, steps, every)] if record else []
     shape, big = len(ks), sparse(n)
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))

@@ -30,7 +30,6 @@ import hashlib
 import inspect
 import math
 
-import numba
 import numpy as np
 
 from agent import law, norms
@@ -38,12 +37,6 @@ from protocol.config import ConfigError
 from world.metrics import METRIC_NAMES
 
 KERNELS = ("auto", "numpy", "compiled")  # run_batch(kernel=...)
-
-# the scalar law, compiled: the very functions the agent runs
-cohesion1 = numba.njit(cache=True)(law.cohesion1)
-bump1 = numba.njit(cache=True)(law.bump1)
-sigma1 = numba.njit(cache=True)(norms.sigma1)
-rho1 = numba.njit(cache=True)(norms.rho1)
 
 # columns of the per-agent parameter table (CompiledStep.par)
 R, D0, DMIN, DMAX, KC, KA, EPS, H, SIGR, KNX, KNV, A, G, P, UB, VB, NEG, BUMP, HON, ADV = range(20)
@@ -98,9 +91,17 @@ def _law_stamp() -> str:
 
 
 def _kernels(stamp: str):  # noqa: C901 (one closure per kernel, for the cache key)
-    """The kernels, closed over the law's ``stamp`` (their cache key); the per-flock ones
-    are module globals, so that a caller's closure holds the stamp alone."""
-    global sense_flock, metrics_flock, advance_flock
+    """The kernels, closed over the law's ``stamp`` (their cache key); the scalar law and
+    the per-flock kernels are module globals, so that a caller's closure holds the stamp
+    alone.  numba is imported here: a batch the kernels do not cover never loads it."""
+    global cohesion1, bump1, sigma1, rho1, sense_flock, metrics_flock, advance_flock
+    import numba
+
+    # the scalar law, compiled: the very functions the agent runs
+    cohesion1 = numba.njit(cache=True)(law.cohesion1)
+    bump1 = numba.njit(cache=True)(law.bump1)
+    sigma1 = numba.njit(cache=True)(norms.sigma1)
+    rho1 = numba.njit(cache=True)(norms.rho1)
 
     @numba.njit(cache=True)
     def sense_flock(f, k, n, pin_period, x, par, pi, pj, pdist, prel, pedge, pfound, pcount,

@@ -512,7 +512,7 @@ def batch_case(
     else:
         seeds = range(first_seed, first_seed + flocks)
         configs = [config_for(name, n, steps, seed=s) for s in seeds]
-    run_batch([replace(c, steps=1) for c in configs[:1]], record=False)  # imports, caches
+    run_batch([replace(c, steps=1) for c in configs[:1]], record=False)  # imports, the kernel
     t0 = time.perf_counter()
     run_batch(configs, record=False)
     wall = time.perf_counter() - t0
@@ -568,12 +568,16 @@ def _in_children(name: str, n: int, steps: int, flocks: int, jobs: int) -> float
 
 
 def bench_batch(opts: Options) -> list[Row]:
-    """The batched engine (issue 12): one flock of 30 beside the reference, 1,000 flocks of 7,
-    n = 10,000 (``large``), and a scaling table n = 1,000 ... 100,000 with peak RSS."""
+    """The batched engine (issue 12): one flock of 30 beside the reference, with the default
+    (compiled) kernel and the numpy one, 1,000 flocks of 7, n = 10,000 (``large``), and a
+    scaling table n = 1,000 ... 100,000 with peak RSS."""
     q = 10 if opts.quick else 1
     cfg = config_for("heterogeneous", 30, 1000 // q)
     rows = [Row("batch", "reference, n=30", cfg.steps, best_rate(cfg, opts.repeats))]
-    rows.append(Row("batch", "batch, n=30", cfg.steps, best_batch(cfg, opts.repeats), 10_000))
+    rate = best_batch(cfg, opts.repeats)  # the default kernel: compiled (engine/compiled.py)
+    rows.append(Row("batch", "batch (compiled), n=30", cfg.steps, rate, 10_000))
+    rate = best_batch(cfg, opts.repeats, kernel="numpy")
+    rows.append(Row("batch", "batch (numpy kernel), n=30", cfg.steps, rate))
     rate, wall, rss = _in_child("heterogeneous", 7, 3000 // q, 1000)
     rows.append(CeilingRow("batch", "1000 flocks n=7, wall", 3000 // q, wall, 10.0 / q, "s"))
     wall = _in_children("heterogeneous", 7, 3000 // q, 1000, 2)
@@ -599,14 +603,16 @@ def bench_batch(opts: Options) -> list[Row]:
     return rows
 
 
-def best_batch(config: RunConfig, repeats: int) -> float:
-    """Best steps per second of the batch engine (one flock, record=False)."""
+def best_batch(config: RunConfig, repeats: int, kernel: str = "auto") -> float:
+    """Best steps per second of the batch engine (one flock, record=False) with ``kernel``;
+    after a 2-step run, so that imports and the compiled kernel's load are not counted."""
     from engine.batch import run as batch_run
 
+    batch_run(replace(config, steps=2), record=False, kernel=kernel)
     best = 0.0
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
-        batch_run(config, record=False)
+        batch_run(config, record=False, kernel=kernel)
         best = max(best, config.steps / (time.perf_counter() - t0))
     return best
 

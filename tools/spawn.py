@@ -87,6 +87,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "engine (engine/batch.py: the same numbers to 1e-9, much faster for large n)",
     )
     p.add_argument(
+        "--kernel",
+        choices=("auto", "numpy", "compiled"),
+        default="auto",
+        help="--engine batch: its step compiled (engine/compiled.py; auto: where it applies) "
+        "or in numpy",
+    )
+    p.add_argument(
         "--no-agents",
         action="store_true",
         help="start no agent processes (they join from elsewhere)",
@@ -257,6 +264,7 @@ def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -
         "progress": None if args.quiet else progress,
         "memory_limit": avail,
         "record_every": every,
+        "kernel": args.kernel,
     }
 
 
