@@ -426,8 +426,9 @@ class CompiledStep:
             b.labels, self.best, b.pins, b.memory.seen, b.memory.state["d"],
             b.memory.state["dhat"], self._mets,
         )  # fmt: skip
-        per = b.n * (b.n - 1)
-        sel = np.concatenate([np.arange(f * per, f * per + m) for f, m in enumerate(self.pcount)])
+        per, cnt = b.n * (b.n - 1), self.pcount  # flock f's pairs: f per .. f per + cnt[f]
+        skip = np.arange(b.B) * per - (np.cumsum(cnt) - cnt)
+        sel = np.arange(int(cnt.sum())) + np.repeat(skip, cnt)
         i, j = self.pi[sel], self.pj[sel]
         keys = i * b.n + (j - (i // b.n) * b.n)
         return self.pairs(

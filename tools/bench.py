@@ -494,13 +494,25 @@ class CeilingRow(SoakRow):
         return "-" if self.target is None else f"<= {self.target:.4g}"
 
 
+def peak_rss_mib() -> float:
+    """This process's peak RSS, MiB: VmHWM, its own since exec (``ru_maxrss`` keeps the
+    parent's at the fork of a spawned child: the bench's own process, numba and all)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def batch_case(
     name: str, n: int, steps: int, flocks: int, first_seed: int = 0
 ) -> tuple[float, float, float]:
     """(steps/s, wall s, peak RSS MiB) of ``engine.batch.run_batch`` over ``flocks`` seeds of
     ``name`` at n agents, unrecorded; run in a fresh process so the peak RSS is its own."""
-    import resource
-
     from engine.batch import run_batch
 
     if name == "large":
@@ -516,7 +528,7 @@ def batch_case(
     t0 = time.perf_counter()
     run_batch(configs, record=False)
     wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = peak_rss_mib()
     return steps / wall, wall, rss
 
 
@@ -525,7 +537,6 @@ def record_case(n: int, steps: int) -> tuple[float, float, float]:
     agents recorded in-process with the batch engine at the default ``--record-every``
     (world.pairs.default_record_every), ``steps`` steps; the size is scaled from the steps
     recorded to 3,000 (60 s at t_s = 0.02).  Run in a fresh process (its own peak RSS)."""
-    import resource
     import tempfile
 
     from recorder.inprocess import record_run
@@ -544,7 +555,7 @@ def record_case(n: int, steps: int) -> tuple[float, float, float]:
         size = path.stat().st_size
     kept = sum(recorded(k, steps, every) for k in range(steps + 1))
     per_60s = size / kept * (3000 // every + 1) / 1e6
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = peak_rss_mib()
     return steps / wall, per_60s, rss
 
 
