@@ -112,32 +112,35 @@ def _kernels(stamp: str):  # noqa: C901 (one closure per kernel, for the cache k
         whether each pair is remembered (PairMemory.find)."""
         dim = x.shape[1]
         lo = f * n
-        q = base = f * n * (n - 1)
-        for a in range(n):
+        for a in range(n):  # D of every pair once: D_ji is D_ij in every bit
             i = lo + a
             labels[i] = i
             deg[i] = 0
-            for b in range(n):
-                if b == a:
-                    dall[i, b] = 0.0
-                    continue
+            dall[i, a] = 0.0
+            for b in range(a + 1, n):
                 j = lo + b
                 r0 = x[i, 0] - x[j, 0]
                 s = r0 * r0
                 for c in range(1, dim):
                     rc = x[i, c] - x[j, c]
                     s = s + rc * rc
-                dist = math.sqrt(s)
-                dall[i, b] = dist
-                if dist < par[i, R]:
-                    pi[q] = i
-                    pj[q] = j
-                    pdist[q] = dist
-                    for c in range(dim):
-                        prel[q, c] = x[i, c] - x[j, c]
-                    pedge[q] = dist < par[j, R]
-                    pfound[q] = seen[i * n + b]
-                    q += 1
+                dall[i, b] = dall[j, a] = math.sqrt(s)
+        q = base = f * n * (n - 1)
+        for a in range(n):  # the sensed pairs in (i, j) order, written without a branch
+            i = lo + a
+            for b in range(n):
+                if b == a:
+                    continue
+                j = lo + b
+                dist = dall[i, b]
+                pi[q] = i
+                pj[q] = j
+                pdist[q] = dist
+                for c in range(dim):
+                    prel[q, c] = x[i, c] - x[j, c]
+                pedge[q] = dist < par[j, R]
+                pfound[q] = seen[i * n + b]
+                q += dist < par[i, R]
         pcount[f] = q - base
         for e in range(base, q):  # union-find, the smaller root the parent: labels = min row
             if pedge[e]:
