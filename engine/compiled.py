@@ -90,7 +90,7 @@ def _law_stamp() -> str:
     return hashlib.sha256(src.encode()).hexdigest()
 
 
-def _kernels(stamp: str):  # noqa: C901 (one closure per kernel, for the cache key)
+def _kernels(stamp: str) -> tuple:
     """The kernels, closed over the law's ``stamp`` (their cache key); the scalar law and
     the per-flock kernels are module globals, so that a caller's closure holds the stamp
     alone.  numba is imported here: a batch the kernels do not cover never loads it."""
