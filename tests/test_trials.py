@@ -162,7 +162,8 @@ def test_record_keeps_an_export_with_roles(tmp_path: Path) -> None:
 
 def test_processes_give_the_in_process_numbers(tmp_path: Path) -> None:
     """--processes runs real processes (spawn.py --config) and reads the recording back: a
-    lockstep run is the in-process run bit for bit, so every metric is the same."""
+    lockstep run is the in-process reference run bit for bit, so every metric is the same
+    (the batch engine's compiled step agrees to ~1e-15, not in every bit)."""
     base = [
         "--seeds",
         "1",
@@ -175,7 +176,7 @@ def test_processes_give_the_in_process_numbers(tmp_path: Path) -> None:
         "--steps",
         "150",
     ]
-    assert trials.main(base + ["--out", str(tmp_path / "inproc")]) == 0
+    assert trials.main(base + ["--engine", "reference", "--out", str(tmp_path / "inproc")]) == 0
     assert trials.main(base + ["--processes", "--record", "--out", str(tmp_path / "procs")]) == 0
     a = rows(tmp_path / "inproc" / "results.csv")
     b = rows(tmp_path / "procs" / "results.csv")
