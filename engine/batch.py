@@ -9,7 +9,9 @@ are rows sorted by (i, j), so every sum over neighbours runs in the reference's 
 per-pair memory (d_ij, dhat_ji) is kept only for pairs ever seen (:class:`PairMemory`).
 
 The numbers are the reference's to ~1e-12 (numpy's pow, exp and cos may differ from the C
-library's in the last bit); ``tests/test_batch.py`` checks every step.
+library's in the last bit); ``tests/test_batch.py`` checks every step.  Where it covers the
+batch, :func:`run_batch` runs the same step compiled instead (``engine.compiled``, numba:
+the scalar law per pair, many steps a call); these methods are the fallback for the rest.
 """
 
 from __future__ import annotations
@@ -545,7 +547,7 @@ def small_pages(shape: tuple[int, ...]) -> np.ndarray:
     """``np.zeros(shape)`` in ordinary pages: numpy advises transparent huge pages for large
     arrays, and on a machine whose memory is fragmented each first touch of a huge page may
     wait for the kernel to compact memory (the 264 MB of metrics of 1,000 flocks x 3,000
-    steps: 5-6 s of first touches, against 0.1-0.3 s in 4 KiB pages, measured here)."""
+    steps: 5-7 s of first touches, against 0.1-0.3 s in 4 KiB pages, measured here)."""
     size = int(np.prod(shape)) * 8
     if size < 1 << 22:
         return np.zeros(shape)
@@ -625,14 +627,14 @@ def run_batch(
     row = 0
     hook_every = max(1, int(on_step_every))
 
-    def seen(k: int) -> bool:  # a step Python sees: the last, recorded or hooked
+    def visible(k: int) -> bool:  # a step Python sees: the last, recorded or hooked
         return (
             k == steps
             or (record and recorded(k, steps, every))
             or (on_step is not None and recorded(k, steps, hook_every))
         )
 
-    ahead = [k for k in range(steps + 1) if seen(k)] if step is not batch else []
+    ahead = [k for k in range(steps + 1) if visible(k)] if step is not batch else []
     chunk, at, k = 8, 0, 0  # whole compiled steps a call, doubled while calls are short
     while True:
         if ahead and k < ahead[at]:  # the compiled step, up to the next step seen
