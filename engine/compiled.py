@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import marshal
 import math
 
 import numpy as np
@@ -84,10 +85,13 @@ def choose(batch: object, kernel: str, pairs: type) -> CompiledStep | None:
 def _law_stamp() -> str:
     """A hash of the law functions' source: numba's cache does not see a change in a called
     function, so the kernels close over this and their cache key changes with the law."""
-    src = "".join(
-        inspect.getsource(f) for f in (law.cohesion1, law.bump1, norms.sigma1, norms.rho1)
-    )
-    return hashlib.sha256(src.encode()).hexdigest()
+    h = hashlib.sha256()
+    for f in (law.cohesion1, law.bump1, norms.sigma1, norms.rho1):
+        try:
+            h.update(inspect.getsource(f).encode())
+        except (OSError, TypeError):  # no source (bytecode only): the code object itself
+            h.update(marshal.dumps(f.__code__))
+    return h.hexdigest()
 
 
 def _kernels(stamp: str) -> tuple:
@@ -97,13 +101,19 @@ def _kernels(stamp: str) -> tuple:
     global cohesion1, bump1, sigma1, rho1, sense_flock, metrics_flock, advance_flock
     import numba
 
-    # the scalar law, compiled: the very functions the agent runs
-    cohesion1 = numba.njit(cache=True)(law.cohesion1)
-    bump1 = numba.njit(cache=True)(law.bump1)
-    sigma1 = numba.njit(cache=True)(norms.sigma1)
-    rho1 = numba.njit(cache=True)(norms.rho1)
+    def jit(fn):  # numba.njit(cache=True), or without the cache where it cannot be written
+        try:
+            return numba.njit(cache=True)(fn)
+        except RuntimeError:  # nowhere to write numba's cache: compiled in every process
+            return numba.njit(fn)
 
-    @numba.njit(cache=True)
+    # the scalar law, compiled: the very functions the agent runs
+    cohesion1 = jit(law.cohesion1)
+    bump1 = jit(law.bump1)
+    sigma1 = jit(norms.sigma1)
+    rho1 = jit(norms.rho1)
+
+    @jit
     def sense_flock(f, k, n, pin_period, x, par, pi, pj, pdist, prel, pedge, pfound, pcount,
                     dall, deg, labels, best, pins, seen):  # fmt: skip
         """Batch.sense for flock f: the pairs with D_ij < r_i sorted by (i, j)
@@ -173,7 +183,7 @@ def _kernels(stamp: str) -> tuple:
                 if best[i] >= 0:
                     pins[best[i]] = True
 
-    @numba.njit(cache=True)
+    @jit
     def metrics_flock(f, n, x, v, par, x_r0, pi, pj, pdist, pedge, pfound, pcount, dall,
                       labels, pins, seen, dmem, dhmem, out):  # fmt: skip
         """Batch.metrics for flock f (world.metrics.step_metrics) into ``out`` (M,), on the
@@ -230,7 +240,7 @@ def _kernels(stamp: str) -> tuple:
         out[VMAX] = vmax if n else 0.0
         out[CDIST] = math.sqrt(cd)
 
-    @numba.njit(cache=True)
+    @jit
     def advance_flock(f, n, ts, x, v, u, par, x_r, v_r, pi, pj, pdist, prel, pfound, pcount,
                       pins, seen, dmem, dhmem, sep):  # fmt: skip
         """Batch.advance for flock f: first sight (d0_i, or s(t) for an adversary, whose d_ij
@@ -308,7 +318,7 @@ def _kernels(stamp: str) -> tuple:
                 for c in range(dim):
                     v[i, c] = v[i, c] * (par[i, VB] / nv)
 
-    @numba.njit(cache=True)
+    @jit
     def run_steps(k0, k1, n, pin_period, ts, x, v, u, par, x_r, v_r, x_r0, pi, pj, pdist,
                   prel, pedge, pfound, pcount, dall, deg, labels, best, pins, seen, dmem,
                   dhmem, seps, mets):  # fmt: skip
@@ -324,7 +334,7 @@ def _kernels(stamp: str) -> tuple:
                 advance_flock(f, n, ts, x, v, u, par, x_r, v_r, pi, pj, pdist, prel, pfound,
                               pcount, pins, seen, dmem, dhmem, seps[k - k0])  # fmt: skip
 
-    @numba.njit(cache=True)
+    @jit
     def sense_all(k, n, pin_period, x, v, par, x_r0, pi, pj, pdist, prel, pedge, pfound,
                   pcount, dall, deg, labels, best, pins, seen, dmem, dhmem, out):  # fmt: skip
         """Sensing and metrics (``out`` (B, M)) of step k for every flock, no advance."""
@@ -334,7 +344,7 @@ def _kernels(stamp: str) -> tuple:
             metrics_flock(f, n, x, v, par, x_r0, pi, pj, pdist, pedge, pfound, pcount, dall,
                           labels, pins, seen, dmem, dhmem, out[f])  # fmt: skip
 
-    @numba.njit(cache=True)
+    @jit
     def advance_all(n, ts, x, v, u, par, x_r, v_r, pi, pj, pdist, prel, pfound, pcount, pins,
                     seen, dmem, dhmem, sep):  # fmt: skip
         """advance_flock for every flock, from the pairs of the last sense_all."""
