@@ -574,6 +574,7 @@ def run_batch(
     record_every: int = 1,
     kernel: str = "auto",
     on_step_every: int = 1,
+    threads: int | None = None,
 ) -> list[RunResult]:
     """Run B flocks (one ``RunConfig`` each) ``steps`` steps together; one RunResult each.
 
@@ -587,7 +588,9 @@ def run_batch(
     ``kernel``: "compiled" (``engine.compiled``: the step in numba, many steps a call),
     "numpy" (:class:`Batch`'s own methods) or "auto", compiled where it covers the batch
     (``engine.compiled.ineligible``); ``on_step_every`` K calls ``on_step`` only at the
-    steps ``world.pairs.recorded(k, steps, K)`` (the compiled step runs whole in between).
+    steps ``world.pairs.recorded(k, steps, K)`` (the compiled step runs whole in between);
+    ``threads``: the compiled step's threads over the flocks (``engine.compiled.threads_for``:
+    by default every CPU from 64 flocks on; the same numbers with any).
     """
     check_batch(configs)
     c0 = configs[0]
@@ -611,7 +614,7 @@ def run_batch(
             if kernel == "compiled":
                 raise ConfigError(f"the compiled kernel needs numba ({e})") from e
         else:
-            step = choose(batch, kernel, Pairs) or batch
+            step = choose(batch, kernel, Pairs, threads) or batch
     ks = [k for k in range(steps + 1) if recorded(k, steps, every)] if record else []
     shape, big = len(ks), sparse(n)
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))

@@ -30,6 +30,8 @@ import hashlib
 import inspect
 import marshal
 import math
+import os
+import threading
 
 import numpy as np
 
@@ -38,6 +40,7 @@ from protocol.config import ConfigError
 from world.metrics import METRIC_NAMES
 
 KERNELS = ("auto", "numpy", "compiled")  # run_batch(kernel=...)
+THREAD_MIN_FLOCKS = 64  # from this many flocks, whole steps split the flocks over threads
 
 # columns of the per-agent parameter table (CompiledStep.par)
 R, D0, DMIN, DMAX, KC, KA, EPS, H, SIGR, KNX, KNV, A, G, P, UB, VB, NEG, BUMP, HON, ADV = range(20)
@@ -66,20 +69,34 @@ def ineligible(batch: object) -> str | None:
     return None
 
 
-def choose(batch: object, kernel: str, pairs: type) -> CompiledStep | None:
+def choose(
+    batch: object, kernel: str, pairs: type, threads: int | None = None
+) -> CompiledStep | None:
     """The compiled step for ``batch`` when ``kernel`` is "compiled", or "auto" and the batch
     is covered; None for the numpy step.  ``pairs``: ``engine.batch.Pairs``, what
-    :meth:`CompiledStep.sense` returns (passed in: engine.batch imports this module)."""
+    :meth:`CompiledStep.sense` returns (passed in: engine.batch imports this module);
+    ``threads``: see :func:`threads_for`."""
     if kernel not in KERNELS:
         raise ConfigError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     if kernel == "numpy":
         return None
     why = ineligible(batch)
     if why is None:
-        return CompiledStep(batch, pairs)
+        return CompiledStep(batch, pairs, threads_for(batch.B, threads))
     if kernel == "compiled":
         raise ConfigError(f"the compiled kernel does not cover {why}: use kernel auto or numpy")
     return None
+
+
+def threads_for(flocks: int, threads: int | None) -> int:
+    """Threads for whole steps: ``threads`` if given, else every CPU this process may use
+    once the batch has THREAD_MIN_FLOCKS flocks (one thread below).  Flocks never meet, so
+    the numbers are the same bits with any number of threads."""
+    if threads is not None:
+        return max(1, int(threads))
+    if flocks < THREAD_MIN_FLOCKS:
+        return 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _law_stamp() -> str:
@@ -101,11 +118,11 @@ def _kernels(stamp: str) -> tuple:
     global cohesion1, bump1, sigma1, rho1, sense_flock, metrics_flock, advance_flock
     import numba
 
-    def jit(fn):  # numba.njit(cache=True), or without the cache where it cannot be written
+    def jit(fn):  # numba.njit(cache=True, nogil=True), uncached where it cannot be written
         try:
-            return numba.njit(cache=True)(fn)
+            return numba.njit(cache=True, nogil=True)(fn)
         except RuntimeError:  # nowhere to write numba's cache: compiled in every process
-            return numba.njit(fn)
+            return numba.njit(nogil=True)(fn)
 
     # the scalar law, compiled: the very functions the agent runs
     cohesion1 = jit(law.cohesion1)
@@ -319,13 +336,14 @@ def _kernels(stamp: str) -> tuple:
                     v[i, c] = v[i, c] * (par[i, VB] / nv)
 
     @jit
-    def run_steps(k0, k1, n, pin_period, ts, x, v, u, par, x_r, v_r, x_r0, pi, pj, pdist,
-                  prel, pedge, pfound, pcount, dall, deg, labels, best, pins, seen, dmem,
-                  dhmem, seps, mets):  # fmt: skip
-        """Steps k0 .. k1 - 1 whole (sense, metrics into mets[:, k], advance), each flock
-        through all of them in turn (flocks never meet); ``seps`` (k1 - k0, A)."""
+    def run_steps(k0, k1, f0, f1, n, pin_period, ts, x, v, u, par, x_r, v_r, x_r0, pi, pj,
+                  pdist, prel, pedge, pfound, pcount, dall, deg, labels, best, pins, seen,
+                  dmem, dhmem, seps, mets):  # fmt: skip
+        """Steps k0 .. k1 - 1 whole (sense, metrics into mets[:, k], advance) of flocks
+        f0 .. f1 - 1, each through all of them in turn (flocks never meet: they touch
+        disjoint rows, pairs and memory, so parts may run at once); ``seps`` (k1 - k0, A)."""
         stamp  # noqa: B018 (the law's hash: part of the cache key)
-        for f in range(x.shape[0] // n):
+        for f in range(f0, f1):
             for k in range(k0, k1):
                 sense_flock(f, k, n, pin_period, x, par, pi, pj, pdist, prel, pedge, pfound,
                             pcount, dall, deg, labels, best, pins, seen)  # fmt: skip
@@ -373,9 +391,10 @@ class CompiledStep:
     :meth:`sense`, :meth:`metrics` and :meth:`advance` one step, as the Batch's own methods
     (the same arrays; ``Pairs`` of :meth:`sense` are copies)."""
 
-    def __init__(self, batch: object, pairs: type) -> None:
+    def __init__(self, batch: object, pairs: type, threads: int = 1) -> None:
         b, c = batch, batch.cols
         self.batch, self.pairs = b, pairs
+        self.threads = max(1, min(int(threads), b.B))
         self.run_steps, self.sense_all, self.advance_all = kernels()
         w, N, n = b.world, b.N, b.n
         u_lim = b.env.u_lim if b.env.u_lim is not None else np.full(N, math.inf)
@@ -417,16 +436,40 @@ class CompiledStep:
         return out
 
     def run(self, k0: int, k1: int, mets: np.ndarray) -> None:
-        """Steps k0 .. k1 - 1 whole, their metrics into ``mets`` (B, steps + 1, M)."""
+        """Steps k0 .. k1 - 1 whole, their metrics into ``mets`` (B, steps + 1, M); the
+        flocks split over ``threads`` threads (the kernel holds no GIL)."""
+        b = self.batch
+        seps = self.separations(k0, k1)
+        cuts = np.linspace(0, b.B, self.threads + 1).astype(int).tolist()
+        bounds = zip(cuts[:-1], cuts[1:], strict=True)
+        parts = [(k0, k1, f0, f1, mets, seps) for f0, f1 in bounds if f1 > f0]
+        errors: list[BaseException] = []
+
+        def part(args: tuple) -> None:
+            try:
+                self._part(*args)
+            except BaseException as e:  # re-raised in the caller's thread
+                errors.append(e)
+
+        others = [threading.Thread(target=part, args=(p,)) for p in parts[1:]]
+        for t in others:
+            t.start()
+        part(parts[0])
+        for t in others:
+            t.join()
+        if errors:
+            raise errors[0]
+        b.k = k1
+
+    def _part(self, k0: int, k1: int, f0: int, f1: int, mets: np.ndarray, seps: np.ndarray) -> None:
+        """run_steps for flocks f0 .. f1 - 1."""
         b = self.batch
         self.run_steps(
-            k0, k1, b.n, b.world.pin_period, b.world.ts, b.x, b.v, self.u, self.par, self.x_r,
-            self.v_r, self.x_r0, self.pi, self.pj, self.pdist, self.prel, self.pedge,
+            k0, k1, f0, f1, b.n, b.world.pin_period, b.world.ts, b.x, b.v, self.u, self.par,
+            self.x_r, self.v_r, self.x_r0, self.pi, self.pj, self.pdist, self.prel, self.pedge,
             self.pfound, self.pcount, self.dall, b.deg, b.labels, self.best, b.pins,
-            b.memory.seen, b.memory.state["d"], b.memory.state["dhat"],
-            self.separations(k0, k1), mets,
+            b.memory.seen, b.memory.state["d"], b.memory.state["dhat"], seps, mets,
         )  # fmt: skip
-        b.k = k1
 
     def sense(self) -> object:
         """Model steps 1-3 and the metrics at step k (kept for :meth:`metrics`); the sensed

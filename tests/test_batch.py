@@ -159,6 +159,17 @@ def test_recorded_every_kth_step_and_hooks_with_the_compiled_kernel() -> None:
         np.testing.assert_allclose(s.dhat, t.dhat, rtol=0, atol=TOL)
 
 
+def test_the_compiled_step_over_threads_is_the_same_bits() -> None:
+    """Flocks never meet: the compiled step split over threads gives every bit of one."""
+    cfgs = [roles.assign(config("heterogeneous", s, 200), 1, "erratic") for s in range(5)]
+    kw: dict[str, Any] = {"kernel": "compiled", "record_every": 50}  # whole steps between
+    one = batch.run_batch(cfgs, threads=1, **kw)
+    three = batch.run_batch(cfgs, threads=3, **kw)
+    for a, b in zip(one, three, strict=True):
+        for name in ("x", "v", "pins", "d", "dhat", "metrics"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+
+
 def test_the_compiled_kernel_is_the_default_where_it_applies(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
