@@ -19,9 +19,12 @@ extension, obstacles and moving targets, the k-d tree index, the sparse memory.
 
 The memory (``PairMemory``: seen, d, dhat), x, v, pins, labels and degrees are the
 ``Batch``'s own arrays, changed in place, so ``Batch.flock_state`` and the recording read them
-as after a numpy step.  Numba's ``x ** 6`` may multiply where Python calls ``pow``, so the
-numbers are the reference's to ~1e-15 a step, not in every bit (``tests/test_batch.py``
-checks both kernels against the reference runner).
+as after a numpy step.  Whole steps of many flocks are split over threads (the kernels hold
+no GIL; flocks never meet, so each thread writes its own rows, pairs and memory).
+
+Numba's ``x ** 6`` may multiply where Python calls ``pow``, so the numbers are the
+reference's to ~1e-15 a step, not in every bit (``tests/test_batch.py`` checks both kernels
+against the reference runner).
 """
 
 from __future__ import annotations
