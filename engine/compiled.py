@@ -161,17 +161,17 @@ def _kernels(stamp: str) -> tuple:
             for b in range(n):
                 if b == a:
                     continue
-                j = lo + b
-                dist = dall[i, b]
                 pi[q] = i
-                pj[q] = j
-                pdist[q] = dist
-                for c in range(dim):
-                    prel[q, c] = x[i, c] - x[j, c]
-                pedge[q] = dist < par[j, R]
-                pfound[q] = seen[i * n + b]
-                q += dist < par[i, R]
+                pj[q] = lo + b
+                q += dall[i, b] < par[i, R]
         pcount[f] = q - base
+        for e in range(base, q):  # then the rest of each sensed pair
+            i, j = pi[e], pj[e]
+            dist = pdist[e] = dall[i, j - lo]
+            for c in range(dim):
+                prel[e, c] = x[i, c] - x[j, c]
+            pedge[e] = dist < par[j, R]
+            pfound[e] = seen[i * n + j - lo]
         for e in range(base, q):  # union-find, the smaller root the parent: labels = min row
             if pedge[e]:
                 deg[pi[e]] += 1
