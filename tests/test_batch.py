@@ -272,6 +272,15 @@ def test_spawn_refuses_a_recording_that_would_not_fit(
     assert "GiB" in err and "--no-record" in err
 
 
+def test_spawn_refuses_a_kernel_without_the_batch_engine(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    spawn = _spawn()
+    for args in (["--kernel", "compiled"], ["--in-process", "--kernel", "numpy"]):
+        assert spawn.main([*args, "--steps", "2", "--no-record"]) == 2
+        assert "--kernel goes with --in-process --engine batch" in capsys.readouterr().err
+
+
 def _spawn() -> Any:
     import importlib.util
 

@@ -89,9 +89,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--kernel",
         choices=("auto", "numpy", "compiled"),
-        default="auto",
-        help="--engine batch: its step compiled (engine/compiled.py; auto: where it applies) "
-        "or in numpy",
+        help="--engine batch: its step compiled (engine/compiled.py) or in numpy (default "
+        "auto: compiled where it applies)",
     )
     p.add_argument(
         "--no-agents",
@@ -112,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
     except (ConfigError, ValueError) as e:
         print(f"spawn: {e}", file=sys.stderr)
+        return 2
+    if args.kernel is not None and not (args.in_process and args.engine == "batch"):
+        print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
     if args.in_process:
         return run_in_process(args, config, run_id)
@@ -264,7 +266,7 @@ def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -
         "progress": None if args.quiet else progress,
         "memory_limit": avail,
         "record_every": every,
-        "kernel": args.kernel,
+        "kernel": args.kernel or "auto",
     }
 
 
