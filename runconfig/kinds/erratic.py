@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -32,5 +33,12 @@ class Erratic(Kind):
 
     def at(self, t: float, seed: int, agent_id: int) -> float:
         m = math.floor(t / self.period + 1e-9)
-        rng = np.random.default_rng([seed, STREAM, agent_id, max(m, 0)])
-        return float(rng.uniform(self.low, self.high))
+        return _draw(seed, agent_id, max(m, 0), self.low, self.high)
+
+
+@functools.lru_cache(maxsize=65_536)
+def _draw(seed: int, agent_id: int, m: int, low: float, high: float) -> float:
+    """Interval m's separation (cached: a new generator costs about 14 us, and every step of
+    an interval asks for the same draw; the batch engine asks for every adversary each step)."""
+    rng = np.random.default_rng([seed, STREAM, agent_id, m])
+    return float(rng.uniform(low, high))
