@@ -118,7 +118,7 @@ def _kernels(stamp: str) -> tuple:
     """The kernels, closed over the law's ``stamp`` (their cache key); the scalar law and
     the per-flock kernels are module globals, so that a caller's closure holds the stamp
     alone.  numba is imported here: a batch the kernels do not cover never loads it."""
-    global cohesion1, bump1, sigma1, rho1, sense_flock, metrics_flock, advance_flock
+    global cohesion1, bump1, sigma1, rho1, limit_row, sense_flock, metrics_flock, advance_flock
     import numba
 
     def jit(fn):  # numba.njit(cache=True, nogil=True), uncached where it cannot be written
@@ -132,6 +132,18 @@ def _kernels(stamp: str) -> tuple:
     bump1 = jit(law.bump1)
     sigma1 = jit(norms.sigma1)
     rho1 = jit(norms.rho1)
+
+    @jit
+    def limit_row(a, i, bound):
+        """physics.limit on row i of ``a`` in place: a_i (bound / ||a_i||) where ||a_i|| >
+        bound (model step 8, as physics.integrate_rows' _limit_rows)."""
+        s = a[i, 0] * a[i, 0]
+        for c in range(1, a.shape[1]):
+            s = s + a[i, c] * a[i, c]
+        nrm = math.sqrt(s)
+        if nrm > bound:
+            for c in range(a.shape[1]):
+                a[i, c] = a[i, c] * (bound / nrm)
 
     @jit
     def sense_flock(f, k, n, pin_period, x, par, pi, pj, pdist, prel, pedge, pfound, pcount,
@@ -320,23 +332,11 @@ def _kernels(stamp: str) -> tuple:
                 dmem[key] = d - par[i, G] * vb * (d - dh)
             dhmem[key] = dh
         for i in range(lo, lo + n):  # model step 8
-            s = u[i, 0] * u[i, 0]
-            for c in range(1, dim):
-                s = s + u[i, c] * u[i, c]
-            nu = math.sqrt(s)
-            if nu > par[i, UB]:
-                for c in range(dim):
-                    u[i, c] = u[i, c] * (par[i, UB] / nu)
+            limit_row(u, i, par[i, UB])
             for c in range(dim):
                 x[i, c] = x[i, c] + ts * v[i, c]
                 v[i, c] = v[i, c] + ts * u[i, c]
-            s = v[i, 0] * v[i, 0]
-            for c in range(1, dim):
-                s = s + v[i, c] * v[i, c]
-            nv = math.sqrt(s)
-            if nv > par[i, VB]:
-                for c in range(dim):
-                    v[i, c] = v[i, c] * (par[i, VB] / nv)
+            limit_row(v, i, par[i, VB])
 
     @jit
     def run_steps(k0, k1, f0, f1, n, pin_period, ts, x, v, u, par, x_r, v_r, x_r0, pi, pj,
