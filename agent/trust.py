@@ -37,6 +37,7 @@ import numpy as np
 
 from agent.law import Agent, _rows, bump1, cohesion1, rho1, sigma1
 from protocol.config import AgentParams
+from protocol.geometry import norm
 from protocol.observation import Observation
 
 SWEEPS = 3  # coordinate-descent sweeps of the residual's box-constrained least squares
@@ -110,16 +111,20 @@ def residual1(
     return math.sqrt(s)
 
 
+def dist1(a: list[float], b: list[float]) -> float:
+    """||a - b||: sqrt of the squares summed in component order (``protocol.geometry.norm``'s
+    bits, with Python floats)."""
+    q = 0.0
+    for c in range(len(a)):
+        r = a[c] - b[c]
+        q += r * r
+    return math.sqrt(q)
+
+
 def nearest1(x: list[float], bx: list[list[float]]) -> float:
     """Distance from x to the nearest of the beta-agents ``bx`` (inf without any): i's nearest
     sensed obstacle."""
-    best = math.inf
-    for b in bx:
-        q = 0.0
-        for c in range(len(x)):
-            q += (b[c] - x[c]) * (b[c] - x[c])
-        best = min(best, math.sqrt(q))
-    return best
+    return min((dist1(b, x) for b in bx), default=math.inf)
 
 
 def obstacle_near1(xi: list[float], xj: list[float], b_near: float, d_obs: float) -> bool:
@@ -127,12 +132,7 @@ def obstacle_near1(xi: list[float], xj: list[float], b_near: float, d_obs: float
     nearest sensed obstacle was closer than D_ij + d' (i's d' standing in for j's): every
     obstacle within d' of j is within D_ij + d' of i.  j's beta term is not in the residual's
     honest set, so no residual evidence is taken about j then."""
-    if b_near == math.inf:
-        return False
-    q = 0.0
-    for c in range(len(xi)):
-        q += (xi[c] - xj[c]) * (xi[c] - xj[c])
-    return b_near < math.sqrt(q) + d_obs
+    return b_near != math.inf and b_near < dist1(xi, xj) + d_obs
 
 
 def bounds_of(p: AgentParams) -> tuple[float, float]:
@@ -166,11 +166,7 @@ def obstacle_near(
     xi: np.ndarray, xj: np.ndarray, b_near: np.ndarray, d_obs: np.ndarray | float
 ) -> np.ndarray:
     """:func:`obstacle_near1` on arrays: xi, xj (P, dim) at k - 1, b_near (P,) (inf: none)."""
-    rel = xi - xj
-    q = rel[:, 0] * rel[:, 0]
-    for c in range(1, rel.shape[1]):
-        q = q + rel[:, c] * rel[:, c]
-    return b_near < np.sqrt(q) + d_obs
+    return b_near < norm(xi - xj) + d_obs
 
 
 def gate(w: np.ndarray) -> np.ndarray:

@@ -327,19 +327,22 @@ class Batch:
         if s is not None:  # an adversary keeps d_ij := s(t) for every neighbour
             adv = ~c.honest[i]
             d_all[slot[adv]] = s[i[adv]]
+        # the beta-agents sensed at step k, for the command and the trust extension's T4
+        sensed = self.env.sensed(self.x, self.v) if self.env.env.obstacles else None
         if self.trust is not None:  # eq. T1 of the trust extension, before the command
             self.trust.update(self.k, self.v, i, pr.j, found, slot, mem.state)
-            near = self.env.nearest(self.x, self.v) if self.env.env.obstacles else None
+            near = None if sensed is None else self.env.nearest(self.x, sensed)
             self.trust.remember(self.k, self.x, self.v, i, pr.j, near)
-        u = self.command(pr, slot)
+        u = self.command(pr, slot, sensed)
         self.negotiate(pr, slot)
         self.x, self.v = physics.integrate_rows(
             self.x, self.v, u, self.world, self.env.u_lim, self.env.v_lim
         )
         self.k += 1
 
-    def command(self, pr: Pairs, slot: np.ndarray) -> np.ndarray:
-        """Model step 6: u (N, dim), summed over the neighbours in id order, then navigation."""
+    def command(self, pr: Pairs, slot: np.ndarray, sensed: list | None = None) -> np.ndarray:
+        """Model step 6: u (N, dim), summed over the neighbours in id order, then the
+        obstacles' terms (``sensed``: their beta-agents, when already found) and navigation."""
         c, x, v = self.cols, self.x, self.v
         i, j, dist, rel, slot = _nonzero(pr.dist, pr.i, pr.j, pr.dist, pr.rel, slot)
         d = self.memory.state["d"][slot]
@@ -357,7 +360,7 @@ class Batch:
         for col in range(self.dim):  # bincount adds in input order: the neighbours' order
             u[:, col] = np.bincount(i, weights=terms[:, col], minlength=self.N)
         if self.env.env.obstacles:
-            u = self.env.add_beta_terms(u, x, v)
+            u = self.env.add_beta_terms(u, x, v, sensed)
         p = np.flatnonzero(self.pins)  # rows, then take: cheaper than seven boolean masks
         if p.size:
             ref = self.env.reference(self.k)

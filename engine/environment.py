@@ -47,13 +47,16 @@ class BatchEnvironment:
         self.u_lim = None if np.isinf(u_lim).all() else u_lim
         self.v_lim = None if np.isinf(v_lim).all() else v_lim
 
-    def add_beta_terms(self, u: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """u (N, dim) plus every sensed beta-agent's term: the beta-agents of every obstacle,
-        then one pass of the term over all of them, summed per agent in obstacle order
+    def add_beta_terms(
+        self, u: np.ndarray, x: np.ndarray, v: np.ndarray, sensed: list | None = None
+    ) -> np.ndarray:
+        """u (N, dim) plus every sensed beta-agent's term: the beta-agents of every obstacle
+        (``sensed``: :meth:`sensed` of this x, v, when the caller has it already), then one
+        pass of the term over all of them, summed per agent in obstacle order
         (``np.bincount`` adds in input order; the reference adds them one by one, so the
         two agree to the last bits, not in every bit)."""
         rows, rel, dv = [], [], []
-        for seen, qh, ph in self._sensed(x, v):
+        for seen, qh, ph in self.sensed(x, v) if sensed is None else sensed:
             rows.append(seen)
             rel.append(qh[seen] - x[seen])
             dv.append(ph[seen] - v[seen])
@@ -70,7 +73,7 @@ class BatchEnvironment:
             u[:, c] = u[:, c] + np.bincount(i, weights=t[:, c], minlength=u.shape[0])
         return u
 
-    def _sensed(self, x: np.ndarray, v: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    def sensed(self, x: np.ndarray, v: np.ndarray) -> list[tuple[np.ndarray, ...]]:
         """Per obstacle in the run's order with some agent sensing it: (rows that sense its
         beta-agent within their r_i, its beta-agents' positions, their velocities) (N, dim)."""
         out = []
@@ -81,16 +84,13 @@ class BatchEnvironment:
                 out.append((seen, qh, ph))
         return out
 
-    def nearest(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """(N,) each agent's distance to its nearest sensed beta-agent, inf where none (the
-        trust extension's ``agent.trust.nearest1`` for every row)."""
+    def nearest(self, x: np.ndarray, sensed: list) -> np.ndarray:
+        """(N,) each agent's distance to its nearest sensed beta-agent (``sensed``:
+        :meth:`sensed` of this x), inf where none (the trust extension's
+        ``agent.trust.nearest1`` for every row)."""
         near = np.full(x.shape[0], np.inf)
-        for seen, qh, _ in self._sensed(x, v):
-            rel = qh[seen] - x[seen]
-            q = rel[:, 0] * rel[:, 0]
-            for c in range(1, rel.shape[1]):
-                q = q + rel[:, c] * rel[:, c]
-            near[seen] = np.minimum(near[seen], np.sqrt(q))
+        for seen, qh, _ in sensed:
+            near[seen] = np.minimum(near[seen], norm(qh[seen] - x[seen]))
         return near
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
