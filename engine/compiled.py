@@ -39,10 +39,10 @@ import threading
 import numpy as np
 
 from agent import law, norms
+from engine import KERNELS
 from protocol.config import ConfigError
 from world.metrics import METRIC_NAMES
 
-KERNELS = ("auto", "numpy", "compiled")  # run_batch(kernel=...)
 THREAD_MIN_FLOCKS = 64  # from this many flocks, whole steps split the flocks over threads
 
 # columns of the per-agent parameter table (CompiledStep.par)
@@ -118,7 +118,8 @@ def _kernels(stamp: str) -> tuple:
     """The kernels, closed over the law's ``stamp`` (their cache key); the scalar law and
     the per-flock kernels are module globals, so that a caller's closure holds the stamp
     alone.  numba is imported here: a batch the kernels do not cover never loads it."""
-    global cohesion1, bump1, sigma1, rho1, limit_row, sense_flock, metrics_flock, advance_flock
+    global cohesion1, bump1, sigma1, rho1, row_norm, limit_row
+    global sense_flock, metrics_flock, advance_flock
     import numba
 
     def jit(fn):  # numba.njit(cache=True, nogil=True), uncached where it cannot be written
@@ -134,13 +135,18 @@ def _kernels(stamp: str) -> tuple:
     rho1 = jit(norms.rho1)
 
     @jit
-    def limit_row(a, i, bound):
-        """physics.limit on row i of ``a`` in place: a_i (bound / ||a_i||) where ||a_i|| >
-        bound (model step 8, as physics.integrate_rows' _limit_rows)."""
+    def row_norm(a, i):
+        """||a_i|| as protocol.geometry.norm: sqrt of the squares summed in component order."""
         s = a[i, 0] * a[i, 0]
         for c in range(1, a.shape[1]):
             s = s + a[i, c] * a[i, c]
-        nrm = math.sqrt(s)
+        return math.sqrt(s)
+
+    @jit
+    def limit_row(a, i, bound):
+        """physics.limit on row i of ``a`` in place: a_i (bound / ||a_i||) where ||a_i|| >
+        bound (model step 8, as physics.integrate_rows' _limit_rows)."""
+        nrm = row_norm(a, i)
         if nrm > bound:
             for c in range(a.shape[1]):
                 a[i, c] = a[i, c] * (bound / nrm)
@@ -245,10 +251,7 @@ def _kernels(stamp: str) -> tuple:
         for i in range(lo, lo + n):
             comps += labels[i] == i
             npins += pins[i]
-            s = v[i, 0] * v[i, 0]
-            for c in range(1, dim):
-                s = s + v[i, c] * v[i, c]
-            vmax = max(vmax, math.sqrt(s))
+            vmax = max(vmax, row_norm(v, i))
         psum = 0.0
         for a in range(n):
             for b in range(a + 1, n):
@@ -412,7 +415,7 @@ class CompiledStep:
         ):  # fmt: skip
             par[:, col] = val
         par[:, ADV] = -1.0
-        self.adversaries = b._adversary_rows()
+        self.adversaries = b._adversaries
         for a, (row, *_) in enumerate(self.adversaries):
             par[row, ADV] = a
         self.par = par

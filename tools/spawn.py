@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
 from agent import process as agent_process  # noqa: E402  (imported once, then forked)
+from engine import ENGINES, KERNELS  # noqa: E402
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
@@ -81,14 +82,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--trace", metavar="NPZ", help="the world writes t, x, v, pins of every step")
     p.add_argument(
         "--engine",
-        choices=("reference", "batch"),
+        choices=ENGINES,
         default="reference",
         help="--in-process: the per-agent reference runner (default) or the batched array "
         "engine (engine/batch.py: the same numbers to 1e-9, much faster for large n)",
     )
     p.add_argument(
         "--kernel",
-        choices=("auto", "numpy", "compiled"),
+        choices=KERNELS,
         help="--engine batch: its step compiled (engine/compiled.py) or in numpy (default "
         "auto: compiled where it applies)",
     )
