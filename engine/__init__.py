@@ -8,7 +8,6 @@ from collections.abc import Callable
 from typing import Any
 
 ENGINES = ("reference", "batch")  # --engine of tools/spawn.py and tools/trials.py
-KERNELS = ("auto", "numpy", "compiled")  # the batch engine's step: run_batch(kernel=...)
 
 
 def run_function(name: str) -> Callable[..., Any]:

@@ -39,10 +39,10 @@ import threading
 import numpy as np
 
 from agent import law, norms
-from engine import KERNELS
 from protocol.config import ConfigError
 from world.metrics import METRIC_NAMES
 
+KERNELS = ("auto", "numpy", "compiled")  # run_batch(kernel=...), spawn.py --kernel
 THREAD_MIN_FLOCKS = 64  # from this many flocks, whole steps split the flocks over threads
 
 # columns of the per-agent parameter table (CompiledStep.par)

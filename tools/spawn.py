@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
 from agent import process as agent_process  # noqa: E402  (imported once, then forked)
-from engine import ENGINES, KERNELS  # noqa: E402
+from engine import ENGINES  # noqa: E402
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
@@ -89,7 +89,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--kernel",
-        choices=KERNELS,
+        choices=("auto", "numpy", "compiled"),  # engine.compiled.KERNELS (not imported here)
         help="--engine batch: its step compiled (engine/compiled.py) or in numpy (default "
         "auto: compiled where it applies)",
     )
