@@ -34,9 +34,18 @@ class ProtocolError(ValueError):
     """A received message is malformed; the message says why."""
 
 
+# one msgpack Packer per thread, reused: ``msgpack.packb`` builds a new one for every message
+# (a third of a beacon's encoding time); a Packer resets its buffer after a failed pack too
+_packers = threading.local()
+
+
 def encode(msg: dict[str, Any]) -> bytes:
     """msgpack bytes of ``msg`` (which must already carry ``v`` and ``type``)."""
-    return msgpack.packb(msg, use_bin_type=True)
+    try:
+        pack = _packers.pack
+    except AttributeError:
+        pack = _packers.pack = msgpack.Packer(use_bin_type=True).pack
+    return pack(msg)
 
 
 def unpack(payload: bytes, expected_type: str | Sequence[str]) -> dict[str, Any]:

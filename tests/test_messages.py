@@ -122,3 +122,30 @@ def test_telemetry_numbers_are_finite_floats_one_per_neighbour(d: list, ok: list
     else:
         got = m.decode_telemetry(payload, 1)["d"]
         assert got == ok and all(type(c) is float for c in got)
+
+
+def test_encode_is_msgpack_in_every_thread_and_after_a_failure() -> None:
+    """``encode`` reuses one Packer per thread: the bytes are ``msgpack.packb``'s, a message
+    that cannot be packed leaves nothing behind for the next, and threads do not mix."""
+    import threading
+
+    msgs = [
+        {"v": m.VERSION, "type": "command", "step": k, "id": k % 7, "u": [0.1 * k, -0.2]}
+        for k in range(200)
+    ]
+    want = [msgpack.packb(msg, use_bin_type=True) for msg in msgs]
+    with pytest.raises(TypeError):
+        m.encode({"v": m.VERSION, "type": "command", "u": [1.0, object()]})
+    assert m.encode(msgs[0]) == want[0]
+    bad: list[int] = []
+
+    def work() -> None:
+        for _ in range(50):
+            bad.extend(k for k, msg in enumerate(msgs) if m.encode(msg) != want[k])
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not bad
