@@ -177,12 +177,23 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
         raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
 
 
-# Zenoh's runtimes for a process that handles a few messages per step (an agent, the
-# recorder): one thread each for receiving, sending and the application side, where the
-# default two receiving threads wake each other for every message.  Measured: about 6 % more
-# lockstep steps per second with 100 agent processes on 2 cores, and a third less receiving
-# CPU in the recorder.  A ZENOH_RUNTIME set by the user wins.
-LEAN_RUNTIME = "(rx: (worker_threads: 1), tx: (worker_threads: 1), app: (worker_threads: 1))"
+# Zenoh's runtimes for the project's own processes (agents, the world, the recorder, the
+# floor's echo processes and driver): every runtime handed over to one application thread,
+# where Zenoh's defaults run five runtimes (two receiving threads) that wake each other for
+# every message.  Safe because zenoh-python runs our callbacks on Python threads of their own
+# (``handlers.Callback``'s default ``indirect=True``), so a put that blocks on a full queue
+# never holds the one thread that drains it.  Not for the router: it forwards blocking
+# messages from Zenoh's own threads, and keeps Zenoh's defaults.  Measured on 2 cores
+# (2026-12-15, lockstep steps/s against one thread per runtime in agents and the recorder
+# only, runs alternated): n = 30 +20 % (141, 146, 165 -> 171, 174, 209), n = 7 +0 to 10 %,
+# n = 100 about the same, n = 300 +6 % (one run each); the echo floor at n = 30 about the
+# same.  (The router on one thread too gave more, n = 30 203 against 188, but it is not safe
+# as said.)  Before it: one thread per runtime, +6 % at n = 100 over Zenoh's defaults.
+# A ZENOH_RUNTIME set by the user wins.
+LEAN_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+    "net: (handover: app), acc: (handover: app))"
+)
 
 
 def lean_runtime() -> None:

@@ -8,8 +8,9 @@ are what Zenoh and n + 2 processes cost on this machine before any of the projec
 ``tools/bench.py`` prints them beside the lockstep figures ("where the time goes").
 
 Same transport settings as the run (``protocol.transport.make_config``, a router on loopback,
-agents with ``lean_runtime``, the lockstep's QoS ``protocol.transport.QOS`` for beacons and
-commands: nothing is dropped); echo processes are forked, and every child dies with the driver.
+echo processes and the driver with ``lean_runtime`` as agents and the world, the lockstep's QoS
+``protocol.transport.QOS`` for beacons and commands: nothing is dropped); echo processes are
+forked, and every child dies with the driver.
 
     python tools/floor.py --n 30 --rounds 1000
 """
@@ -88,6 +89,7 @@ def measure(n: int, rounds: int, timeout: float = 60.0) -> float:
                 if got[0] >= n:
                     done.set()
 
+        lean_runtime()  # the driver as the world (after the router's fork: it keeps Zenoh's)
         with zenoh.open(make_config("client", connect=[endpoint])) as s:
             s.declare_subscriber(KEY.format(pid=root, kind="c", i="*"), on_answer)
             pubs = [publisher(s, KEY.format(pid=root, kind="b", i=i), "beacon") for i in range(n)]

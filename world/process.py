@@ -22,6 +22,7 @@ from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
     add_transport_args,
+    lean_runtime,
     process_main,
     publisher,
     qos,
@@ -601,4 +602,5 @@ class WorldProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    lean_runtime()  # one Zenoh thread (protocol.transport.LEAN_RUNTIME)
     return process_main("world", "world", args, WorldProcess)
