@@ -258,6 +258,47 @@ def test_kill_9_of_the_router_and_restart_resumes_the_run_bit_for_bit(
     no_traceback(text, rec.text(), *(a.text() for a in agents))
 
 
+SLOW_FIRST = """
+import sys, time
+from agent import process as ap
+first = [True]
+orig = ap.AgentProcess.on_beacon
+def on_beacon(self, sample):
+    if self.joined and first[0]:
+        first[0] = False
+        time.sleep(1.5)  # a cold first step, made long (the agent under test, not a wait)
+    return orig(self, sample)
+ap.AgentProcess.on_beacon = on_beacon
+sys.exit(ap.main(sys.argv[1:]))
+"""
+
+
+def test_an_agent_slow_on_its_first_beacon_misses_nothing(procs: Procs, router: str) -> None:
+    """Lockstep: the step of an agent's first beacon waits world.process.FIRST_DEADLINE, not
+    --deadline (a freshly started process answers its first beacon slowly), so a run whose
+    agent takes 1.5 s over its first beacon, with a 0.3 s deadline and a drop at the first
+    miss, misses nothing and is the in-process run bit for bit."""
+    n, steps = 2, 40
+    scen = ("--n", str(n), "--steps", str(steps))
+    trace = procs.tmp / "trace.npz"
+    watch = Watch(router, "sf")
+    try:
+        extra = ("--deadline", "0.3", "--max-misses", "1", "--trace", str(trace))
+        w = procs.start("world", world_args("sf", router, *extra, *scen))
+        slow = procs.start("slow agent", ["-c", SLOW_FIRST, *agent_args("sf", router, 0)[2:]])
+        other = procs.start("agent 1", agent_args("sf", router, 1))
+        assert w.wait(60) == 0, w.text()[-3000:]
+        wait_for(lambda: watch.end is not None, 10, "the lifecycle end")
+        stats = watch.end["stats"]
+    finally:
+        watch.close()
+    assert stats["missed"] == 0 and stats["dropped"] == [], w.text()[-3000:]
+    assert np.array_equal(np.load(trace)["x"], reference(n, steps).x)
+    for a in (slow, other):
+        assert a.wait(10) == 0, a.text()[-2000:]
+    no_traceback(w.text(), slow.text(), other.text())
+
+
 # -- backpressure --------------------------------------------------------------------------
 
 

@@ -40,6 +40,11 @@ LINK_SETTLE = 0.2  # s: then a pause for every client's declarations to reach th
 # s: a token's DELETE is acted on this much later, once it is clear whether the agent or the
 # router went (the first DELETEs of a dying router can come before the session knows)
 CONFIRM = 0.1
+ROUTE_WAIT = 2.0  # s: at most this long for new beacon publishers to see their agents
+# s: lockstep, a step where some agent gets its first beacon waits at least this long: a
+# freshly started process answers its first beacon slowly (page faults, first calls), and at
+# n = 1,000 on 2 cores 400-730 agents missed step 0 by the 1 s deadline (0 with 3 s)
+FIRST_DEADLINE = 10.0
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -115,6 +120,7 @@ class WorldProcess:
         self.all_in = threading.Event()
         self.stop.also(self.all_in)  # a stop ends the wait for a step's commands at once
         self.latest: dict[int, tuple[int, list[float], float]] = {}  # realtime
+        self.fresh: set[int] = set()  # admitted at the step in flight: their first beacon
         self.stats: dict[str, Any] = {
             "missed": 0,
             "joined": [],
@@ -369,6 +375,26 @@ class WorldProcess:
             w.add(i, x, v, r, par.u_max_i, par.v_max_i)
             self.beacon_pub[i] = publisher(self.session, self.keys.beacon(i), self.beacon_kind)
             self.stats["joined"].append([i, k])
+        if new and not self.args.realtime:
+            self.await_routes([self.beacon_pub[i] for i in new])
+        self.fresh = set(new)
+
+    def await_routes(self, pubs: list[zenoh.Publisher]) -> None:
+        """Lockstep: wait, up to ROUTE_WAIT s, until every new beacon publisher sees its
+        agent's subscriber.  A session sends nothing on a key it knows no subscriber of, and a
+        publisher declared an instant ago knows none until the router has told it (at
+        n = 1,000 all 1,000 saw none at first, and all did 0.03-0.13 s later)."""
+        deadline = time.monotonic() + ROUTE_WAIT
+        todo = pubs
+        while not self.stop.is_set():
+            todo = [p for p in todo if not p.matching_status.matching]
+            if not todo or time.monotonic() > deadline:
+                break
+            self.stop.wait(0.01)
+        if todo:
+            self.log.warning(
+                "%d new beacon key(s) still had no subscriber after %.0f s", len(todo), ROUTE_WAIT
+            )
 
     def loop(self) -> str:
         args, cfg, w = self.args, self.config, self.world
@@ -465,7 +491,10 @@ class WorldProcess:
         """
         while True:
             if asked and not self.stop.is_set():
-                self.all_in.wait(self.args.deadline)
+                wait = self.args.deadline
+                if self.fresh & asked:  # an agent's first beacon (FIRST_DEADLINE)
+                    wait = max(wait, FIRST_DEADLINE)
+                self.all_in.wait(wait)
             if self.stop.is_set():
                 return None  # interrupted: nobody missed this step
             with self.lock:
