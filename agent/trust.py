@@ -132,7 +132,7 @@ def obstacle_near1(xi: list[float], xj: list[float], b_near: float, d_obs: float
     nearest sensed obstacle was closer than D_ij + d' (i's d' standing in for j's): every
     obstacle within d' of j is within D_ij + d' of i.  j's beta term is not in the residual's
     honest set, so no residual evidence is taken about j then."""
-    return b_near != math.inf and b_near < dist1(xi, xj) + d_obs
+    return b_near < dist1(xi, xj) + d_obs  # False for inf: no obstacle sensed
 
 
 def bounds_of(p: AgentParams) -> tuple[float, float]:

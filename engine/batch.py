@@ -331,7 +331,7 @@ class Batch:
         sensed = self.env.sensed(self.x, self.v) if self.env.env.obstacles else None
         if self.trust is not None:  # eq. T1 of the trust extension, before the command
             self.trust.update(self.k, self.v, i, pr.j, found, slot, mem.state)
-            near = None if sensed is None else self.env.nearest(self.x, sensed)
+            near = None if sensed is None else self.env.nearest(self.N, sensed)
             self.trust.remember(self.k, self.x, self.v, i, pr.j, near)
         u = self.command(pr, slot, sensed)
         self.negotiate(pr, slot)

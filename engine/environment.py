@@ -56,7 +56,7 @@ class BatchEnvironment:
         (``np.bincount`` adds in input order; the reference adds them one by one, so the
         two agree to the last bits, not in every bit)."""
         rows, rel, dv = [], [], []
-        for seen, qh, ph in self.sensed(x, v) if sensed is None else sensed:
+        for seen, qh, ph, _ in self.sensed(x, v) if sensed is None else sensed:
             rows.append(seen)
             rel.append(qh[seen] - x[seen])
             dv.append(ph[seen] - v[seen])
@@ -75,22 +75,24 @@ class BatchEnvironment:
 
     def sensed(self, x: np.ndarray, v: np.ndarray) -> list[tuple[np.ndarray, ...]]:
         """Per obstacle in the run's order with some agent sensing it: (rows that sense its
-        beta-agent within their r_i, its beta-agents' positions, their velocities) (N, dim)."""
+        beta-agent within their r_i, its beta-agents' positions, their velocities (N, dim),
+        those rows' distances to it)."""
         out = []
         for ob in self.env.obstacles:
             qh, ph, ok = beta_agents(ob, x, v)
-            seen = np.flatnonzero(ok & (norm(qh - x) < self.r))
+            dist = norm(qh - x)
+            seen = np.flatnonzero(ok & (dist < self.r))
             if seen.size:
-                out.append((seen, qh, ph))
+                out.append((seen, qh, ph, dist[seen]))
         return out
 
-    def nearest(self, x: np.ndarray, sensed: list) -> np.ndarray:
-        """(N,) each agent's distance to its nearest sensed beta-agent (``sensed``:
-        :meth:`sensed` of this x), inf where none (the trust extension's
+    def nearest(self, rows: int, sensed: list) -> np.ndarray:
+        """(rows,) each agent's distance to its nearest sensed beta-agent (``sensed``:
+        :meth:`sensed`, whose distances it reuses), inf where none (the trust extension's
         ``agent.trust.nearest1`` for every row)."""
-        near = np.full(x.shape[0], np.inf)
-        for seen, qh, _ in sensed:
-            near[seen] = np.minimum(near[seen], norm(qh[seen] - x[seen]))
+        near = np.full(rows, np.inf)
+        for seen, _, _, dist in sensed:
+            near[seen] = np.minimum(near[seen], dist)
         return near
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray] | None:
