@@ -279,10 +279,11 @@ class SoakRow(Row):
 
 @dataclass
 class SoakRun:
-    """What a soak run left: RSS by role at the start and the end (KiB), spawn's table, the
-    run's log, and its steps."""
+    """What a soak run left: RSS by role at the start, the middle and the end (KiB), spawn's
+    table, the run's log, and its steps."""
 
     start: dict[str, list[int]]
+    mid: dict[str, list[int]]
     end: dict[str, list[int]]
     table: dict[str, str]
     log: str
@@ -292,7 +293,8 @@ class SoakRun:
 
 def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
     """``n`` agents in realtime for ``seconds`` of wall time via spawn.py, sampling every
-    process's RSS once the run has gone ``settle`` s (start) and until 5 s before its end."""
+    process's RSS once the run has gone ``settle`` s (start), at half of it (middle) and until
+    5 s before its end."""
     import os
     import subprocess
     import tempfile
@@ -310,7 +312,7 @@ def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
         log = Path(tmp) / f"{run_id}.log"
         try:
-            start, end = _sample_rss(proc, log, n, seconds, settle)
+            start, mid, end = _sample_rss(proc, log, n, seconds, settle)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -324,16 +326,21 @@ def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
         parts = line.rsplit("  ", 1)
         if len(parts) == 2:
             table_vals[parts[0].strip()] = parts[1].strip()
-    return SoakRun(start, end, table_vals, log_text, steps, cfg.world.ts)
+    return SoakRun(start, mid, end, table_vals, log_text, steps, cfg.world.ts)
+
+
+Samples = dict[str, list[int]]  # RSS (KiB) by role, one per process
 
 
 def _sample_rss(
     proc: Any, log: Path, n: int, seconds: float, settle: float
-) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
-    """RSS by role at the start and near the end of the run ``proc`` (spawn.py) makes."""
+) -> tuple[Samples, Samples, Samples]:
+    """RSS by role at the start, the middle and near the end of the run ``proc`` (spawn.py)
+    makes."""
     t0 = time.monotonic()
-    start: dict[str, list[int]] = {}
-    end: dict[str, list[int]] = {}
+    start: Samples = {}
+    mid: Samples = {}
+    end: Samples = {}
     t_start = None
     while proc.poll() is None:
         time.sleep(1.0)
@@ -347,18 +354,24 @@ def _sample_rss(
         sample = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
         if not start and now >= settle and len(cur["agent"]) >= n:
             start = sample
+        if start and not mid and now >= seconds / 2:
+            mid = sample
         if now < seconds - 5.0 and all(cur[r] for r in ("router", "world", "recorder")):
             end = sample
         if time.monotonic() - t0 > seconds + 300:
             proc.kill()
             raise RuntimeError("the soak run did not end")
     proc.wait()
-    return start, end
+    return start, mid, end
+
+
+SOAK_GROWTH = 5.0  # % at most from the middle to the end of the soak (issue 15: flat RSS)
 
 
 def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
-    """``n`` agents in realtime for ``seconds`` of wall time: RSS at start and end per role,
-    missed steps, command age and the recorder's own account."""
+    """``n`` agents in realtime for ``seconds`` of wall time: RSS at the start, the middle and
+    the end per role and its growth over the second half (target: under 5 %, as the lockstep
+    memory benchmark's), missed steps, command age and the recorder's own account."""
     r = soak_run(n, seconds, settle)
     steps, ts = r.steps, r.ts
     case = f"n={n}, {seconds:.0f} s realtime"
@@ -372,17 +385,30 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
 
     rows: list[Row] = []
     for role in ("router", "world", "recorder", "agent"):
-        a, b = r.start.get(role, []), r.end.get(role, [])
-        if not a or not b:
+        a, h, b = r.start.get(role, []), r.mid.get(role, []), r.end.get(role, [])
+        if not a or not h or not b:
             continue
-        if role == "agent":  # the largest agent at each end, and the mean
-            a_v, b_v = max(a) / 1024, max(b) / 1024
+        pick = max if role == "agent" else sum  # the largest agent at each point, and the mean
+        a_v, h_v, b_v = pick(a) / 1024, pick(h) / 1024, pick(b) / 1024
+        if role == "agent":
             label = f"RSS agent (max of {len(a)}; mean {sum(a) / len(a) / 1024:.0f}"
             label += f" -> {sum(b) / len(b) / 1024:.0f} MiB)"
         else:
-            a_v, b_v = sum(a) / 1024, sum(b) / 1024
             label = f"RSS {role}"
-        rows += [row(f"{label}, start", a_v, "MiB"), row(f"{label}, end", b_v, "MiB")]
+        rows += [
+            row(f"{label}, start", a_v, "MiB"),
+            row(f"{label}, middle", h_v, "MiB"),
+            row(f"{label}, end", b_v, "MiB"),
+            SoakRow(
+                "soak",
+                f"{case}, {role} growth middle -> end",
+                steps,
+                100.0 * (b_v - h_v) / h_v,
+                SOAK_GROWTH,
+                True,
+                "%",
+            ),
+        ]
     n_steps = figure("steps")
     missed = figure("missed steps") if "missed steps" in r.table else 0.0
     rows += [
