@@ -32,7 +32,7 @@ from protocol.transport import (
     qos,
     serve,
 )
-from recorder.rrd import RunRecorder
+from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
 from world.metrics import Bounds, RunSummary, step_metrics
 from world.physics import sense
@@ -41,6 +41,7 @@ LAG = 5  # a step is written once the state LAG steps later has arrived, complet
 GRACE = 1.0  # ... and this many seconds have passed since its own state came (agents lag)
 COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
+FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's footer=
 
 
 def free_path(path: Path) -> Path:
@@ -70,6 +71,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "first, and counted (default %(default)s)",
     )
     p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
+    p.add_argument(
+        "--footer",
+        choices=list(FOOTERS),
+        default="auto",
+        help="write Rerun's footer (a manifest of every chunk: random access, `rerun rrd "
+        "verify`), which Rerun keeps in memory until the end: auto (default) for runs of at "
+        f"most {FOOTER_MAX_STEPS:,} steps, so a long run's memory stays flat; "
+        "`rerun rrd optimize` adds one afterwards",
+    )
     p.add_argument("--grpc-port", type=int, default=9876, help="port of the live stream")
     p.add_argument(
         "--world-timeout",
@@ -309,6 +319,7 @@ class RecorderProcess:
             serve=self.args.serve,
             grpc_port=self.args.grpc_port,
             params=self.params,
+            footer=FOOTERS[self.args.footer],
         )
         if self.args.serve:
             self.log.info("live stream at %s", self.rec.url)

@@ -10,14 +10,14 @@ A file cut short (a recorder killed with kill -9, a copy interrupted) makes the 
 whole file ("Message payload ... exceeds file size").  :func:`load` then reads the longest
 prefix made of complete frames (found by walking the RRD frame headers: a 12-byte stream
 header, then frames of ``kind: u64, length: u64, payload``), so the data up to the recorder's
-last flush still loads; :attr:`Recording.truncated` says so.
+last flush still loads; :attr:`Recording.truncated` says so.  A clean close ends with the
+``closed`` property (and, for runs with Rerun's footer, the end-of-stream frame).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import tempfile
 import warnings
@@ -26,15 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rerun.chunk import RrdReader  # (recorder/__init__.py sets Rerun's environment first)
 
 from protocol.config import ConfigError
+from recorder.rrd import CLOSED
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES
 from world.pairs import SensedPairs
 
-os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd)
-
-from rerun.chunk import RrdReader  # noqa: E402
+CLOSED_ENTITY = f"/__properties/{CLOSED}"
 
 STREAM_HEADER = 12  # "RRF2", version, options
 FRAME_HEADER = 16  # kind: u64, payload length: u64 (little endian)
@@ -67,7 +67,7 @@ class Recording:
     d: np.ndarray | None
     dhat: np.ndarray | None
     metrics: np.ndarray  # (K, len(METRIC_NAMES)), NaN where not recorded
-    truncated: bool = False  # the file does not end with Rerun's end-of-stream frame
+    truncated: bool = False  # not closed cleanly: no end-of-stream frame, no ``closed`` property
     complete_bytes: int = 0
     file_bytes: int = 0
     agent_params: dict[str, list[Any]] = field(default_factory=dict)
@@ -134,7 +134,9 @@ def load(path: str | Path) -> Recording:
                 f"{e} (the file is truncated: cut before the first flush)"
             ) from None
         raise
-    rec.truncated = not clean
+    # a clean close ends with Rerun's end-of-stream frame (and its footer), or, for a file
+    # written without a footer (recorder.rrd.FOOTER_MAX_STEPS), with the ``closed`` property
+    rec.truncated = not (clean or any(ent == CLOSED_ENTITY for ent, _ in chunks))
     rec.complete_bytes = complete
     rec.file_bytes = size
     return rec

@@ -25,6 +25,7 @@ entity                      content
 ``/world/trails``           the last few seconds of every agent's path
 ``/world/target``           x_r (static)
 ``/separation/error``       heatmap of |e_ij| = |dhat_ji - d_ij| (pairs x time bins)
+``/__properties/closed``    the steps logged, logged last by a clean close
 ==========================  ========================================================
 
 A large flock (n > ``world.pairs.DENSE_PAIRS_MAX_N``) is recorded without any (n, n) array:
@@ -36,9 +37,12 @@ and the last (``world.pairs.recorded``), for any n.
 
 Flushing: the rows of a step are buffered in Python and sent with ``send_columns`` every
 ``flush_steps`` steps or ``flush_seconds`` of wall time, whichever comes first, then the
-stream is flushed to the file.  Rerun writes its footer only on a clean :meth:`close`; after a
-kill -9 the file ends without a footer (possibly in the middle of a frame), and
-:func:`recorder.readback.load` still reads it up to the last complete frame.
+stream is flushed to the file.  A clean :meth:`close` logs ``/__properties/closed`` last,
+then Rerun writes its footer: a manifest of every chunk, which Rerun builds in memory during
+the whole run, so a run of more than ``FOOTER_MAX_STEPS`` steps is written without it (its
+memory stays flat; ``footer=`` chooses).  After a kill -9 the file ends without either
+(possibly in the middle of a frame), and :func:`recorder.readback.load` still reads it up to
+the last complete frame, and says it is truncated.
 """
 
 from __future__ import annotations
@@ -46,7 +50,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import os
 import platform
 import subprocess
 import time
@@ -59,6 +62,8 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import rerun as rr  # (recorder/__init__.py sets its environment first)
+import rerun.blueprint as rrb
 
 from protocol.config import AgentParams
 from recorder import trust_rrd
@@ -78,16 +83,15 @@ from world.pairs import (
 )
 from world.physics import graph, sense
 
-# Rerun's viewer sends anonymous usage data unless `CI` is set (re_analytics); tools and tests
-# that use this module never want that.  Set before rerun is imported.
-os.environ.setdefault("CI", "1")
-
-import rerun as rr  # noqa: E402
-import rerun.blueprint as rrb  # noqa: E402
-
 APPLICATION_ID = "disagree"
 RECORD_DIR = Path("runs")
 FORMAT_VERSION = 1  # layout of the entities above; readers check it
+# Rerun's footer (a manifest of every chunk, for random access and `rerun rrd verify`) is built
+# in memory as the file is written, and grows with every flush: about 50 KB a flush at n = 30,
+# 180 MiB an hour of realtime (2026-12-15).  Runs of more steps than this leave it out (their
+# memory stays flat); `rerun rrd optimize F.rrd -o G.rrd` adds one afterwards.
+FOOTER_MAX_STEPS = 10_000
+CLOSED = "closed"  # the property logged last by a clean close: the file is complete
 
 METRIC_COLORS: dict[str, tuple[int, int, int]] = {
     "edges": (31, 119, 180),
@@ -224,6 +228,7 @@ class RunRecorder:
         heatmap_steps: int = 250,
         params: Callable[[int], AgentParams] | None = None,
         record_every: int = 1,
+        footer: bool | None = None,
     ) -> None:
         # about 60 lines: every option and buffer of a recording is set up here, in one place
         self.config = config
@@ -278,17 +283,19 @@ class RunRecorder:
             else None
         )
 
+        # None: Rerun's footer only for runs of at most FOOTER_MAX_STEPS steps
+        self.footer = config.steps <= FOOTER_MAX_STEPS if footer is None else bool(footer)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
         bp = blueprint(self.dim, self.large, trust=self.trust is not None)
         if serve:
             self.rec.set_sinks(
-                rr.FileSink(str(self.path)),
+                rr.FileSink(str(self.path), write_footer=self.footer),
                 rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port),
                 default_blueprint=bp,
             )
             self.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         else:
-            self.rec.save(self.path, default_blueprint=bp)
+            self.rec.save(self.path, default_blueprint=bp, write_footer=self.footer)
         self._log_header()
         self.flush()
 
@@ -771,13 +778,16 @@ class RunRecorder:
         self.rec.send_columns("/state", indexes=b.index(), columns=cols)
 
     def close(self) -> None:
-        """Flush everything, log the final heatmap and close the file cleanly (with footer)."""
+        """Flush everything, log the final heatmap and close the file cleanly: the
+        ``closed`` property last (the file is complete), then Rerun's footer if any."""
         if self._closed:
             return
         last = self._buf[-1].k if self._buf else self._last_heatmap_k
         self.flush()
         if self._heatmap_dirty and last >= 0:
             self._log_heatmap(last)
+        self.rec.flush()
+        self.rec.send_property(CLOSED, rr.AnyValues(steps=self.steps_logged))
         self.rec.flush()
         self.rec.disconnect()
         self._closed = True

@@ -15,17 +15,13 @@ entity                      content
 from __future__ import annotations
 
 import math
-import os
 from typing import Any
 
 import numpy as np
+import rerun as rr  # (recorder/__init__.py sets its environment first)
+import rerun.blueprint as rrb
 
 from recorder.bins import pair_image
-
-os.environ.setdefault("CI", "1")  # no Rerun analytics (see recorder.rrd); before rerun
-
-import rerun as rr  # noqa: E402
-import rerun.blueprint as rrb  # noqa: E402
 
 HEATMAP = "/trust/w"
 SERIES = "/agents/trust"

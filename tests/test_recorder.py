@@ -18,8 +18,8 @@ from procs import Procs, wait_for  # noqa: E402
 
 from engine.runner import RunResult, run  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
-from recorder.readback import RecordingError, load  # noqa: E402
-from recorder.rrd import RunRecorder, default_path  # noqa: E402
+from recorder.readback import RecordingError, _scan, load  # noqa: E402
+from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder, default_path  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from world.metrics import METRIC_NAMES  # noqa: E402
@@ -168,6 +168,38 @@ def test_truncated_file_loads_up_to_last_flush(tmp_path: Path) -> None:
             assert np.array_equal(rec.x, res.x[:steps])
             assert np.array_equal(rec.metrics, res.metrics[:steps], equal_nan=True)
             assert rec.truncated  # no end-of-stream frame
+
+
+def test_a_long_run_is_written_without_footer_and_still_reads_complete(tmp_path: Path) -> None:
+    # Rerun builds its footer in memory for the whole run: a run of more than FOOTER_MAX_STEPS
+    # steps leaves it out, and its clean close is told by the ``closed`` property instead
+    with RunRecorder(config(steps=50), tmp_path / "short.rrd", run_id="s") as short_run:
+        assert short_run.footer
+    cfg = config(steps=FOOTER_MAX_STEPS + 1)
+    path = tmp_path / "long.rrd"
+    recorder = RunRecorder(cfg, path, run_id="long", flush_steps=40, flush_seconds=1e9)
+    assert not recorder.footer
+    short = config(steps=99)  # the first 100 steps of the long run are the short run's
+    res = run(short, on_step=recorder.on_step)
+    sizes = path.stat().st_size  # 80 steps flushed so far
+    recorder.close()
+    complete, ends = _scan(path)
+    assert complete == path.stat().st_size and not ends  # every frame whole, no footer
+    rec = load(path)
+    assert not rec.truncated and rec.steps == 100
+    assert np.array_equal(rec.x, res.x)
+    assert np.array_equal(rec.metrics, res.metrics, equal_nan=True)
+    # cut before the closed property: truncated, up to the last flush
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(path.read_bytes()[:sizes])
+    rec = load(cut)
+    assert rec.truncated and rec.steps == 80
+    # footer= forces either way
+    with RunRecorder(cfg, tmp_path / "on.rrd", run_id="on", footer=True) as forced:
+        assert forced.footer
+    with RunRecorder(config(steps=50), tmp_path / "off.rrd", run_id="o", footer=False) as forced:
+        assert not forced.footer
+    assert not _scan(tmp_path / "off.rrd")[1]  # closed, with no end-of-stream frame
 
 
 def test_cut_before_first_flush_is_a_clear_error(recorded: tuple, tmp_path: Path) -> None:
