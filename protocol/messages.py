@@ -110,7 +110,22 @@ def vector(val: Any, name: str, dim: int) -> list[float]:
 def _vectors(val: Any, name: str, count: int, dim: int) -> list[list[float]]:
     if type(val) is not list or len(val) != count:
         raise ProtocolError(f"{name} must be a list of {count} vectors")
+    if _plain_rows(val, dim):
+        return val  # what the calls below would build: the same floats, in new lists
     return [vector(r, name, dim) for r in val]
+
+
+def _plain_rows(rows: list[Any], dim: int) -> bool:
+    """The common case of :func:`_vectors` in one pass with no call per number: every row a
+    list of ``dim`` finite floats.  False leaves the checks row by row to convert ints or to
+    say what is wrong."""
+    for row in rows:
+        if type(row) is not list or len(row) != dim:
+            return False
+        for c in row:
+            if type(c) is not float or c - c != 0.0:  # inf - inf and nan - nan are nan
+                return False
+    return True
 
 
 def _ids(val: Any, name: str) -> list[int]:

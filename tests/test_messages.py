@@ -104,6 +104,41 @@ def test_fast_check_agrees_with_the_field_by_field_checks(
 
 
 @pytest.mark.parametrize(
+    "rows",
+    [
+        [[1.0, 2.0], [3.0, 4.0]],
+        [[1, 2.0], [3.0, 4.0]],  # an int: converted by the checks row by row
+        [[1.0, math.nan], [3.0, 4.0]],
+        [[1.0, 2.0], [math.inf, 4.0]],
+        [[1.0, 2.0], [3.0]],
+        [[1.0, 2.0], (3.0, 4.0)],
+        [[1.0, 2.0], [3.0, "4"]],
+        [[True, 2.0], [3.0, 4.0]],
+    ],
+)
+def test_plain_rows_agree_with_the_row_by_row_checks(
+    rows: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The world's state (and every list of vectors) takes the one-pass check when it can:
+    the same verdict, the same numbers, floats only, as with it turned off."""
+    ids, v = [0, 4], [[0.0, 0.0], [0.0, 0.0]]
+
+    def decode() -> Any:
+        payload = m.state(9, 0.18, ids, rows, v, [4], {"edges": 1})
+        try:
+            return m.decode_state(payload, DIM)["x"]
+        except m.ProtocolError as e:
+            return ("refused", str(e))
+
+    fast = decode()
+    monkeypatch.setattr(m, "_plain_rows", lambda *a: False)
+    slow = decode()
+    assert repr(fast) == repr(slow)
+    if isinstance(fast, list):
+        assert all(type(c) is float for r in fast for c in r)
+
+
+@pytest.mark.parametrize(
     ("d", "ok"),
     [
         ([10.0, 9.5], [10.0, 9.5]),
