@@ -115,10 +115,10 @@ def _vectors(val: Any, name: str, count: int, dim: int) -> list[list[float]]:
     return [vector(r, name, dim) for r in val]
 
 
-def _plain_rows(rows: list[Any], dim: int) -> bool:
-    """The common case of :func:`_vectors` in one pass with no call per number: every row a
-    list of ``dim`` finite floats.  False leaves the checks row by row to convert ints or to
-    say what is wrong."""
+def _plain_rows(rows: Sequence[Any], dim: int) -> bool:
+    """The common case of :func:`_vectors` (and of a beacon's vectors) in one pass with no
+    call per number: every row a list of ``dim`` finite floats.  False leaves the checks row
+    by row to convert ints or to say what is wrong."""
     for row in rows:
         if type(row) is not list or len(row) != dim:
             return False
@@ -256,14 +256,7 @@ def _plain_surroundings(msg: dict[str, Any], dim: int) -> bool:
     has_ref = "xr" in msg
     if has_ref != ("vr" in msg):
         return False
-    rows = (*bx, *bv, msg["xr"], msg["vr"]) if has_ref else (*bx, *bv)
-    for row in rows:
-        if type(row) is not list or len(row) != dim:
-            return False
-        for c in row:
-            if type(c) is not float or c - c != 0.0:
-                return False
-    return True
+    return _plain_rows((*bx, *bv, msg["xr"], msg["vr"]) if has_ref else (*bx, *bv), dim)
 
 
 def _plain_beacon(msg: dict[str, Any], my_id: int, dim: int) -> bool:
@@ -286,13 +279,7 @@ def _plain_beacon(msg: dict[str, Any], my_id: int, dim: int) -> bool:
         prev = j
     if prev >= MAX_AGENTS:
         return False
-    for row in (msg.get("x"), msg.get("vel"), *nx, *nv):
-        if type(row) is not list or len(row) != dim:
-            return False
-        for c in row:
-            if type(c) is not float or c - c != 0.0:  # inf - inf and nan - nan are nan
-                return False
-    return True
+    return _plain_rows((msg.get("x"), msg.get("vel"), *nx, *nv), dim)
 
 
 # -- command: agent i -> world --------------------------------------------------------------
