@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import random
 import threading
 import time
 import uuid
@@ -44,6 +45,12 @@ TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
 # it at once): each wake costs CPU in every agent process, so not every 0.1 s
 IDLE_WAKE = 1.0
 WORLD_WAIT = 2.0  # s between join attempts while the world's presence token is not seen
+# s after an unanswered join while the world is there: doubling up to JOIN_BACKOFF_MAX, each
+# wait drawn in [0.5, 1.5) of it, so that a crowd of agents whose world is too busy to answer
+# in time does not ask again all at once, five times a second (two runs of 1,000 agents started
+# together on 2 cores, 2026-12-15, lost hundreds of their clients; see the README)
+JOIN_RETRY = 0.2
+JOIN_BACKOFF_MAX = 3.2
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -288,6 +295,7 @@ class AgentProcess:
         payload = m.join(want, r, nonce)
         key = self.keys.join(want)  # join/<id>, or join/auto: the ACL allows us only ours
         deadline = time.monotonic() + self.args.join_timeout
+        backoff, jitter = JOIN_RETRY, random.Random(nonce)  # the nonce: not the parent's seed
         while not self.stop.is_set():
             if time.monotonic() > deadline:
                 raise SystemExit(
@@ -319,7 +327,9 @@ class AgentProcess:
             # longer (its PUT wakes us): a thousand agents asking 5 times a second before the
             # world is up slow its start on 2 cores
             if self.world_seen.is_set():
-                self.stop.wait(0.2)
+                left = deadline - time.monotonic()  # give up on time all the same
+                self.stop.wait(max(0.0, min(left, backoff * (0.5 + jitter.random()))))
+                backoff = min(JOIN_BACKOFF_MAX, 2.0 * backoff)
             else:
                 self.world_seen.wait(WORLD_WAIT)
         raise SystemExit(0)
