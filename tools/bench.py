@@ -365,7 +365,13 @@ def _sample_rss(
     return start, mid, end
 
 
-SOAK_GROWTH = 5.0  # % at most from the middle to the end of the soak (issue 15: flat RSS)
+GROWTH_MAX = 5.0  # % RSS growth at most over a run's second half (issue 15: flat after warm-up)
+
+
+def role_mib(role: str, kib: list[int]) -> float:
+    """One figure for a role's processes, MiB: the largest agent, or the sum of the others
+    (one process each)."""
+    return (max if role == "agent" else sum)(kib) / 1024
 
 
 def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
@@ -388,9 +394,8 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         a, h, b = r.start.get(role, []), r.mid.get(role, []), r.end.get(role, [])
         if not a or not h or not b:
             continue
-        pick = max if role == "agent" else sum  # the largest agent at each point, and the mean
-        a_v, h_v, b_v = pick(a) / 1024, pick(h) / 1024, pick(b) / 1024
-        if role == "agent":
+        a_v, h_v, b_v = role_mib(role, a), role_mib(role, h), role_mib(role, b)
+        if role == "agent":  # the largest agent at each point, and the mean
             label = f"RSS agent (max of {len(a)}; mean {sum(a) / len(a) / 1024:.0f}"
             label += f" -> {sum(b) / len(b) / 1024:.0f} MiB)"
         else:
@@ -404,7 +409,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
                 f"{case}, {role} growth middle -> end",
                 steps,
                 100.0 * (b_v - h_v) / h_v,
-                SOAK_GROWTH,
+                GROWTH_MAX,
                 True,
                 "%",
             ),
@@ -485,15 +490,14 @@ def bench_memory(opts: Options) -> list[Row]:
     for role in ("router", "world", "recorder", "agent"):
         if not all(at.get(t, {}).get(role) for t in (2, 5, 9)):
             continue
-        pick = max if role == "agent" else sum
-        v = {t: pick(at[t][role]) / 1024 for t in (2, 5, 9)}
+        v = {t: role_mib(role, at[t][role]) for t in (2, 5, 9)}
         label = "largest agent" if role == "agent" else role
         for t in (2, 5, 9):
             rows.append(SoakRow("memory", f"n={n}, RSS {label} at {t}0 %", steps, v[t], None,
                                 False, "MiB"))  # fmt: skip
         growth = 100.0 * (v[9] - v[5]) / v[5]
-        rows.append(SoakRow("memory", f"n={n}, {label} growth 50 -> 90 %", steps, growth, 5.0,
-                            True, "%"))  # fmt: skip
+        rows.append(SoakRow("memory", f"n={n}, {label} growth 50 -> 90 %", steps, growth,
+                            GROWTH_MAX, True, "%"))  # fmt: skip
     return rows
 
 
