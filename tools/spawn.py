@@ -27,6 +27,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
 from agent import process as agent_process  # noqa: E402  (imported once, then forked)
 from engine import ENGINES  # noqa: E402
+from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is built)
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
@@ -89,7 +90,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--kernel",
-        choices=("auto", "numpy", "compiled"),  # engine.compiled.KERNELS (not imported here)
+        choices=KERNELS,
         help="--engine batch: its step compiled (engine/compiled.py) or in numpy (default "
         "auto: compiled where it applies)",
     )
