@@ -165,14 +165,19 @@ class RunSummary:
 
     def add(self, t: float, metrics: tuple[float, ...]) -> None:
         """One step's metrics (``StepMetrics.as_tuple()``) at time t."""
-        ok = bool(metrics[self._speed] < SETTLE_SPEED and metrics[self._comps] == 1)
-        if ok and not self._ok:
-            self._settled_from = float(t)
-        self._ok = ok
         v = float(metrics[self._viol])
         if math.isnan(v) or v > self.violations_max:  # a NaN stays, as in np.max
             self.violations_max = v
         self.last = tuple(metrics)
+        self.add_motion(t, metrics[self._speed], metrics[self._comps])
+
+    def add_motion(self, t: float, max_speed: float, components: float) -> None:
+        """One step's max speed and components alone, at time t: what the settled time needs
+        (the world's summary, which has no memories for the other metrics)."""
+        ok = bool(max_speed < SETTLE_SPEED and components == 1)
+        if ok and not self._ok:
+            self._settled_from = float(t)
+        self._ok = ok
         if self.first_t is None:
             self.first_t = float(t)
         self.steps += 1

@@ -31,7 +31,7 @@ from protocol.transport import (
 from runconfig import cli, draws
 from runconfig.kinds import HONEST
 from world.membership import Membership
-from world.metrics import settled_time
+from world.metrics import RunSummary
 from world.physics import World, components, graph, neighbours
 
 PROGRESS_EVERY = 0.1  # s between two progress messages (spawn's progress bar)
@@ -400,9 +400,9 @@ class WorldProcess:
         args, cfg, w = self.args, self.config, self.world
         ts = cfg.world.ts
         self.trace: list[tuple[int, list[int], np.ndarray, np.ndarray, list[int]]] = []
-        self.speeds: list[float] = []
-        self.comps: list[int] = []
-        self.edges: list[int] = []
+        # the summary's settled time, in constant memory (a run of hours keeps no series)
+        self.motion = RunSummary()
+        self.last_stats = {"edges": 0, "components": 0}
         t_start = time.monotonic()
         for k in range(cfg.steps + 1):
             if self.stop.is_set():
@@ -429,11 +429,10 @@ class WorldProcess:
             adj = graph(s)
             n_comp = len(components(adj)) if ids else 0
             vmax = float(np.sqrt((v * v).sum(axis=1)).max()) if ids else 0.0
-            self.speeds.append(vmax)
-            self.comps.append(n_comp)
-            self.edges.append(int(adj.sum()) // 2)
+            self.motion.add_motion(k * ts, vmax, n_comp)
             pins = sorted(w.pins)
-            stats = {"edges": self.edges[-1], "components": n_comp, "max_speed": vmax}
+            stats = {"edges": int(adj.sum()) // 2, "components": n_comp, "max_speed": vmax}
+            self.last_stats = stats
             state_msg = m.state(k, k * ts, ids, xl, vl, pins, stats)
             self.state_pub.put(state_msg)
             now = time.monotonic()
@@ -555,19 +554,15 @@ class WorldProcess:
             pub.put(m.end_beacon(k, i, "dropped: missed too many steps"))
 
     def finish(self, reason: str, wall: float) -> None:
-        cfg = self.config
-        ts = cfg.world.ts
-        t = np.arange(len(self.speeds)) * ts
-        settled = settled_time(t, np.array(self.speeds), np.array(self.comps))
         ages = np.repeat(
             np.array(list(self.ages), dtype=float), np.array(list(self.ages.values()), dtype=int)
         )
-        k_last = len(self.speeds) - 1
+        k_last = self.motion.steps - 1
         summary = {
             "steps": k_last,
-            "settled": settled,
-            "edges": self.edges[-1] if self.edges else 0,
-            "components": self.comps[-1] if self.comps else 0,
+            "settled": self.motion.settled,
+            "edges": self.last_stats["edges"],
+            "components": self.last_stats["components"],
             "wall": wall,
             "steps_per_s": (k_last / wall) if wall > 0 else 0.0,
             "missed": self.stats["missed"],
