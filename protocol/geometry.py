@@ -24,10 +24,11 @@ def norm(v: np.ndarray) -> np.ndarray:
 
 def pair_distances(x: np.ndarray) -> np.ndarray:
     """(n, n) D_ij = ||x_i - x_j||: :func:`norm` of every difference, the same bits, built a
-    column at a time without the (n, n, dim) array of differences."""
-    dc = x[:, 0, None] - x[None, :, 0]
+    column at a time without the (n, n, dim) array of differences.  ``x`` (n, dim), or
+    (B, n, dim) for B steps at once: (B, n, n), each step's own bits."""
+    dc = x[..., :, None, 0] - x[..., None, :, 0]
     q = dc * dc
-    for c in range(1, x.shape[1]):
-        dc = x[:, c, None] - x[None, :, c]
+    for c in range(1, x.shape[-1]):
+        dc = x[..., :, None, c] - x[..., None, :, c]
         q = q + dc * dc
     return np.sqrt(q)

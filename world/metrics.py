@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from protocol.geometry import norm
-from world.physics import components, graph
+from world.physics import components, graph, pair_components
 
 SETTLE_SPEED = 0.05  # m/s: "at rest" for the settled time
 METRIC_NAMES = (
@@ -124,6 +124,78 @@ def step_metrics(
         max_speed=float(norm(v).max()) if n else 0.0,
         centroid_dist=float(norm(x.sum(axis=0) / n - x_r)) if n else math.nan,
     )
+
+
+SMALL_GRAPH = 64  # agents a step up to which steps_metrics labels components in numpy
+
+
+def steps_metrics(
+    x: np.ndarray,
+    v: np.ndarray,
+    s: np.ndarray,
+    dist: np.ndarray,
+    pins: np.ndarray,
+    d: np.ndarray,
+    dhat: np.ndarray,
+    d_min: np.ndarray,
+    d_max: np.ndarray,
+    x_r: np.ndarray,
+) -> np.ndarray:
+    """(B, len(METRIC_NAMES)): :func:`step_metrics` of B steps of the same n agents, each row
+    ``step_metrics(...).as_tuple()`` of its step in every bit, at a fraction of the cost of B
+    calls (the recorder measures its steps in batches; ``tests/test_metrics.py`` checks the
+    bits).
+
+    ``x``, ``v`` (B, n, dim); ``s``, ``dist``, ``d``, ``dhat`` (B, n, n); ``pins`` (B, n);
+    ``d_min``, ``d_max`` (n,).  What is elementwise, counted, a minimum or a maximum is done
+    for all steps at once; the means are sums of a step's values alone, as in
+    :func:`step_metrics` (numpy sums pairwise: a sum over several steps would not be).
+    """
+    B, n = x.shape[0], x.shape[1]
+    col = METRIC_NAMES.index
+    out = np.full((B, len(METRIC_NAMES)), math.nan)
+    out[:, col("pins")] = np.count_nonzero(pins, axis=1)
+    if n == 0:
+        out[:, [col("edges"), col("components"), col("violations"), col("max_speed")]] = 0.0
+        return out
+    adj = s & s.transpose(0, 2, 1)  # graph(s), per step
+    iu0, iu1 = _upper(n)
+    pair_d, up = dist[:, iu0, iu1], adj[:, iu0, iu1]  # (B, pairs i < j)
+    ne = np.count_nonzero(up, axis=1)
+    out[:, col("edges")] = ne
+    edge_d = pair_d[up]  # every step's edges, one step after the other
+    d_ji = d.transpose(0, 2, 1)  # d_ji[b, i, j] = d[b, j, i], agent j's desired separation to i
+    with np.errstate(invalid="ignore"):
+        outside = (d_ji < d_min[:, None]) | (d_ji > d_max[:, None])  # False where NaN
+    out[:, col("violations")] = np.count_nonzero(s & outside, axis=(1, 2))
+    e = dhat - d
+    ok = s & ~np.isnan(e)
+    ce = np.count_nonzero(ok, axis=(1, 2))
+    err = np.abs(e[ok])  # every step's |e_ij|, one step after the other
+    ends_e, ends_d = np.cumsum(ne).tolist(), np.cumsum(ce).tolist()
+    means, errs = out[:, col("edge_mean")], out[:, col("sep_error")]  # views: written into
+    a = c = 0
+    for k in range(B):  # the sums, a step at a time
+        if ends_e[k] > a:
+            means[k] = edge_d[a : ends_e[k]].sum() / (ends_e[k] - a)
+        if ends_d[k] > c:
+            errs[k] = err[c : ends_d[k]].sum() / (ends_d[k] - c)
+        a, c = ends_e[k], ends_d[k]
+    has = ne > 0
+    if edge_d.size:
+        at = (np.cumsum(ne) - ne)[has]
+        out[has, col("edge_min")] = np.minimum.reduceat(edge_d, at)
+        out[has, col("edge_max")] = np.maximum.reduceat(edge_d, at)
+    if n > 1:
+        out[:, col("pair_mean")] = [row.sum() / row.size for row in pair_d]
+    b, i, j = np.nonzero(adj)
+    lab = pair_components(b * n + i, b * n + j, B * n, n <= SMALL_GRAPH)
+    roots = np.flatnonzero(lab == np.arange(B * n))  # one per component
+    out[:, col("components")] = np.bincount(roots // n, minlength=B)
+    out[:, col("max_speed")] = norm(v).max(axis=1)
+    xs = np.array([xk.sum(axis=0) for xk in x])  # as step_metrics sums, a step at a time
+    out[:, col("centroid_dist")] = norm(xs / n - x_r)
+    return out
 
 
 @functools.lru_cache(maxsize=64)

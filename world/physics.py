@@ -20,10 +20,16 @@ from protocol.observation import Observation
 
 
 def sense(x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(S, D): S[i, j] iff j != i and D_ij < r_i (eq:connectivity, model step 1); D distances."""
+    """(S, D): S[i, j] iff j != i and D_ij < r_i (eq:connectivity, model step 1); D distances.
+
+    ``x`` (n, dim), or (B, n, dim) for B steps of the same agents: (B, n, n) each."""
     dist = pair_distances(x)
     s = dist < r[:, None]
-    np.fill_diagonal(s, False)
+    if s.ndim == 2:
+        np.fill_diagonal(s, False)
+    else:
+        diag = np.arange(s.shape[-1])
+        s[:, diag, diag] = False
     return s, dist
 
 
