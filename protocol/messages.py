@@ -332,6 +332,11 @@ def decode_telemetry(payload: bytes, key_id: int | None) -> dict[str, Any]:
 
 def _check_telemetry(msg: dict[str, Any], key_id: int | None) -> dict[str, Any]:
     _sender(msg, key_id)
+    return _check_entry(msg)
+
+
+def _check_entry(msg: dict[str, Any]) -> dict[str, Any]:
+    """One step of telemetry, its sender checked already."""
     _int(msg, "step", 0, MAX_STEP)
     nb = _ids(msg.get("nb"), "nb")
     msg["d"] = _nums(msg.get("d"), "d", len(nb))
@@ -366,14 +371,15 @@ def decode_telemetry_any(payload: bytes, key_id: int | None) -> list[dict[str, A
     entries = msg.get("entries")
     if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
         raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} steps")
-    i = _int(msg, "id", 0, MAX_AGENTS)
+    i = _sender(msg, key_id)
     if "params" in msg and type(msg["params"]) is not dict:
         raise ProtocolError("params must be a map")
     out = []
     for e in entries:
         if type(e) is not dict:
             raise ProtocolError("each entry must be a map")
-        out.append(_check_telemetry({**e, "id": i}, key_id))
+        e["id"] = i  # the batch's sender, whatever the entry says (a map of our own)
+        out.append(_check_entry(e))
     if "params" in msg:
         out[0]["params"] = msg["params"]
     return out
