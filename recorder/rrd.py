@@ -64,6 +64,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr  # (recorder/__init__.py sets its environment first)
 import rerun.blueprint as rrb
+from rerun.encodings import Vec2DBatch, Vec3DBatch
 
 from protocol.config import AgentParams
 from recorder import trust_rrd
@@ -615,6 +616,20 @@ class RunRecorder:
     def _strips(self) -> Any:
         return rr.LineStrips3D if self.dim == 3 else rr.LineStrips2D
 
+    def _strip_batch(self, strips: np.ndarray) -> pa.Array:
+        """(S, L, dim) points as S line strips of L points, one Arrow array built from numpy
+        at once: the SDK's own conversion loops over the strips in Python (a third of a
+        flush's time at n = 7).  The SDK takes an Arrow array of its own type as it is."""
+        s, length = strips.shape[0], strips.shape[1]
+        batch, vec = (
+            (rr.components.LineStrip3DBatch, Vec3DBatch)
+            if self.dim == 3
+            else (rr.components.LineStrip2DBatch, Vec2DBatch)
+        )
+        offsets = pa.array(np.arange(0, s * length + 1, length, dtype=np.int32))
+        inner = vec(np.ascontiguousarray(strips, dtype=np.float32).reshape(-1, self.dim))
+        return pa.ListArray.from_arrays(offsets, inner.as_arrow_array(), type=batch._ARROW_DATATYPE)
+
     def _send_metrics(self, b: _Batch) -> None:
         """``/metrics/<name>``: one scalar series per name of ``METRIC_NAMES``."""
         mets = np.stack([r.metrics for r in b.rows])
@@ -706,7 +721,7 @@ class RunRecorder:
             indexes=b.index(),
             columns=self._strips()
             .columns(
-                strips=edge_pos.astype(np.float32),
+                strips=self._strip_batch(edge_pos),
                 colors=np.tile(
                     np.array([[160, 160, 160, 200]], dtype=np.uint8), (len(edge_pos), 1)
                 ),
@@ -737,7 +752,11 @@ class RunRecorder:
                 "/world/trails",
                 indexes=b.index(ksel[group]),
                 columns=self._strips()
-                .columns(strips=tr, colors=colors, radii=np.full(len(tr), 0.04, dtype=np.float32))
+                .columns(
+                    strips=self._strip_batch(tr),
+                    colors=colors,
+                    radii=np.full(len(tr), 0.04, dtype=np.float32),
+                )
                 .partition([len(chosen[a].ids) for a in group]),
             )
 
