@@ -34,7 +34,7 @@ from protocol.transport import (
 )
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
-from world.metrics import Bounds, RunSummary, step_metrics
+from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
 
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
@@ -42,6 +42,12 @@ GRACE = 1.0  # ... and this many seconds have passed since its own state came (a
 COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's footer=
+# the steps written in one pass over the inbox are measured together (numpy's cost per call
+# shared by the batch: a fifth of it per step at n = 7 in batches of 50), at most BATCH steps
+# and BATCH_CELLS cells of each (n, n) array; a batch of up to ALONE steps one at a time
+BATCH = 50
+BATCH_CELLS = 1 << 15
+ALONE = 2
 
 
 def free_path(path: Path) -> Path:
@@ -119,7 +125,9 @@ class RecorderProcess:
         self.rejects = m.RejectLog(log)
         # bounded: a recorder slower than the run drops the newest messages (counted in the
         # summary's `dropped`) rather than growing without limit; lost states are skipped
-        self.inbox: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(1, args.inbox))
+        self.inbox: queue.Queue[tuple[str, tuple[str, bytes]]] = queue.Queue(
+            maxsize=max(1, args.inbox)
+        )
         self.dropped = 0
         self._drop_lock = threading.Lock()
         self.first_k: int | None = None  # the first step this recorder saw (it may join late)
@@ -138,11 +146,13 @@ class RecorderProcess:
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
         self.rec: RunRecorder | None = None  # opened by run()
+        # steps not yet measured, all of the same agents: (k, ids, state, trust, memories)
+        self.pending: list[tuple[Any, ...]] = []
 
-    # -- callbacks: decode and queue; the main thread does the work ----------------------
-    def _queue(self, kind: str, msg: dict[str, Any]) -> None:
+    # -- callbacks: queue the bytes; the main thread checks, decodes and does the work ----
+    def _queue(self, kind: str, item: tuple[str, bytes]) -> None:
         try:
-            self.inbox.put_nowait((kind, msg))
+            self.inbox.put_nowait((kind, item))
         except queue.Full:
             with self._drop_lock:
                 self.dropped += 1
@@ -161,63 +171,77 @@ class RecorderProcess:
             raise m.ProtocolError(f"step {k} is too far ahead of step {top_k}")
 
     def on_state(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = m.decode_state(sample.payload.to_bytes(), self.dim)
-            self._check_step(msg["step"])
-            if self.top is None or msg["step"] >= self.top[0]:
-                self.top = (msg["step"], time.monotonic())
-            self._queue("state", msg)
-        except m.ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), str(e))
+        self._queue("state", (str(sample.key_expr), sample.payload.to_bytes()))
 
     def on_telemetry(self, sample: zenoh.Sample) -> None:
-        try:
-            key_id = Keys.last_id(sample.key_expr)
-            msgs = m.decode_telemetry_any(sample.payload.to_bytes(), key_id)
-            for msg in msgs:
-                self._check_step(msg["step"])
-            for msg in msgs:
-                self._queue("telemetry", msg)
-        except m.ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), str(e))
+        self._queue("telemetry", (str(sample.key_expr), sample.payload.to_bytes()))
 
     def on_lifecycle(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = m.decode_lifecycle(sample.payload.to_bytes())
-            if msg["type"] == "end":
-                self._check_step(msg["step"])
-            self._queue("lifecycle", msg)
-        except m.ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), str(e))
+        self._queue("lifecycle", (str(sample.key_expr), sample.payload.to_bytes()))
 
     def on_world(self, sample: zenoh.Sample) -> None:
         self.world_gone_at = None if sample.kind == zenoh.SampleKind.PUT else time.monotonic()
 
     # -- assembling steps -----------------------------------------------------------------
-    def handle(self, kind: str, msg: dict[str, Any]) -> None:
-        if kind == "state":
-            k = msg["step"]
-            if self.first_k is None:  # from the first state seen: step 0, or where we joined
-                self.first_k = self.next_k = k
-                for old in [j for j in self.tel if j < k]:
-                    del self.tel[old]
-                if k > 0:
-                    self.log.info("joined run %s at step %d", self.keys.run_id, k)
-            if k >= self.next_k:  # an older one was written already (or skipped)
-                self.states[k] = msg
-                self.came[k] = time.monotonic()
-        elif kind == "telemetry":
-            if self.first_k is not None and msg["step"] < self.next_k:
-                return  # for a step already written (kept before the first state: Zenoh's
-                # threads may queue an early telemetry before the state that precedes it)
-            self.tel.setdefault(msg["step"], {})[msg["id"]] = msg
-            if "params" in msg:
-                self.telemetry_params[msg["id"]] = msg["params"]
-        elif kind == "lifecycle":
-            if msg["type"] == "start":
-                self.log.info("run %s started (%s)", self.keys.run_id, msg.get("mode"))
+    def receive(self, kind: str, item: tuple[str, bytes]) -> None:
+        """One message from the inbox, checked and decoded here, in the main thread's pass
+        over many of them (the callbacks only queue the bytes), then passed to :meth:`handle`."""
+        key, payload = item
+        try:
+            if kind == "state":
+                msg = m.decode_state(payload, self.dim)
+                self._check_step(msg["step"])
+                if self.top is None or msg["step"] >= self.top[0]:
+                    self.top = (msg["step"], time.monotonic())
+                self.handle(kind, msg)
+            elif kind == "telemetry":
+                msgs = m.decode_telemetry_any(payload, Keys.last_id(key))
+                for msg in msgs:
+                    self._check_step(msg["step"])
+                for msg in msgs:
+                    self.handle(kind, msg)
             else:
-                self.end = msg
+                msg = m.decode_lifecycle(payload)
+                if msg["type"] == "end":
+                    self._check_step(msg["step"])
+                self.handle(kind, msg)
+        except m.ProtocolError as e:
+            self.rejects.reject(key, str(e))
+
+    def handle(self, kind: str, msg: dict[str, Any]) -> None:
+        """A checked message, kept for its step (telemetry: one step's)."""
+        if kind == "state":
+            self._state(msg)
+        elif kind == "telemetry":
+            self._telemetry(msg)
+        else:
+            self._lifecycle(msg)
+
+    def _state(self, msg: dict[str, Any]) -> None:
+        k = msg["step"]
+        if self.first_k is None:  # from the first state seen: step 0, or where we joined
+            self.first_k = self.next_k = k
+            for old in [j for j in self.tel if j < k]:
+                del self.tel[old]
+            if k > 0:
+                self.log.info("joined run %s at step %d", self.keys.run_id, k)
+        if k >= self.next_k:  # an older one was written already (or skipped)
+            self.states[k] = msg
+            self.came[k] = time.monotonic()
+
+    def _telemetry(self, msg: dict[str, Any]) -> None:
+        if self.first_k is not None and msg["step"] < self.next_k:
+            return  # for a step already written (kept before the first state: Zenoh's
+            # threads may queue an early telemetry before the state that precedes it)
+        self.tel.setdefault(msg["step"], {})[msg["id"]] = msg
+        if "params" in msg:
+            self.telemetry_params[msg["id"]] = msg["params"]
+
+    def _lifecycle(self, msg: dict[str, Any]) -> None:
+        if msg["type"] == "start":
+            self.log.info("run %s started (%s)", self.keys.run_id, msg.get("mode"))
+        else:
+            self.end = msg
 
     def ready(self, k: int, final: bool) -> bool:
         """Step k can be written: its telemetry is complete, or it is overdue, or final.
@@ -246,6 +270,7 @@ class RecorderProcess:
                 self.counts["steps_missing"] += 1
                 self.tel.pop(k, None)
             else:
+                self.measure()
                 return
             self.states.pop(k - LAG - 1, None)
             self.came.pop(k - LAG - 1, None)
@@ -264,6 +289,9 @@ class RecorderProcess:
         return sum(1 for j in self.states if j > k)
 
     def write(self, k: int) -> None:
+        """Step k from its state and the agents' telemetry: the memory each agent reported
+        for it is kept by reference, and the step is measured and sent to the file with the
+        steps after it (:meth:`measure`)."""
         st = self.states[k]
         ids = st["ids"]
         tel = self.tel.pop(k, {})
@@ -274,34 +302,99 @@ class RecorderProcess:
         if prev is not None:
             missing = (set(ids) & set(prev["ids"])) - set(tel)
             self.counts["telemetry_missing"] += len(missing)
-        n = len(ids)
-        index = {j: a for a, j in enumerate(ids)}
-        d = np.full((n, n), np.nan)
-        dh = np.full((n, n), np.nan)
-        # the trust extension's w_ij, NaN where an agent sent none
-        w = np.full((n, n), np.nan) if self.trust_seen else None
-        for a, i in enumerate(ids):
-            mem = self.memory.get(i)
-            if mem is None:
-                continue
-            nb, dl, hl, wl = mem
-            for col, (j, dj, hj) in enumerate(zip(nb, dl, hl, strict=True)):
-                b = index.get(j)
-                if b is not None:
-                    d[a, b] = dj
-                    dh[a, b] = hj
-                    if w is not None and wl is not None:
-                        w[a, b] = wl[col]
-        x = np.array(st["x"], dtype=float).reshape(n, self.dim)
-        v = np.array(st["vel"], dtype=float).reshape(n, self.dim)
-        pinned = set(st["pins"])
-        pins = np.array([i in pinned for i in ids], dtype=bool)
-        r, d_min, d_max = self.bounds(tuple(ids))
+        ids_t = tuple(ids)
+        first = self.pending[0] if self.pending else None
+        if first is not None and (ids_t != first[1] or self.trust_seen != first[3]):
+            self.measure()  # a batch holds one set of agents, with or without trust
+        mem = [self.memory.get(i) for i in ids]  # each agent's lists, as the messages have them
+        self.pending.append((k, ids_t, st, self.trust_seen, mem))
+        if len(self.pending) >= self.batch_max(len(ids)):
+            self.measure()
+
+    def batch_max(self, n: int) -> int:
+        """Steps of n agents measured together at most (their (n, n) arrays stay small)."""
+        return max(1, min(BATCH, BATCH_CELLS // max(1, n * n)))
+
+    def measure(self) -> None:
+        """The pending steps as arrays, their sensing and their metrics, a batch at once
+        (``world.physics.sense``, ``world.metrics.steps_metrics``: each step's bits as if
+        alone), into the summary and the file."""
+        if not self.pending:
+            return
+        batch, self.pending = self.pending, []
+        ids, trust = batch[0][1], batch[0][3]
+        B, n, dim = len(batch), len(ids), self.dim
+        x = np.array([st["x"] for _, _, st, _, _ in batch], dtype=float).reshape(B, n, dim)
+        v = np.array([st["vel"] for _, _, st, _, _ in batch], dtype=float).reshape(B, n, dim)
+        pins = np.zeros((B, n), dtype=bool)
+        slot = {j: a for a, j in enumerate(ids)}
+        for b, (_, _, st, _, _) in enumerate(batch):
+            pins[b, [slot[i] for i in st["pins"]]] = True  # pins are live ids (decode_state)
+        d, dh, w = self._memory_arrays(batch, ids, trust)
+        r, d_min, d_max = self.bounds(ids)
         s, dist = sense(x, r)
-        met = step_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).as_tuple()
-        self.totals.add(float(st["t"]), met)
-        if self.rec is not None:
-            self.rec.log_step(k, st["t"], ids, x, v, pins, d, dh, s=s, dist=dist, metrics=met, w=w)
+        if B <= ALONE:  # the same bits either way (tests/test_metrics.py); cheaper alone
+            xr = self.x_r
+            mets = [
+                step_metrics(x[b], v[b], s[b], dist[b], pins[b], d[b], dh[b], d_min, d_max, xr)
+                .as_tuple() for b in range(B)
+            ]  # fmt: skip
+        else:
+            mets = steps_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).tolist()
+        for b, (k, _, st, _, _) in enumerate(batch):
+            met = tuple(mets[b])
+            self.totals.add(float(st["t"]), met)
+            if self.rec is not None:
+                self.rec.log_step(
+                    k, st["t"], ids, x[b], v[b], pins[b], d[b], dh[b],
+                    s=s[b], dist=dist[b], metrics=met, w=None if w is None else w[b],
+                )  # fmt: skip
+
+    def _memory_arrays(
+        self, batch: list[tuple[Any, ...]], ids: tuple[int, ...], trust: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(B, n, n) d_ij and dhat_ji of every pending step, NaN where agent ids[a] holds
+        nothing for ids[b] (never seen, or not live now); and the trust extension's w_ij
+        (NaN where an agent sent none), when some agent sent it."""
+        B, n = len(batch), len(ids)
+        rows: list[int] = []  # per (step, agent) that reported: its row, and its count
+        lens: list[int] = []
+        nbs: list[int] = []
+        dl: list[float] = []
+        hl: list[float] = []
+        wl: list[float] = []
+        wlens: list[int] = []
+        for b, (_, _, _, _, mem) in enumerate(batch):
+            for a, got in enumerate(mem):
+                if got is None:
+                    continue
+                rows.append(b * n + a)
+                lens.append(len(got[0]))
+                nbs += got[0]
+                dl += got[1]
+                hl += got[2]
+                if trust:
+                    wlens.append(len(got[0]) if got[3] is not None else 0)
+                    if got[3] is not None:
+                        wl += got[3]
+        d = np.full(B * n * n, np.nan)
+        dh = np.full(B * n * n, np.nan)
+        w = np.full(B * n * n, np.nan) if trust else None
+        if nbs:
+            # column of each neighbour id among the live ids, -1 where it is not live
+            top = max(max(nbs), max(ids)) + 1
+            col = np.full(top, -1, dtype=np.int64)
+            col[list(ids)] = np.arange(n)
+            cj = col[np.array(nbs, dtype=np.int64)]
+            at = np.repeat(np.array(rows, dtype=np.int64) * n, lens) + cj
+            keep = cj >= 0
+            d[at[keep]] = np.array(dl)[keep]
+            dh[at[keep]] = np.array(hl)[keep]
+            if w is not None and wl:
+                has = np.repeat(np.array(wlens) > 0, lens)  # neighbours of agents that sent w
+                w[at[keep & has]] = np.array(wl)[keep[has]]
+        shape = (B, n, n)
+        return d.reshape(shape), dh.reshape(shape), None if w is None else w.reshape(shape)
 
     # -- main -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -342,11 +435,11 @@ class RecorderProcess:
         end_deadline: float | None = None
         while not self.stop.is_set():
             try:
-                kind, msg = self.inbox.get(timeout=0.2)
-                self.handle(kind, msg)
+                kind, item = self.inbox.get(timeout=0.2)
+                self.receive(kind, item)
                 while True:
-                    kind, msg = self.inbox.get_nowait()
-                    self.handle(kind, msg)
+                    kind, item = self.inbox.get_nowait()
+                    self.receive(kind, item)
             except queue.Empty:
                 pass
             self.write_ready()
@@ -365,6 +458,12 @@ class RecorderProcess:
                 self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
                 reason = "world vanished"
                 break
+        while True:  # what came before the end is checked too (its rejects are counted)
+            try:
+                kind, item = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            self.receive(kind, item)
         self.write_ready(final=True)
         summary = self.summary(reason)
         if self.rec is not None:
