@@ -42,9 +42,10 @@ GRACE = 1.0  # ... and this many seconds have passed since its own state came (a
 COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's footer=
-# the steps written in one pass over the inbox are measured together (numpy's cost per call
-# shared by the batch: a fifth of it per step at n = 7 in batches of 50), at most BATCH steps
-# and BATCH_CELLS cells of each (n, n) array; a batch of up to ALONE steps one at a time
+# the steps written in one pass over the inbox are measured together: numpy's cost per call is
+# shared by the batch (at n = 7, 10 steps cost about 0.4 of 10 steps one at a time, 50 about
+# 0.16). At most BATCH steps and BATCH_CELLS cells of each (n, n) array; up to ALONE steps are
+# measured one at a time (step_metrics: cheaper for one or two, the same bits)
 BATCH = 50
 BATCH_CELLS = 1 << 15
 ALONE = 2

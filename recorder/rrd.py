@@ -619,7 +619,9 @@ class RunRecorder:
     def _strip_batch(self, strips: np.ndarray) -> pa.Array:
         """(S, L, dim) points as S line strips of L points, one Arrow array built from numpy
         at once: the SDK's own conversion loops over the strips in Python (a third of a
-        flush's time at n = 7).  The SDK takes an Arrow array of its own type as it is."""
+        flush's time at n = 7).  The SDK takes an Arrow array of its own type as it is (its
+        ``_ARROW_DATATYPE``, private: rerun-sdk is pinned below 0.42, and
+        ``tests/test_recorder.py`` checks the array against the SDK's own conversion)."""
         s, length = strips.shape[0], strips.shape[1]
         batch, vec = (
             (rr.components.LineStrip3DBatch, Vec3DBatch)

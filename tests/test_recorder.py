@@ -249,3 +249,19 @@ def test_kill_9_keeps_data_up_to_last_flush(procs: Procs, tmp_path: Path) -> Non
     ref = run(config(steps=rec.steps - 1, seed=5))
     assert np.array_equal(rec.x, ref.x)
     assert np.array_equal(rec.metrics, ref.metrics, equal_nan=True)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_line_strips_built_from_numpy_are_the_sdks_own(tmp_path: Path, dim: int) -> None:
+    import rerun as rr
+
+    cfg = config(steps=5, dim=dim)
+    with RunRecorder(cfg, tmp_path / "s.rrd", run_id="s") as recorder:
+        sdk = rr.components.LineStrip3DBatch if dim == 3 else rr.components.LineStrip2DBatch
+        rng = np.random.default_rng(dim)
+        for shape in ((0, 2, dim), (1, 2, dim), (9, 2, dim), (4, 7, dim)):  # edges, trails
+            strips = rng.normal(size=shape)
+            ours = recorder._strip_batch(strips)
+            want = sdk(strips.astype(np.float32)).as_arrow_array()
+            assert ours.type == want.type and ours.equals(want), shape
+            assert sdk(ours).as_arrow_array() is ours  # taken as it is, not converted again
