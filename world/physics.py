@@ -113,6 +113,7 @@ class World:
         # per-agent limits u_max_i, v_max_i (robots that differ); inf: the world's alone
         self._u_lim = np.zeros(0)
         self._v_lim = np.zeros(0)
+        self._u_bound = self._v_bound = None  # _bounds of them, set as agents come and go
         self.pins: set[int] = set()
 
     def __contains__(self, i: int) -> bool:
@@ -143,6 +144,7 @@ class World:
         self._r = np.insert(self._r, a, float(r))
         self._u_lim = np.insert(self._u_lim, a, float(u_max))
         self._v_lim = np.insert(self._v_lim, a, float(v_max))
+        self._u_bound, self._v_bound = _bounds(self._u_lim), _bounds(self._v_lim)
 
     def remove(self, i: int) -> None:
         """Remove agent i: nobody senses it from the next observation on."""
@@ -154,6 +156,7 @@ class World:
             self._r = np.delete(self._r, a)
             self._u_lim = np.delete(self._u_lim, a)
             self._v_lim = np.delete(self._v_lim, a)
+            self._u_bound, self._v_bound = _bounds(self._u_lim), _bounds(self._v_lim)
         self.pins.discard(i)
 
     @property
@@ -217,13 +220,12 @@ class World:
         u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
         v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
         """
-        u = np.zeros_like(self._v)
-        for a, i in enumerate(self._ids):
-            c = commands.get(i)
-            if c is not None:
-                u[a] = c
+        ids, dim = self._ids, self.params.dim
+        zero = (0.0,) * dim
+        got = [c if (c := commands.get(i)) is not None else zero for i in ids]
+        u = np.array(got, dtype=float).reshape(len(ids), dim)  # one row per agent, in id order
         self._x, self._v = integrate_rows(
-            self._x, self._v, u, self.params, self._u_lim, self._v_lim
+            self._x, self._v, u, self.params, self._u_bound, self._v_bound
         )
         self.k += 1
 
@@ -249,9 +251,15 @@ def integrate_rows(
         u_max = np.minimum(p.u_max, u_lim)
     if v_lim is not None and not np.isinf(v_lim).all():
         v_max = np.minimum(p.v_max, v_lim)
-    if not np.isinf(u_max).all():
+    if not (math.isinf(u_max) if isinstance(u_max, float) else np.isinf(u_max).all()):
         u = _limit_rows(u, u_max)
     return x + p.ts * v, _limit_rows(v + p.ts * u, v_max)
+
+
+def _bounds(lim: np.ndarray) -> np.ndarray | None:
+    """Per-agent limits for :func:`integrate_rows`, None when every one is inf (the common
+    case: the world's limits alone)."""
+    return None if not lim.size or lim.min() == math.inf else lim
 
 
 def _limit_rows(vec: np.ndarray, bound: float | np.ndarray) -> np.ndarray:
