@@ -159,6 +159,10 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
         elif key in WORLD_FIELDS:
             sc.world[key] = val
         elif key == "adversaries":
+            if not isinstance(val, dict):
+                raise ConfigError(
+                    f"scenario: adversaries must be a table (count, kind, ...), got {val!r}"
+                )
             sc.adversaries = dict(val)
         else:
             raise ConfigError(f"scenario: unknown field {key!r}")
