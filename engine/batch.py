@@ -492,8 +492,13 @@ class Batch:
         state, found, slot = self.memory.state, pr.found[a:b], pr.slot[a:b]
         d, dh = np.full(b - a, math.nan), np.full(b - a, math.nan)
         d[found], dh[found] = state["d"][slot[found]], state["dhat"][slot[found]]
+        w = None
+        if self.trust is not None:  # w_ij as trust_rows: NaN where unseen or without trust
+            w = np.full(b - a, math.nan)
+            w[found] = state["w"][slot[found]]
+            w[~self.trust.on[pr.i[a:b]]] = math.nan
         return SensedPairs(
-            pr.i[a:b] - lo, pr.j[a:b] - lo, pr.dist[a:b].copy(), d, dh, pr.edge[a:b].copy()
+            pr.i[a:b] - lo, pr.j[a:b] - lo, pr.dist[a:b].copy(), d, dh, pr.edge[a:b].copy(), w
         )
 
     def trust_rows(self, f: int) -> np.ndarray | None:
@@ -626,7 +631,7 @@ def run_batch(
     dn = 0 if big else n
     ds, dhs = np.zeros((B, shape, dn, dn)), np.zeros((B, shape, dn, dn))
     kept: list[list[SensedPairs]] = [[] for _ in range(B)]
-    # trust w_ij a recorded step (a dense flock's: a large one's is not exported)
+    # trust w_ij a recorded step (a dense flock's: a large one's is in its pairs, pair_w)
     ws = np.zeros((B, shape, n, n)) if record and batch.trust is not None and not big else None
     mets = small_pages((B, steps + 1, len(METRIC_NAMES)))
     envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None

@@ -277,9 +277,10 @@ def _state(
             pins[a, g] = np.asarray(state["pins"][k], dtype=bool)
             pi, pj = state["pair_i"].get(k, ()), state["pair_j"].get(k, ())
             pd, ph = state.get("d", {}).get(k, ()), state.get("dhat", {}).get(k, ())
-            pairs.append(SensedPairs.of(pi, pj, pd, ph))
+            pw = state.get("trust", {}).get(k)  # the trust extension's w_ij, per pair
+            pairs.append(SensedPairs.of(pi, pj, pd, ph, pw))
         arrays = {"x": x, "v": v, "pins": pins, "d": None, "dhat": None, "pairs": pairs}
-        return ks, ids, {**arrays, "trust": None}  # trust: recorded for dense flocks only
+        return ks, ids, {**arrays, "trust": None}  # a large flock's trust is in its pairs (w)
     d = np.full((K, nmax, nmax), math.nan)
     dhat = np.full((K, nmax, nmax), math.nan)
     trust = np.full((K, nmax, nmax), math.nan) if state.get("trust") else None

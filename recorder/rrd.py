@@ -79,6 +79,7 @@ from world.pairs import (
     ERROR_BINS,
     SensedPairs,
     error_histogram,
+    pair_trust,
     recorded,
     sparse,
 )
@@ -424,7 +425,8 @@ class RunRecorder:
             dhat = np.asarray(dhat, dtype=float).reshape(m, m)
             s, dist, metrics = self._sensed(ids_t, x, v, pins, d, dhat, s, dist, metrics)
             a, b = np.nonzero(s)
-            pairs = SensedPairs(a, b, dist[a, b], d[a, b], dhat[a, b], s[b, a])  # slots
+            wp = None if w is None else np.asarray(w, dtype=float).reshape(m, m)[a, b]
+            pairs = SensedPairs(a, b, dist[a, b], d[a, b], dhat[a, b], s[b, a], wp)  # slots
         if self.large:
             if metrics is None:
                 raise ValueError("a large flock's step is logged with its metrics")
@@ -787,6 +789,8 @@ class RunRecorder:
                 *raw("d", [r.pairs.d for r in rows], plens),
                 *raw("dhat", [r.pairs.dhat for r in rows], plens),
             ]
+            if any(r.pairs.w is not None for r in rows):  # the trust extension's w_ij
+                cols += raw("trust", [pair_trust(r.pairs) for r in rows], plens)
         else:
             cols += [
                 *raw("d", [r.d.ravel() for r in rows], lens * lens),

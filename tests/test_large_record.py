@@ -196,3 +196,35 @@ def test_a_large_flock_given_dense_is_recorded_sparse(tmp_path: Path) -> None:
     assert 5 not in p.i and 5 not in p.j and p.i.size > 0
     np.testing.assert_array_equal(p.d, st.d[p.i, p.j])
     assert np.array_equal(back.x[-1, ids], st.x[ids]) and np.isnan(back.x[-1, 5]).all()
+
+
+def test_a_large_flock_with_trust_records_and_exports_w_per_pair(tmp_path: Path) -> None:
+    """Above the threshold the trust extension's w_ij goes with the sensed pairs: in the
+    export (``pair_w``), in the recording's ``/state`` (read back as ``pairs[a].w``), and from
+    dense (n, n) arrays (the recorder process's way) as well."""
+    from engine import runner
+    from recorder.rrd import RunRecorder
+
+    adv = {"count": 3, "kind": "close"}
+    over = {"n": N, "steps": 12, "seed": 2, "trust": True, "adversaries": adv}
+    cfg = scenario.resolve(scenario.override(scenario.load("large"), over))
+    path = tmp_path / "t.rrd"
+    res, _ = record_run(cfg, path, "t", engine="batch", record_every=1)
+    rec = load(path)
+    off, pw = res.extra["pair_offsets"], res.extra["pair_w"]
+    seen = 0
+    for a, p in enumerate(rec.pairs):
+        want = pw[off[a] : off[a + 1]]
+        assert p.w is not None and np.array_equal(p.w, want, equal_nan=True)
+        seen += int(np.isfinite(want).sum())
+    assert seen > 0 and (pw[np.isfinite(pw)] < 1.0).any()  # trust moved somewhere
+    # the same run through the reference, logged dense as the recorder process does
+    states: list = []
+    runner.run(cfg, record=False, on_step=states.append)
+    ids = np.arange(N)
+    with RunRecorder(cfg, tmp_path / "d.rrd", run_id="d") as dense:
+        for st in states:
+            dense.log_step(st.k, st.t, ids, st.x, st.v, st.pins, st.d, st.dhat, w=st.w)
+    back = load(tmp_path / "d.rrd")
+    for p, st in zip(back.pairs, states, strict=True):
+        np.testing.assert_array_equal(p.w, st.w[p.i, p.j])

@@ -44,7 +44,8 @@ _NONE, _NO = np.zeros(0), np.zeros(0, dtype=bool)
 class SensedPairs:
     """The sensed pairs (i, j), j in N_i, of one flock at the start of a step, sorted by
     (i, j), local ids: D_ij, agent i's d_ij and dhat_ji (NaN when i has not seen j before
-    this step), and whether j senses i too (an edge, model step 2)."""
+    this step), and whether j senses i too (an edge, model step 2); with the trust extension,
+    agent i's w_ij (NaN where i has not seen j, or has no trust)."""
 
     i: np.ndarray  # (P,) int64
     j: np.ndarray  # (P,) int64
@@ -52,6 +53,7 @@ class SensedPairs:
     d: np.ndarray  # (P,) d_ij
     dhat: np.ndarray  # (P,) dhat_ji
     edge: np.ndarray  # (P,) bool
+    w: np.ndarray | None = None  # (P,) w_ij of the trust extension; None without it
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
         """(i, j) of every edge {i, j} once, i < j."""
@@ -67,19 +69,27 @@ class SensedPairs:
         """What the export keeps (``sparse_export``): ids as int32, d and dhat; D and the edges
         dropped (empty), 24 bytes a pair instead of 41."""
         return SensedPairs(
-            self.i.astype(np.int32), self.j.astype(np.int32), _NONE, self.d, self.dhat, _NO
+            self.i.astype(np.int32), self.j.astype(np.int32), _NONE, self.d, self.dhat, _NO, self.w
         )
 
     @classmethod
-    def of(cls, i: np.ndarray, j: np.ndarray, d: np.ndarray, dhat: np.ndarray) -> SensedPairs:
-        """From recorded (i, j, d, dhat) alone: the edges are the pairs listed both ways; D is
-        left NaN (the reader recomputes it from x when it needs it)."""
+    def of(
+        cls,
+        i: np.ndarray,
+        j: np.ndarray,
+        d: np.ndarray,
+        dhat: np.ndarray,
+        w: np.ndarray | None = None,
+    ) -> SensedPairs:
+        """From recorded (i, j, d, dhat[, w]) alone: the edges are the pairs listed both ways;
+        D is left NaN (the reader recomputes it from x when it needs it)."""
         i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
         n = int(max(i.max(initial=-1), j.max(initial=-1))) + 1
         keys = i * n + j
         edge = np.isin(j * n + i, keys)
         nan = np.full(i.size, math.nan)
-        return cls(i, j, nan, np.asarray(d, float), np.asarray(dhat, float), edge)
+        w = None if w is None else np.asarray(w, float)
+        return cls(i, j, nan, np.asarray(d, float), np.asarray(dhat, float), edge, w)
 
 
 def error_histogram(pairs: SensedPairs) -> np.ndarray:
@@ -91,15 +101,24 @@ def error_histogram(pairs: SensedPairs) -> np.ndarray:
 
 def sparse_export(steps: list[SensedPairs]) -> dict[str, np.ndarray]:
     """The export's per-pair arrays of a large flock: ``pair_offsets`` (K+1,) and, for the
-    exported steps concatenated, ``pair_i``, ``pair_j`` (int32), ``pair_d``, ``pair_dhat``:
-    row a's pairs are ``pair_offsets[a]:pair_offsets[a + 1]``."""
+    exported steps concatenated, ``pair_i``, ``pair_j`` (int32), ``pair_d``, ``pair_dhat``,
+    and with the trust extension ``pair_w``: row a's pairs are
+    ``pair_offsets[a]:pair_offsets[a + 1]``."""
     lens = [p.i.size for p in steps]
     cat = np.concatenate
     empty = np.zeros(0)
-    return {
+    out = {
         "pair_offsets": np.concatenate([[0], np.cumsum(lens)]).astype(np.int64),
         "pair_i": cat([p.i for p in steps] or [empty]).astype(np.int32),
         "pair_j": cat([p.j for p in steps] or [empty]).astype(np.int32),
         "pair_d": cat([p.d for p in steps] or [empty]).astype(float),
         "pair_dhat": cat([p.dhat for p in steps] or [empty]).astype(float),
     }
+    if any(p.w is not None for p in steps):
+        out["pair_w"] = cat([pair_trust(p) for p in steps]).astype(float)
+    return out
+
+
+def pair_trust(pairs: SensedPairs) -> np.ndarray:
+    """(P,) w_ij of the pairs, NaN throughout when they carry none."""
+    return pairs.w if pairs.w is not None else np.full(pairs.i.size, math.nan)
