@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import ipaddress
 import logging
 import os
 import queue
@@ -23,6 +24,7 @@ import numpy as np
 import zenoh
 
 from protocol import messages as m
+from protocol.config import ConfigError
 from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
@@ -89,6 +91,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--grpc-port", type=int, default=9876, help="port of the live stream")
     p.add_argument(
+        "--serve-host",
+        default="127.0.0.1",
+        help="IP address the live stream listens on (default %(default)s: this host only; "
+        "0.0.0.0 for a viewer on another host or outside a container: the stream has no "
+        "authentication)",
+    )
+    p.add_argument(
         "--world-timeout",
         type=float,
         default=10.0,
@@ -113,6 +122,13 @@ class RecorderProcess:
         self.args = args
         self.log = log
         self.sc, self.config = cli.resolve_args(args)
+        try:
+            ipaddress.ip_address(args.serve_host)
+        except ValueError:
+            raise ConfigError(
+                f"--serve-host must be an IP address (127.0.0.1, 0.0.0.0, ...), got "
+                f"{args.serve_host!r}"
+            ) from None
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.x_r = np.asarray(self.config.agents[0].x_r, dtype=float)
@@ -412,6 +428,7 @@ class RecorderProcess:
             run_id=self.keys.run_id,
             serve=self.args.serve,
             grpc_port=self.args.grpc_port,
+            serve_host=self.args.serve_host,
             params=self.params,
             footer=FOOTERS[self.args.footer],
         )

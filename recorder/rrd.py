@@ -48,9 +48,11 @@ the last complete frame, and says it is truncated.
 from __future__ import annotations
 
 import functools
+import ipaddress
 import json
 import math
 import platform
+import socket
 import subprocess
 import time
 from collections import deque
@@ -212,7 +214,9 @@ class RunRecorder:
     ``config`` is the resolved run (its scenario, seed, every agent's parameters and roles go
     into the recording's properties); ``path`` defaults to ``runs/<run_id>.rrd``; ``serve``
     also serves the stream over gRPC for a live viewer (``rerun --connect <url>``, see
-    :attr:`url`) while writing the file.  Use as a context manager, or call :meth:`close`.
+    :attr:`url`) on ``serve_host`` (an IP address: 127.0.0.1 by default, 0.0.0.0 for a viewer
+    on another host or outside a container; the stream has no authentication) while writing
+    the file.  Use as a context manager, or call :meth:`close`.
     """
 
     def __init__(
@@ -223,6 +227,7 @@ class RunRecorder:
         run_id: str | None = None,
         serve: bool = False,
         grpc_port: int = 9876,
+        serve_host: str = "127.0.0.1",
         flush_steps: int = 1000,
         flush_seconds: float = 1.0,
         trail_seconds: float = 2.0,
@@ -292,10 +297,13 @@ class RunRecorder:
         if serve:
             self.rec.set_sinks(
                 rr.FileSink(str(self.path), write_footer=self.footer),
-                rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc_port),
+                rr.GrpcServerSink(bind_ip=serve_host, port=grpc_port),
                 default_blueprint=bp,
             )
-            self.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            wildcard = ipaddress.ip_address(serve_host).is_unspecified  # every interface
+            host = socket.gethostname() if wildcard else serve_host
+            host = f"[{host}]" if ":" in host else host
+            self.url = f"rerun+http://{host}:{grpc_port}/proxy"
         else:
             self.rec.save(self.path, default_blueprint=bp, write_footer=self.footer)
         self._log_header()

@@ -265,3 +265,39 @@ def test_line_strips_built_from_numpy_are_the_sdks_own(tmp_path: Path, dim: int)
             want = sdk(strips.astype(np.float32)).as_arrow_array()
             assert ours.type == want.type and ours.equals(want), shape
             assert sdk(ours).as_arrow_array() is ours  # taken as it is, not converted again
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_the_live_stream_listens_where_it_is_told(tmp_path: Path, host: str) -> None:
+    import socket
+
+    with socket.socket() as s:  # a free port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with RunRecorder(
+        config(steps=5), tmp_path / "l.rrd", run_id="l", serve=True, grpc_port=port,
+        serve_host=host,
+    ) as recorder:  # fmt: skip
+        want = "127.0.0.1" if host == "127.0.0.1" else socket.gethostname()
+        assert recorder.url == f"rerun+http://{want}:{port}/proxy"
+
+        # something listens on the port, from this host either way
+        def answers() -> bool:
+            with socket.socket() as c:
+                return c.connect_ex(("127.0.0.1", port)) == 0
+
+        wait_for(answers, 10, "the live stream to listen")
+        listening = Path("/proc/net/tcp").read_text().lower()
+        bound = "0100007f" if host == "127.0.0.1" else "00000000"  # 127.0.0.1 or 0.0.0.0
+        assert f"{bound}:{port:04x} 00000000:0000 0a" in listening
+
+
+def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:
+    import logging
+
+    from protocol.config import ConfigError
+    from recorder.process import RecorderProcess, parse_args
+
+    args = parse_args(["--run-id", "h", "--record-dir", str(tmp_path), "--serve-host", "far"])
+    with pytest.raises(ConfigError, match="--serve-host must be an IP address"):
+        RecorderProcess(args, logging.getLogger("h"))
