@@ -172,7 +172,8 @@ def steps_metrics(
     ok = s & ~np.isnan(e)
     ce = np.count_nonzero(ok, axis=(1, 2))
     err = np.abs(e[ok])  # every step's |e_ij|, one step after the other
-    ends_e, ends_d = np.cumsum(ne).tolist(), np.cumsum(ce).tolist()
+    cum_e = np.cumsum(ne)  # where each step's edges end in edge_d
+    ends_e, ends_d = cum_e.tolist(), np.cumsum(ce).tolist()
     means, errs = out[:, col("edge_mean")], out[:, col("sep_error")]  # views: written into
     a = c = 0
     for k in range(B):  # the sums, a step at a time
@@ -183,7 +184,7 @@ def steps_metrics(
         a, c = ends_e[k], ends_d[k]
     has = ne > 0
     if edge_d.size:
-        at = (np.cumsum(ne) - ne)[has]
+        at = (cum_e - ne)[has]
         out[has, col("edge_min")] = np.minimum.reduceat(edge_d, at)
         out[has, col("edge_max")] = np.maximum.reduceat(edge_d, at)
     if n > 1:
