@@ -39,7 +39,10 @@ from runconfig.run import RunConfig
 from runconfig.scenario import Scenario
 
 PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many steps
-TELEMETRY_BATCH = 10  # steps of telemetry sent together (one message, not one per step) ...
+# steps of telemetry sent together (one message, not one per step) ...: 50 rather than 10
+# cut the recorder's CPU a step by a fifth and the router's by a tenth at n = 7 (lockstep,
+# recorded, 2026-12-18, tools/cpu_share.py, three interleaved pairs); slower runs send on age
+TELEMETRY_BATCH = 50
 TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
 # the main thread wakes this often when nothing happens (the world's presence and a stop wake
 # it at once): each wake costs CPU in every agent process, so not every 0.1 s
