@@ -2,9 +2,10 @@
 
 Every process is a Zenoh *client* of a router (``python -m protocol.router``), with multicast
 and gossip scouting off and shared memory off (first messages over shared memory were seen
-to vanish).  ``--connect``, ``--listen`` and ``--zenoh-config FILE`` are the same on every
-process, and so are ``--user NAME --password-file FILE`` (authenticate to a secure router, see
-:mod:`protocol.security`).
+to vanish), and with room for 16 batches of state and telemetry on a link
+(:data:`DATA_LOW_BATCHES`).  ``--connect``, ``--listen`` and ``--zenoh-config FILE`` are the
+same on every process, and so are ``--user NAME --password-file FILE`` (authenticate to a
+secure router, see :mod:`protocol.security`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,13 @@ from typing import Any
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# batches of 64 KB a link may queue for data_low (the state and the telemetry: Drop, see
+# docs/protocol.md 1) before a put waits 1 ms and drops.  Zenoh's default is 2: a router
+# whose recorder fell behind for some tens of ms dropped telemetry (n = 100, 300 steps:
+# 967 and 1,639 telemetry missing; n = 300, 60 steps: 790) where 16 dropped none (0, 0; 0),
+# at the same rate.  16 is Zenoh's maximum (with 32 no client could connect to the router);
+# the batches are allocated only when a link's queue holds them.
+DATA_LOW_BATCHES = 16
 CONNECT_TIMEOUT_MS = 15_000  # a client waits this long for its router at start
 
 
@@ -83,6 +91,7 @@ def make_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    conf.insert_json5("transport/link/tx/queue/size/data_low", str(DATA_LOW_BATCHES))
     if mode == "router":
         conf.insert_json5("transport/unicast/max_sessions", "10000")
         conf.insert_json5("transport/unicast/max_links", "4")

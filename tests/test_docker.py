@@ -345,6 +345,7 @@ def test_secrets_service_writes_the_runs_credentials(
         "scouting/multicast/enabled",
         "scouting/gossip/enabled",
         "transport/shared_memory/enabled",
+        "transport/link/tx/queue/size/data_low",
     ):
         assert conf.get_json(key) == base.get_json(key), key
     acl = json.loads(conf.get_json("access_control"))
@@ -361,7 +362,7 @@ def test_secrets_service_writes_the_runs_credentials(
 def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
     import zenoh
 
-    from protocol.transport import make_config
+    from protocol.transport import DATA_LOW_BATCHES, make_config
 
     conf = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
     get = lambda key: json.loads(conf.get_json(key))  # noqa: E731
@@ -371,6 +372,7 @@ def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
     assert get("scouting/gossip/enabled") is False
     assert get("transport/shared_memory/enabled") is False
     assert get("transport/unicast/max_sessions") >= 1000
+    assert get("transport/link/tx/queue/size/data_low") == DATA_LOW_BATCHES
     # a router really opens with it (on a free loopback port instead of 0.0.0.0:7447) and a
     # client of the project's own config joins it
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -347,3 +347,18 @@ def test_denial_log_reports_attempts_not_cache_evaluations() -> None:
         d.feed(line + "\n")
     assert records == ["denied: agent-5 may not put on flock/r/command/3 (1 time(s))"]
     assert d.summary().startswith("2 refused message(s) of 1 kind(s)")
+
+
+def test_the_zenohd_router_file_has_the_network_settings_of_the_projects_router() -> None:
+    """router.json5 for zenohd (``ROUTER_NETWORK``) sets what ``make_config`` sets for
+    ``python -m protocol.router``, among it the 16 DataLow batches a link may queue (state
+    and telemetry, not dropped when a recorder falls behind): clients have them too."""
+    from protocol.security.files import ROUTER_NETWORK
+    from protocol.transport import DATA_LOW_BATCHES, make_config
+
+    router = make_config("router", listen=["tcp/127.0.0.1:7447"])
+    for key, val in ROUTER_NETWORK.items():
+        assert json.loads(router.get_json(key)) == val, key
+    assert ROUTER_NETWORK["transport/link/tx/queue/size/data_low"] == DATA_LOW_BATCHES == 16
+    client = make_config("client", connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(client.get_json("transport/link/tx/queue/size/data_low")) == 16

@@ -20,6 +20,7 @@ from protocol.security.names import (
     session_zid,
     users_of,
 )
+from protocol.transport import DATA_LOW_BATCHES
 
 
 def client_settings(user: str, password: str, certs: Path | None = None) -> dict[str, Any]:
@@ -71,6 +72,7 @@ ROUTER_NETWORK: dict[str, Any] = {
     "transport/shared_memory/enabled": False,
     "transport/unicast/max_sessions": 10000,
     "transport/unicast/max_links": 4,
+    "transport/link/tx/queue/size/data_low": DATA_LOW_BATCHES,
 }
 
 
