@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import gc
 import ipaddress
 import logging
 import os
@@ -51,6 +52,20 @@ FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's fo
 BATCH = 50
 BATCH_CELLS = 1 << 15
 ALONE = 2
+# Python's cyclic garbage collector: a young generation collected every this many net new
+# containers, not 700.  The recorder's decoded messages live for a fraction of a second, and
+# with 700 it spent 117 ms in 256 collections in a 4,000-step run at n = 7 (about 30 us a
+# step, a tenth of its CPU); 165 ms in 300 steps at n = 100.  With everything alive at start
+# frozen (numpy, Rerun, Zenoh: never scanned again) and this threshold: 0 ms, and 23-28 ms
+# at n = 100.  The agents and the world make almost no garbage (1 collection in 4,000 steps).
+GC_YOUNG = 50_000
+
+
+def quiet_gc() -> None:
+    """Freeze what is alive now out of the garbage collector's sight, and collect the young
+    generation only every :data:`GC_YOUNG` net new containers (cycles are still collected)."""
+    gc.freeze()
+    gc.set_threshold(GC_YOUNG)
 
 
 def free_path(path: Path) -> Path:
@@ -438,6 +453,7 @@ class RecorderProcess:
     def _run(self, session: zenoh.Session) -> int:
         keys = self.keys
         self._open_recording()
+        quiet_gc()  # after Rerun's start: its objects are frozen too
         live = session.liveliness()
         self._keep = [
             session.declare_subscriber(keys.state, self.on_state),
