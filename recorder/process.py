@@ -12,7 +12,6 @@ import argparse
 import contextlib
 import functools
 import gc
-import ipaddress
 import logging
 import os
 import queue
@@ -37,6 +36,7 @@ from protocol.transport import (
 )
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
+from runconfig.stream import add_stream_args, check_stream_args
 from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
 
@@ -94,7 +94,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="messages queued at most while the recorder is busy; more are dropped, newest "
         "first, and counted (default %(default)s)",
     )
-    p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
+    add_stream_args(p)
     p.add_argument(
         "--footer",
         choices=list(FOOTERS),
@@ -103,14 +103,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "verify`), which Rerun keeps in memory until the end: auto (default) for runs of at "
         f"most {FOOTER_MAX_STEPS:,} steps, so a long run's memory stays flat; "
         "`rerun rrd optimize` adds one afterwards",
-    )
-    p.add_argument("--grpc-port", type=int, default=9876, help="port of the live stream")
-    p.add_argument(
-        "--serve-host",
-        default="127.0.0.1",
-        help="IP address the live stream listens on (default %(default)s: this host only; "
-        "0.0.0.0 for a viewer on another host or outside a container: the stream has no "
-        "authentication)",
     )
     p.add_argument(
         "--world-timeout",
@@ -138,12 +130,9 @@ class RecorderProcess:
         self.log = log
         self.sc, self.config = cli.resolve_args(args)
         try:
-            ipaddress.ip_address(args.serve_host)
-        except ValueError:
-            raise ConfigError(
-                f"--serve-host must be an IP address (127.0.0.1, 0.0.0.0, ...), got "
-                f"{args.serve_host!r}"
-            ) from None
+            check_stream_args(args)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.x_r = np.asarray(self.config.agents[0].x_r, dtype=float)

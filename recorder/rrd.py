@@ -48,11 +48,9 @@ the last complete frame, and says it is truncated.
 from __future__ import annotations
 
 import functools
-import ipaddress
 import json
 import math
 import platform
-import socket
 import subprocess
 import time
 from collections import deque
@@ -74,6 +72,7 @@ from recorder.bins import pair_image
 from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
+from runconfig.stream import GRPC_PORT, SERVE_HOST, stream_url
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
 from world.pairs import (
     DENSE_PAIRS_MAX_N,
@@ -226,8 +225,8 @@ class RunRecorder:
         *,
         run_id: str | None = None,
         serve: bool = False,
-        grpc_port: int = 9876,
-        serve_host: str = "127.0.0.1",
+        grpc_port: int = GRPC_PORT,
+        serve_host: str = SERVE_HOST,
         flush_steps: int = 1000,
         flush_seconds: float = 1.0,
         trail_seconds: float = 2.0,
@@ -300,10 +299,7 @@ class RunRecorder:
                 rr.GrpcServerSink(bind_ip=serve_host, port=grpc_port),
                 default_blueprint=bp,
             )
-            wildcard = ipaddress.ip_address(serve_host).is_unspecified  # every interface
-            host = socket.gethostname() if wildcard else serve_host
-            host = f"[{host}]" if ":" in host else host
-            self.url = f"rerun+http://{host}:{grpc_port}/proxy"
+            self.url = stream_url(serve_host, grpc_port)
         else:
             self.rec.save(self.path, default_blueprint=bp, write_footer=self.footer)
         self._log_header()

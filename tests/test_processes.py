@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, Procs, Watch, env, wait_for
+from procs import ROOT, Procs, Watch, env, free_port, wait_for
 
 from engine.runner import run
 from protocol import messages as m
@@ -285,6 +285,42 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     assert "interrupted" in text and re.search(r"^steps\s+\d+", text, re.M), text
     assert f"recording: {tmp_path / f'stop{sig}.rrd'}" in text, text
     assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
+
+
+def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
+    """``spawn --serve --serve-host 0.0.0.0 --grpc-port P``: the recorder's stream listens on
+    every interface at P while the run goes, and spawn says what to connect to; an address
+    that is not one is refused before anything starts."""
+    import socket
+
+    bad = run_spawn(tmp_path, "--n", "3", "--serve", "--serve-host", "far", timeout=60)
+    assert bad.returncode == 2 and "--serve-host must be an IP address" in bad.stderr
+    port = free_port()
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", "3", "--duration", "600"]
+    cmd += ["--serve", "--serve-host", "0.0.0.0", "--grpc-port", str(port), "--quiet"]
+    cmd += ["--run-id", "live", "--record-dir", str(tmp_path)]
+    spawn = subprocess.Popen(
+        cmd,
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        listening = f"00000000:{port:04X} 00000000:0000 0A"  # 0.0.0.0:port, LISTEN
+        wait_for(lambda: listening in Path("/proc/net/tcp").read_text(), 60, "the stream to listen")
+        spawn.send_signal(signal.SIGTERM)
+        out, _ = spawn.communicate(timeout=30)
+    finally:
+        if spawn.poll() is None:
+            os.killpg(spawn.pid, signal.SIGKILL)
+        for p in descendants(spawn.pid) if spawn.poll() is None else ():
+            os.kill(p, signal.SIGKILL)
+        spawn.wait(5)
+    text = out.decode(errors="replace")
+    url = f"rerun+http://{socket.gethostname()}:{port}/proxy"
+    assert f"live stream: rerun --connect {url}" in text, text
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
