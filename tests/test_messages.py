@@ -184,3 +184,40 @@ def test_encode_is_msgpack_in_every_thread_and_after_a_failure() -> None:
     for t in threads:
         t.join()
     assert not bad
+
+
+def test_a_steps_beacons_are_the_bytes_of_beacon() -> None:
+    """``Beacons`` (the world's fast path) gives, byte for byte, what ``beacon`` gives: for
+    flocks of 1 to 40 agents in 2 and 3 dimensions, any neighbour sets (fixarray and array 16
+    headers), pinned or not, with and without obstacles and a moving reference."""
+    import numpy as np
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        n, dim = int(rng.integers(1, 41)), int(rng.choice([2, 3]))
+        xl = (rng.normal(size=(n, dim)) * 10).tolist()
+        vl = rng.normal(size=(n, dim)).tolist()
+        ids = sorted(rng.choice(10_000, size=n, replace=False).tolist())
+        step = int(rng.integers(0, 1 << 40))
+        beacons = m.Beacons(step, xl, vl)
+        for a in range(n):
+            rows = [b for b in range(n) if b != a and rng.random() < rng.random()]
+            nb = [ids[b] for b in rows]
+            pinned = bool(rng.random() < 0.3)
+            extra: tuple[Any, ...] = ()
+            if trial % 3 == 1:  # obstacles (possibly none) and a moving reference
+                nbx = int(rng.integers(0, 4))
+                extra = (
+                    rng.normal(size=(nbx, dim)).tolist(),
+                    rng.normal(size=(nbx, dim)).tolist(),
+                    (rng.normal(size=dim).tolist(), rng.normal(size=dim).tolist()),
+                )
+            elif trial % 3 == 2:
+                extra = ([[1.0] * dim], [[0.0] * dim], None)
+            want = m.beacon(
+                step, ids[a], xl[a], vl[a], pinned, nb, [xl[b] for b in rows],
+                [vl[b] for b in rows], *extra,
+            )  # fmt: skip
+            assert beacons.beacon(a, ids[a], pinned, nb, rows, *extra) == want, (trial, a)
+    for k in (0, 1, 15, 16, 65535, 65536):
+        assert m._array_header(k) == msgpack.packb([0] * k)[: len(m._array_header(k))]

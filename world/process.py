@@ -459,24 +459,12 @@ class WorldProcess:
         """Model step 4: each agent's own state, pin flag and sensed neighbours, by id."""
         pins = self.world.pins
         env = self.world.surroundings() if self.world.environment else {}
+        beacons = m.Beacons(k, xl, vl)  # m.beacon's bytes, each vector packed once
         for a, rows in enumerate(neighbours(s)):
             i = ids[a]
             bx, bv, ref = env.get(i, (None, None, None))
-            self.beacon_pub[i].put(
-                m.beacon(
-                    k,
-                    i,
-                    xl[a],
-                    vl[a],
-                    i in pins,
-                    [ids[b] for b in rows],
-                    [xl[b] for b in rows],
-                    [vl[b] for b in rows],
-                    bx,
-                    bv,
-                    ref,
-                )
-            )
+            msg = beacons.beacon(a, i, i in pins, [ids[b] for b in rows], rows, bx, bv, ref)
+            self.beacon_pub[i].put(msg)
 
     def collect_lockstep(
         self, k: int, asked: set[int], epoch: int, state_msg: bytes, beacons: tuple
