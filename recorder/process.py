@@ -56,8 +56,9 @@ ALONE = 2
 # containers, not 700.  The recorder's decoded messages live for a fraction of a second, and
 # with 700 it spent 117 ms in 256 collections in a 4,000-step run at n = 7 (about 30 us a
 # step, a tenth of its CPU); 165 ms in 300 steps at n = 100.  With everything alive at start
-# frozen (numpy, Rerun, Zenoh: never scanned again) and this threshold: 0 ms, and 23-28 ms
-# at n = 100.  The agents and the world make almost no garbage (1 collection in 4,000 steps).
+# frozen (numpy, Rerun, Zenoh: never scanned again) and this threshold: 0 ms, and 15-28 ms
+# at n = 100 (three runs).  The agents and the world make almost no garbage (1 collection
+# in 4,000 steps).
 GC_YOUNG = 50_000
 
 

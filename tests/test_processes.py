@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -227,21 +229,11 @@ def alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
-    cmd = [
-        sys.executable,
-        str(ROOT / "tools" / "spawn.py"),
-        "--n",
-        str(N),
-        "--duration",
-        "600",
-        "--run-id",
-        f"stop{sig}",
-        "--record-dir",
-        str(tmp_path),
-        "--quiet",
-    ]
+@contextlib.contextmanager
+def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
+    """``tools/spawn.py FLAGS`` started in its own session (output in a pipe), recording into
+    ``tmp_path``; killed with every process it started if still running at the end."""
+    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), *flags, "--record-dir", str(tmp_path)]
     spawn = subprocess.Popen(
         cmd,
         cwd=tmp_path,
@@ -251,6 +243,19 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
         start_new_session=True,
     )
     try:
+        yield spawn
+    finally:
+        if spawn.poll() is None:
+            os.killpg(spawn.pid, signal.SIGKILL)
+        for p in descendants(spawn.pid) if spawn.poll() is None else ():
+            os.kill(p, signal.SIGKILL)
+        spawn.wait(5)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
+    flags = ("--n", str(N), "--duration", "600", "--run-id", f"stop{sig}", "--quiet")
+    with spawn_running(tmp_path, *flags) as spawn:
         log = tmp_path / f"stop{sig}.log"
         wait_for(
             lambda: (
@@ -272,12 +277,6 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
         # the README's 2 s for every process, plus scheduling slack on a loaded machine
         wait_for(lambda: not any(alive(p) for p in kids), STOP_LIMIT, "every child to exit")
         took = time.monotonic() - t0
-    finally:
-        if spawn.poll() is None:
-            os.killpg(spawn.pid, signal.SIGKILL)
-        for p in descendants(spawn.pid) if spawn.poll() is None else ():
-            os.kill(p, signal.SIGKILL)
-        spawn.wait(5)
     assert spawn.returncode != 0
     assert took <= STOP_LIMIT, took
     # and it still says what was done: the steps, and where the recording is
@@ -296,28 +295,13 @@ def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     bad = run_spawn(tmp_path, "--n", "3", "--serve", "--serve-host", "far", timeout=60)
     assert bad.returncode == 2 and "--serve-host must be an IP address" in bad.stderr
     port = free_port()
-    cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", "3", "--duration", "600"]
-    cmd += ["--serve", "--serve-host", "0.0.0.0", "--grpc-port", str(port), "--quiet"]
-    cmd += ["--run-id", "live", "--record-dir", str(tmp_path)]
-    spawn = subprocess.Popen(
-        cmd,
-        cwd=tmp_path,
-        env=env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    try:
+    flags = ("--n", "3", "--duration", "600", "--serve", "--serve-host", "0.0.0.0")
+    flags += ("--grpc-port", str(port), "--quiet", "--run-id", "live")
+    with spawn_running(tmp_path, *flags) as spawn:
         listening = f"00000000:{port:04X} 00000000:0000 0A"  # 0.0.0.0:port, LISTEN
         wait_for(lambda: listening in Path("/proc/net/tcp").read_text(), 60, "the stream to listen")
         spawn.send_signal(signal.SIGTERM)
         out, _ = spawn.communicate(timeout=30)
-    finally:
-        if spawn.poll() is None:
-            os.killpg(spawn.pid, signal.SIGKILL)
-        for p in descendants(spawn.pid) if spawn.poll() is None else ():
-            os.kill(p, signal.SIGKILL)
-        spawn.wait(5)
     text = out.decode(errors="replace")
     url = f"rerun+http://{socket.gethostname()}:{port}/proxy"
     assert f"live stream: rerun --connect {url}" in text, text
