@@ -156,6 +156,11 @@ class RecorderProcess:
         self.top: tuple[int, float] | None = None  # newest state step seen and when
         self.states: dict[int, dict[str, Any]] = {}
         self.came: dict[int, float] = {}  # when each state came
+        # every message that came before this time has been read (the inbox was empty then):
+        # steps are judged overdue against it, not against the clock while they are being
+        # written, so the time the recorder spends writing never makes a step overdue whose
+        # telemetry is waiting in the inbox (None: now, for a recorder driven by hand)
+        self.clock: float | None = None
         self.tel: dict[int, dict[int, dict[str, Any]]] = {}
         # each agent's last telemetry: nb, d, dhat, and w (the trust extension's, version 3)
         self.memory: dict[int, tuple[list[int], list[float], list[float], list[float] | None]] = {}
@@ -268,8 +273,9 @@ class RecorderProcess:
     def ready(self, k: int, final: bool) -> bool:
         """Step k can be written: its telemetry is complete, or it is overdue, or final.
 
-        Overdue: LAG later states are here and GRACE s have passed since state k came (under
-        load an agent's telemetry lags the world's states by many lockstep steps).
+        Overdue: LAG later states are here and GRACE s have passed since state k came, up to
+        when the inbox was last empty (:attr:`clock`): under load an agent's telemetry lags
+        the world's states by many lockstep steps.
         """
         st = self.states.get(k)
         if st is None:
@@ -280,7 +286,11 @@ class RecorderProcess:
         want = set(st["ids"]) & set(prev["ids"]) if prev is not None else set()
         if want <= set(self.tel.get(k, {})):
             return True
-        return self._later(k) >= LAG and time.monotonic() - self.came[k] >= GRACE
+        return self._later(k) >= LAG and self._now() - self.came[k] >= GRACE
+
+    def _now(self) -> float:
+        """Up to when every message is in: :attr:`clock`, or now."""
+        return self.clock if self.clock is not None else time.monotonic()
 
     def write_ready(self, final: bool = False) -> None:
         while True:
@@ -304,7 +314,7 @@ class RecorderProcess:
         later = [j for j in self.states if j > k]
         if final or len(later) <= LAG:
             return final and bool(later)
-        return time.monotonic() - self.came[min(later)] >= GRACE
+        return self._now() - self.came[min(later)] >= GRACE
 
     def _later(self, k: int) -> int:
         """How many states after step k are here."""
@@ -466,6 +476,7 @@ class RecorderProcess:
                     self.receive(kind, item)
             except queue.Empty:
                 pass
+            self.clock = time.monotonic()  # the inbox was empty: all that came is read
             self.write_ready()
             # let messages gather: one wake for many of them, not one per message (the file
             # is written seconds behind anyway, see LAG and GRACE); a stop ends the wait

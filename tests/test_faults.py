@@ -411,6 +411,42 @@ def test_the_recorder_skips_a_lost_state_instead_of_waiting_forever(tmp_path: Pa
     assert len(proc.states) <= 2 * rp.LAG + 2
 
 
+def test_time_spent_writing_never_makes_a_step_overdue(tmp_path: Path, monkeypatch) -> None:
+    """Step 5 waits for agent 1's telemetry. However long the recorder then takes to write
+    (seconds later by the wall clock), step 5 is not overdue before GRACE s have passed
+    since its state came, counted up to when the inbox was last found empty: its telemetry
+    may be waiting in the inbox, and is in the recording once read."""
+    import types
+
+    import recorder.process as rp
+
+    proc = unit_recorder(tmp_path)
+    for k in range(20):
+        proc.handle("state", state(k, [0, 1]))
+        for i in (0, 1):
+            if (k, i) != (5, 1):
+                proc.handle("telemetry", {"step": k, "id": i, "nb": [], "d": [], "dhat": []})
+    proc.clock = max(proc.came.values())  # the inbox was empty just after the last state
+    late = types.SimpleNamespace(monotonic=lambda: proc.clock + 10 * rp.GRACE)
+    monkeypatch.setattr(rp, "time", late)  # the wall clock, while the steps are written
+    proc.write_ready()
+    assert proc.next_k == 5 and proc.counts["telemetry_missing"] == 0
+    # the telemetry was in the inbox after all: read in the next pass, step 5 is complete
+    proc.handle("telemetry", {"step": 5, "id": 1, "nb": [], "d": [], "dhat": []})
+    proc.write_ready()
+    assert proc.next_k == 20
+    assert proc.counts["telemetry_missing"] == 0
+    # a step whose telemetry really never comes is written once GRACE s of the inbox passed
+    proc.handle("state", state(20, [0, 1]))
+    for k in range(21, 30):
+        proc.handle("state", state(k, [0, 1]))
+        for i in (0, 1):
+            proc.handle("telemetry", {"step": k, "id": i, "nb": [], "d": [], "dhat": []})
+    proc.clock = proc.came[20] + rp.GRACE
+    proc.write_ready()
+    assert proc.next_k > 20 and proc.counts["telemetry_missing"] == 2  # step 20: agents 0, 1
+
+
 def test_a_late_recorder_records_from_the_step_it_joins(tmp_path: Path) -> None:
     proc = unit_recorder(tmp_path)
     proc.handle("telemetry", {"step": 499, "id": 0, "nb": [], "d": [], "dhat": []})
