@@ -18,7 +18,7 @@ import queue
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -67,6 +67,16 @@ def quiet_gc() -> None:
     generation only every :data:`GC_YOUNG` net new containers (cycles are still collected)."""
     gc.freeze()
     gc.set_threshold(GC_YOUNG)
+
+
+class _Pending(NamedTuple):
+    """A step written but not yet measured (:meth:`RecorderProcess.measure`)."""
+
+    k: int
+    ids: tuple[int, ...]
+    state: dict[str, Any]
+    trust: bool  # some agent has sent its w_ij by this step
+    memories: list[Any]  # each agent's (nb, d, dhat, w) lists from its telemetry, or None
 
 
 def free_path(path: Path) -> Path:
@@ -173,8 +183,8 @@ class RecorderProcess:
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
         self.rec: RunRecorder | None = None  # opened by run()
-        # steps not yet measured, all of the same agents: (k, ids, state, trust, memories)
-        self.pending: list[tuple[Any, ...]] = []
+        # steps not yet measured, all of the same agents
+        self.pending: list[_Pending] = []
 
     # -- callbacks: queue the bytes; the main thread checks, decodes and does the work ----
     def _queue(self, kind: str, item: tuple[str, bytes]) -> None:
@@ -234,6 +244,15 @@ class RecorderProcess:
                 self.handle(kind, msg)
         except m.ProtocolError as e:
             self.rejects.reject(key, str(e))
+
+    def drain(self) -> None:
+        """:meth:`receive` every message in the inbox, until it is empty."""
+        while True:
+            try:
+                kind, item = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.receive(kind, item)
 
     def handle(self, kind: str, msg: dict[str, Any]) -> None:
         """A checked message, kept for its step (telemetry: one step's)."""
@@ -336,10 +355,10 @@ class RecorderProcess:
             self.counts["telemetry_missing"] += len(missing)
         ids_t = tuple(ids)
         first = self.pending[0] if self.pending else None
-        if first is not None and (ids_t != first[1] or self.trust_seen != first[3]):
+        if first is not None and (ids_t != first.ids or self.trust_seen != first.trust):
             self.measure()  # a batch holds one set of agents, with or without trust
         mem = [self.memory.get(i) for i in ids]  # each agent's lists, as the messages have them
-        self.pending.append((k, ids_t, st, self.trust_seen, mem))
+        self.pending.append(_Pending(k, ids_t, st, self.trust_seen, mem))
         if len(self.pending) >= self.batch_max(len(ids)):
             self.measure()
 
@@ -354,14 +373,14 @@ class RecorderProcess:
         if not self.pending:
             return
         batch, self.pending = self.pending, []
-        ids, trust = batch[0][1], batch[0][3]
+        ids, trust = batch[0].ids, batch[0].trust
         B, n, dim = len(batch), len(ids), self.dim
-        x = np.array([st["x"] for _, _, st, _, _ in batch], dtype=float).reshape(B, n, dim)
-        v = np.array([st["vel"] for _, _, st, _, _ in batch], dtype=float).reshape(B, n, dim)
+        x = np.array([p.state["x"] for p in batch], dtype=float).reshape(B, n, dim)
+        v = np.array([p.state["vel"] for p in batch], dtype=float).reshape(B, n, dim)
         pins = np.zeros((B, n), dtype=bool)
         slot = {j: a for a, j in enumerate(ids)}
-        for b, (_, _, st, _, _) in enumerate(batch):
-            pins[b, [slot[i] for i in st["pins"]]] = True  # pins are live ids (decode_state)
+        for b, p in enumerate(batch):
+            pins[b, [slot[i] for i in p.state["pins"]]] = True  # pins are live ids (decode_state)
         d, dh, w = self._memory_arrays(batch, ids, trust)
         r, d_min, d_max = self.bounds(ids)
         s, dist = sense(x, r)
@@ -373,17 +392,17 @@ class RecorderProcess:
             ]  # fmt: skip
         else:
             mets = steps_metrics(x, v, s, dist, pins, d, dh, d_min, d_max, self.x_r).tolist()
-        for b, (k, _, st, _, _) in enumerate(batch):
+        for b, p in enumerate(batch):
             met = tuple(mets[b])
-            self.totals.add(float(st["t"]), met)
+            self.totals.add(float(p.state["t"]), met)
             if self.rec is not None:
                 self.rec.log_step(
-                    k, st["t"], ids, x[b], v[b], pins[b], d[b], dh[b],
+                    p.k, p.state["t"], ids, x[b], v[b], pins[b], d[b], dh[b],
                     s=s[b], dist=dist[b], metrics=met, w=None if w is None else w[b],
                 )  # fmt: skip
 
     def _memory_arrays(
-        self, batch: list[tuple[Any, ...]], ids: tuple[int, ...], trust: bool
+        self, batch: list[_Pending], ids: tuple[int, ...], trust: bool
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(B, n, n) d_ij and dhat_ji of every pending step, NaN where agent ids[a] holds
         nothing for ids[b] (never seen, or not live now); and the trust extension's w_ij
@@ -396,8 +415,8 @@ class RecorderProcess:
         hl: list[float] = []
         wl: list[float] = []
         wlens: list[int] = []
-        for b, (_, _, _, _, mem) in enumerate(batch):
-            for a, got in enumerate(mem):
+        for b, p in enumerate(batch):
+            for a, got in enumerate(p.memories):
                 if got is None:
                     continue
                 rows.append(b * n + a)
@@ -471,11 +490,9 @@ class RecorderProcess:
             try:
                 kind, item = self.inbox.get(timeout=0.2)
                 self.receive(kind, item)
-                while True:
-                    kind, item = self.inbox.get_nowait()
-                    self.receive(kind, item)
             except queue.Empty:
                 pass
+            self.drain()
             self.clock = time.monotonic()  # the inbox was empty: all that came is read
             self.write_ready()
             # let messages gather: one wake for many of them, not one per message (the file
@@ -493,12 +510,7 @@ class RecorderProcess:
                 self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
                 reason = "world vanished"
                 break
-        while True:  # what came before the end is checked too (its rejects are counted)
-            try:
-                kind, item = self.inbox.get_nowait()
-            except queue.Empty:
-                break
-            self.receive(kind, item)
+        self.drain()  # what came before the end is checked too (its rejects are counted)
         self.write_ready(final=True)
         summary = self.summary(reason)
         if self.rec is not None:
