@@ -226,8 +226,8 @@ class Beacons:
     beacons of k neighbours each: 1.3x faster at n = 7, 1.7x at n = 100 with 20 neighbours,
     2.5x at n = 300 with 50).  ``xl``, ``vl``: every agent's x and v, rows of Python floats."""
 
-    _KEYS = {k: msgpack.packb(k) for k in ("id", "x", "vel", "pinned", "nb", "nx", "nv")}
-    _KEYS |= {k: msgpack.packb(k) for k in ("bx", "bv", "xr", "vr")}
+    _FIELDS = ("id", "x", "vel", "pinned", "nb", "nx", "nv", "bx", "bv", "xr", "vr")
+    _KEYS = {k: msgpack.packb(k) for k in _FIELDS}
     _BOOL = {True: msgpack.packb(True), False: msgpack.packb(False)}
 
     def __init__(self, step: int, xl: list[list[float]], vl: list[list[float]]) -> None:
