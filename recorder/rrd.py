@@ -36,13 +36,14 @@ not labelled, and ``/separation/error`` is a histogram of |e_ij| (pairs per bin 
 and the last (``world.pairs.recorded``), for any n.
 
 Flushing: the rows of a step are buffered in Python and sent with ``send_columns`` every
-``flush_steps`` steps or ``flush_seconds`` of wall time, whichever comes first, then the
-stream is flushed to the file.  A clean :meth:`close` logs ``/__properties/closed`` last,
-then Rerun writes its footer: a manifest of every chunk, which Rerun builds in memory during
-the whole run, so a run of more than ``FOOTER_MAX_STEPS`` steps is written without it (its
-memory stays flat; ``footer=`` chooses).  After a kill -9 the file ends without either
-(possibly in the middle of a frame), and :func:`recorder.readback.load` still reads it up to
-the last complete frame, and says it is truncated.
+``flush_steps`` steps, ``flush_seconds`` of wall time or ``FLUSH_CELLS`` buffered pair
+cells, whichever comes first, then the stream is flushed to the file. A clean :meth:`close`
+logs ``/__properties/closed`` last, then Rerun writes its footer: a manifest of every chunk,
+which Rerun builds in memory during the whole run, so a run of more than
+``FOOTER_MAX_STEPS`` steps is written without it (its memory stays flat; ``footer=``
+chooses). After a kill -9 the file ends without either (possibly in the middle of a frame),
+and :func:`recorder.readback.load` still reads it up to the last complete frame, and says it
+is truncated.
 """
 
 from __future__ import annotations
@@ -112,6 +113,15 @@ METRIC_COLORS: dict[str, tuple[int, int, int]] = {
 AGENT_RADIUS = 0.35  # m, drawn size of an agent
 PIN_RADIUS = 0.7  # m, drawn size of the ring under a pinned agent
 HEATMAP_COLUMNS = 600  # time bins of the separation-error heatmap
+# A flush also happens once the buffered steps hold this many pair cells (m * m a dense step,
+# its sensed pairs a large one's).  The memory a flush takes (numpy's columns, then Rerun's
+# Arrow arrays and chunks) is not given back to the system after it: Rerun's allocator
+# (mimalloc) and glibc's keep their high-water mark.  Without this bound a recorder that fell
+# behind (a load burst on the machine) wrote 1,000-step flushes where 1 s held 200 at n = 30,
+# and kept the memory of the largest: the RSS rose 202 -> 241 MiB after a 30 s burst and
+# stayed there (2026-12-19).  250,000 cells caps n = 30 at 278 steps, n = 100 at 25; n = 7
+# stays at flush_steps (1,000).  At n = 30 and 100 the smaller flushes cost no more CPU a step.
+FLUSH_CELLS = 250_000
 
 
 def role_color(role: str) -> tuple[int, int, int]:
@@ -260,6 +270,7 @@ class RunRecorder:
         self._closed = False
         self._last_flush = time.monotonic()
         self._buf: list[_Row] = []
+        self._buf_cells = 0  # pair cells in _buf (FLUSH_CELLS)
         self._prev_ids: tuple[int, ...] | None = None
         self._bounds = Bounds(self.params)
         self._prev_pins: np.ndarray | None = None
@@ -462,9 +473,11 @@ class RunRecorder:
             self._trail.append((ids_t, x))
             row.trail = self._trail_strips(ids_t)
         self._buf.append(row)
+        self._buf_cells += len(pairs.i) if self.large else m * m
         self.steps_logged += 1
         if (
             len(self._buf) >= self.flush_steps
+            or self._buf_cells >= FLUSH_CELLS
             or time.monotonic() - self._last_flush >= self.flush_seconds
         ):
             self.flush()
@@ -596,6 +609,7 @@ class RunRecorder:
             self._heatmap_dirty = True
             last = self._buf[-1].k
             self._buf = []
+            self._buf_cells = 0
             if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
                 self._log_heatmap(last)
         self.rec.flush()

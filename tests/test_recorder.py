@@ -19,7 +19,7 @@ from procs import Procs, wait_for  # noqa: E402
 from engine.runner import RunResult, run  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
 from recorder.readback import RecordingError, _scan, load  # noqa: E402
-from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder, default_path  # noqa: E402
+from recorder.rrd import FLUSH_CELLS, FOOTER_MAX_STEPS, RunRecorder, default_path  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from world.metrics import METRIC_NAMES  # noqa: E402
@@ -168,6 +168,29 @@ def test_truncated_file_loads_up_to_last_flush(tmp_path: Path) -> None:
             assert np.array_equal(rec.x, res.x[:steps])
             assert np.array_equal(rec.metrics, res.metrics[:steps], equal_nan=True)
             assert rec.truncated  # no end-of-stream frame
+
+
+def test_a_flush_holds_at_most_flush_cells_pair_cells(tmp_path: Path) -> None:
+    # a recorder that fell behind logs many steps in one pass: its flushes stay as small as
+    # FLUSH_CELLS says (the memory of the largest flush is kept), and every step is written
+    n, steps = 30, 700
+    batches: list[int] = []
+
+    class Counting(RunRecorder):
+        def _send(self, rows: list) -> None:
+            batches.append(len(rows))
+            super()._send(rows)
+
+    cfg = config(steps=steps, n=n)
+    path = tmp_path / "cells.rrd"
+    recorder = Counting(cfg, path, run_id="cells", flush_steps=1000, flush_seconds=1e9)
+    res = run(cfg, on_step=recorder.on_step)
+    recorder.close()
+    most = -(-FLUSH_CELLS // (n * n))  # the first step that reaches the bound flushes
+    assert batches[:-1] == [most] * (len(batches) - 1) and 0 < batches[-1] <= most
+    assert sum(batches) == steps + 1
+    rec = load(path)
+    assert rec.steps == steps + 1 and np.array_equal(rec.x, res.x)
 
 
 def test_a_long_run_is_written_without_footer_and_still_reads_complete(tmp_path: Path) -> None:
