@@ -18,6 +18,7 @@ import numpy as np
 import zenoh
 
 from protocol import messages as m
+from protocol.geometry import norm
 from protocol.keys import Keys
 from protocol.transport import (
     Stopper,
@@ -428,7 +429,7 @@ class WorldProcess:
                 self.send_beacons(k, ids, xl, vl, s)
             adj = graph(s)
             n_comp = len(components(adj)) if ids else 0
-            vmax = float(np.sqrt((v * v).sum(axis=1)).max()) if ids else 0.0
+            vmax = float(norm(v).max()) if ids else 0.0  # world.metrics' max_speed
             self.motion.add_motion(k * ts, vmax, n_comp)
             pins = sorted(w.pins)
             stats = {"edges": int(adj.sum()) // 2, "components": n_comp, "max_speed": vmax}
