@@ -43,6 +43,11 @@ from world.physics import sense
 LAG = 5  # a step is written once the state LAG steps later has arrived, complete or not,
 GRACE = 1.0  # ... and this many seconds have passed since its own state came (agents lag)
 COALESCE = 0.01  # s the main thread waits between two passes over the inbox
+# A backlog (the recorder fell behind, a load burst on the machine) is written as it is read,
+# this many messages at a time.  Read whole, its decoded messages were all alive at once, and
+# Python keeps the arenas they took while a few live objects remain in each: after a 30 s
+# burst at n = 30, 49 arenas of 1 MiB where 30 held the same live bytes (2026-12-19).
+DRAIN_MAX = 256
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
 FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's footer=
 # the steps written in one pass over the inbox are measured together: numpy's cost per call is
@@ -245,14 +250,29 @@ class RecorderProcess:
         except m.ProtocolError as e:
             self.rejects.reject(key, str(e))
 
-    def drain(self) -> None:
-        """:meth:`receive` every message in the inbox, until it is empty."""
-        while True:
+    def drain(self, most: int | None = None) -> bool:
+        """:meth:`receive` the messages in the inbox until it is empty (True), or ``most`` of
+        them (False: more are waiting)."""
+        got = 0
+        while most is None or got < most:
             try:
                 kind, item = self.inbox.get_nowait()
             except queue.Empty:
-                return
+                return True
             self.receive(kind, item)
+            got += 1
+        return False
+
+    def read_inbox(self) -> None:
+        """One pass of the main loop: every message in the inbox read, and every step they
+        complete written.  A backlog is written as it is read, DRAIN_MAX messages at a time,
+        so that its decoded messages are never all alive at once (the memory they took is
+        kept by the process after them).  Until the inbox is found empty, :attr:`clock`
+        keeps the last time it was: no step is judged overdue on a partly read inbox."""
+        while not self.drain(DRAIN_MAX):
+            self.write_ready()
+        self.clock = time.monotonic()  # the inbox was empty: all that came is read
+        self.write_ready()
 
     def handle(self, kind: str, msg: dict[str, Any]) -> None:
         """A checked message, kept for its step (telemetry: one step's)."""
@@ -474,6 +494,7 @@ class RecorderProcess:
         self._open_recording()
         quiet_gc()  # after Rerun's start: its objects are frozen too
         live = session.liveliness()
+        self.clock = time.monotonic()  # nothing can be in the inbox before the subscribers
         self._keep = [
             session.declare_subscriber(keys.state, self.on_state),
             session.declare_subscriber(keys.telemetry_all, self.on_telemetry),
@@ -492,9 +513,7 @@ class RecorderProcess:
                 self.receive(kind, item)
             except queue.Empty:
                 pass
-            self.drain()
-            self.clock = time.monotonic()  # the inbox was empty: all that came is read
-            self.write_ready()
+            self.read_inbox()
             # let messages gather: one wake for many of them, not one per message (the file
             # is written seconds behind anyway, see LAG and GRACE); a stop ends the wait
             self.stop.wait(COALESCE)

@@ -447,6 +447,39 @@ def test_time_spent_writing_never_makes_a_step_overdue(tmp_path: Path, monkeypat
     assert proc.next_k > 20 and proc.counts["telemetry_missing"] == 2  # step 20: agents 0, 1
 
 
+def test_a_backlog_is_written_as_it_is_read(tmp_path: Path) -> None:
+    """A recorder that fell behind finds thousands of messages in its inbox: it writes the
+    steps they complete as it reads them, so their decoded messages never all live at once
+    (Python keeps the memory they took), and every step is in the recording."""
+    import recorder.process as rp
+    from protocol import messages as m
+
+    proc = unit_recorder(tmp_path, "--inbox", "100000")
+    steps, ids, batch = 1500, [0, 1], 50
+    xs = [[float(i), 0.0] for i in ids]
+    for k in range(steps):
+        proc.inbox.put_nowait(("state", (proc.keys.state, m.state(k, k * TS, ids, xs, xs, [], {}))))
+        if k % batch == batch - 1:  # each agent's telemetry, 50 steps a message, as agents send
+            for i in ids:
+                entries = [{"step": j, "nb": [], "d": [], "dhat": []} for j in range(k - 49, k + 1)]
+                msg = m.telemetry_batch(i, entries, None)
+                proc.inbox.put_nowait(("telemetry", (proc.keys.telemetry(i), msg)))
+    held: list[int] = []
+    write_ready = proc.write_ready
+
+    def counting(final: bool = False) -> None:
+        held.append(len(proc.states))
+        write_ready(final)
+
+    proc.write_ready = counting  # type: ignore[method-assign]
+    proc.clock = 0.0  # the inbox was last empty long before any of these came
+    proc.read_inbox()
+    assert proc.inbox.empty() and proc.counts["telemetry_missing"] == 0
+    assert proc.next_k >= steps - rp.LAG - 1  # all written but the last few (they wait for more)
+    assert len(held) > steps // rp.DRAIN_MAX  # written in pieces as the inbox was read
+    assert max(held) <= 2 * rp.DRAIN_MAX  # states decoded at once: never the whole backlog
+
+
 def test_a_late_recorder_records_from_the_step_it_joins(tmp_path: Path) -> None:
     proc = unit_recorder(tmp_path)
     proc.handle("telemetry", {"step": 499, "id": 0, "nb": [], "d": [], "dhat": []})
