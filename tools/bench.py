@@ -205,26 +205,36 @@ def bench_lockstep(opts: Options) -> list[Row]:
 
 
 def bench_recording(opts: Options) -> list[Row]:
-    """The recorder's cost: lockstep n = 7 and n = 100 with and without it, alternated.
+    """The recorder's cost: lockstep n = 7 and n = 100 with and without it.
 
-    Targets (issue 15): the recorded rate at least 0.85 (n = 7) and 0.8 (n = 100) times the
-    unrecorded rate measured in the same benchmark.
+    Each recorded run is sandwiched between two unrecorded ones (``repeats`` recorded runs,
+    one more unrecorded), and its share is its rate over the mean of its two neighbours: the
+    machine's speed drifts by 10-15 % between runs, which a best-of over separate runs takes
+    for the recorder's cost.  The share reported is the median of those.
+    Targets (issue 15): at least 0.85 (n = 7) and 0.8 (n = 100).
     """
-    rows = []
+    import statistics
+
+    rows: list[Row] = []
     for n, steps, ratio in ((7, 2000, 0.85), (100, 300, 0.8)):
         if opts.quick:
             steps = max(50, steps // 10)
         cfg = config_for("heterogeneous", n, steps)
-        plain, recorded = [], []
-        for _ in range(max(1, opts.repeats - 1)):
-            plain.append(spawn_rate(cfg, record=False))
+        k = max(1, opts.repeats)
+        plain, recorded = [spawn_rate(cfg, record=False)], []
+        for _ in range(k):
             recorded.append(spawn_rate(cfg, record=True))
-        base = max(plain)
-        share = max(recorded) / base
+            plain.append(spawn_rate(cfg, record=False))
+        around = zip(plain[:-1], plain[1:], strict=True)  # the runs before and after each
+        shares = [r / ((a + b) / 2) for r, (a, b) in zip(recorded, around, strict=True)]
         rows += [
-            Row("recording", f"n={n}, no recorder", steps, base, None),
-            Row("recording", f"n={n}, recorded ({share:.0%})", steps, max(recorded), ratio * base),
-        ]
+            Row("recording", f"n={n}, no recorder (median of {k + 1})", steps,
+                statistics.median(plain), None),
+            Row("recording", f"n={n}, recorded (median of {k})", steps,
+                statistics.median(recorded), None),
+            SoakRow("recording", f"n={n}, recorded / unrecorded, median of {k} sandwiched",
+                    steps, 100 * statistics.median(shares), 100 * ratio, False, "%"),
+        ]  # fmt: skip
     return rows
 
 
