@@ -8,7 +8,8 @@ divides by the steps done meanwhile:
 
 - **lockstep**: ``tools/spawn.py --no-agents`` (router, world, no recorder) and n agents
   forked by this script, each with its beacon callback timed by part (decode, law, encode,
-  put, telemetry; the rest of the callback; and outside it, Zenoh's own threads);
+  put, telemetry; the rest of the callback; and outside it, Zenoh's own threads, from the
+  agent's first beacon to its last: its start-up, join and exit are not a step's);
 - **floor**: ``tools/floor.py``, the same round trips with echo processes (no law).
 
 ``tools/bench.py --only profile`` prints the table; by hand::
@@ -132,7 +133,18 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
     ap.m.command = timed("encode", msgs.command)  # type: ignore[attr-defined]
     law_mod.Agent.step = timed("law", law_mod.Agent.step)  # type: ignore[method-assign]
     ap.AgentProcess.flush_telemetry = timed("telemetry", ap.AgentProcess.flush_telemetry)
-    ap.AgentProcess.on_beacon = timed("callback", ap.AgentProcess.on_beacon)
+    on_beacon = timed("callback", ap.AgentProcess.on_beacon)
+    span: list[float] = []  # the process's CPU seconds at the first beacon and after the last
+
+    def spanned(self, sample):  # type: ignore[no-untyped-def]
+        if not span:
+            span.append(time.process_time())
+        try:
+            return on_beacon(self, sample)
+        finally:
+            span[1:] = [time.process_time()]
+
+    ap.AgentProcess.on_beacon = spanned  # type: ignore[method-assign]
 
     class TimedPut:
         def __init__(self, pub: object) -> None:
@@ -153,12 +165,12 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
         pid = os.fork()
         if pid == 0:
             try:
-                t0 = time.process_time()
                 ap.main(["--id", str(i), "--run-id", run_id, "--connect", endpoint,
                          "--join-timeout", "120", "--log-level", "WARNING"])  # fmt: skip
                 steps = acc.get("callback", [0.0, 0])[1]
                 out = {k: v[0] for k, v in acc.items()}
-                out.update(steps=steps, process=time.process_time() - t0)
+                # from its first beacon to its last: start-up, join and exit left out
+                out.update(steps=steps, process=span[-1] - span[0] if span else 0.0)
                 os.write(1, (json.dumps(out) + "\n").encode())  # one write: lines stay whole
             finally:
                 os._exit(0)
