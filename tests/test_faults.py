@@ -461,7 +461,8 @@ def test_a_backlog_is_written_as_it_is_read(tmp_path: Path) -> None:
         proc.inbox.put_nowait(("state", (proc.keys.state, m.state(k, k * TS, ids, xs, xs, [], {}))))
         if k % batch == batch - 1:  # each agent's telemetry, 50 steps a message, as agents send
             for i in ids:
-                entries = [{"step": j, "nb": [], "d": [], "dhat": []} for j in range(k - 49, k + 1)]
+                steps_in = range(k - batch + 1, k + 1)
+                entries = [{"step": j, "nb": [], "d": [], "dhat": []} for j in steps_in]
                 msg = m.telemetry_batch(i, entries, None)
                 proc.inbox.put_nowait(("telemetry", (proc.keys.telemetry(i), msg)))
     held: list[int] = []
