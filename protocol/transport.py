@@ -11,6 +11,7 @@ secure router, see :mod:`protocol.security`).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
@@ -32,6 +33,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # the batches are allocated only when a link's queue holds them.
 DATA_LOW_BATCHES = 16
 CONNECT_TIMEOUT_MS = 15_000  # a client waits this long for its router at start
+# s from a stop signal to a forced exit with every thread's traceback on stderr
+# (``faulthandler``): a process that does not stop on SIGTERM within this long is stuck, and
+# says where, rather than being killed silently (docker/compose.yaml gives the world and the
+# agents 15 s before SIGKILL, which leaves no trace; spawn stops everything within 2 s)
+STOP_WATCHDOG = 10.0
 
 
 def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) -> None:
@@ -220,10 +226,16 @@ def serve(args: argparse.Namespace, what: str, body: Callable[[zenoh.Session], i
         session.close()
 
 
-def process_main(what: str, label: str, args: argparse.Namespace, make: Callable[..., Any]) -> int:
+def process_main(
+    what: str,
+    label: str,
+    args: argparse.Namespace,
+    make: Callable[..., Any],
+    watchdog: float = STOP_WATCHDOG,
+) -> int:
     """The shared main of the world, agent and recorder processes: log as ``label``, build
     the process object (a refused configuration is one line and exit code 2), stop cleanly on
-    SIGINT and SIGTERM, run it."""
+    SIGINT and SIGTERM (or exit, saying where it was stuck, ``watchdog`` s after), run it."""
     from protocol.config import ConfigError
 
     log = setup_logging(label, args.log_level)
@@ -232,7 +244,7 @@ def process_main(what: str, label: str, args: argparse.Namespace, make: Callable
     except (ConfigError, ValueError) as e:
         print(f"{what}: {e}", file=sys.stderr)
         return 2
-    proc.stop.install()
+    proc.stop.install(watchdog)
     return proc.run()
 
 
@@ -243,17 +255,23 @@ class Stopper:
         self.event = threading.Event()
         self.signal: int | None = None
         self._also: list[threading.Event] = []
+        self._watchdog: float | None = None
 
     def also(self, event: threading.Event) -> None:
         """Set ``event`` too whenever this stops (for a loop that waits on other things)."""
         self._also.append(event)
 
-    def install(self) -> Stopper:
+    def install(self, watchdog: float | None = None) -> Stopper:
+        """Handle SIGINT and SIGTERM; with ``watchdog``, the first of them also arms a forced
+        exit (code 1, every thread's traceback on stderr) that many seconds later."""
+        self._watchdog = watchdog
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum: int, _frame: Any) -> None:
+        if self.signal is None and self._watchdog is not None:
+            faulthandler.dump_traceback_later(self._watchdog, exit=True)
         self.signal = signum
         self.set()
 

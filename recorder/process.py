@@ -65,6 +65,9 @@ ALONE = 2
 # at n = 100 (three runs).  The agents and the world make almost no garbage (1 collection
 # in 4,000 steps).
 GC_YOUNG = 50_000
+# s from a stop signal to a forced exit with a traceback (protocol.transport.STOP_WATCHDOG):
+# its stop writes what is left and closes the file, and docker/compose.yaml gives it 60 s
+RECORDER_WATCHDOG = 50.0
 
 
 def quiet_gc() -> None:
@@ -571,4 +574,4 @@ class RecorderProcess:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     lean_runtime()  # a few messages per step, like an agent: one Zenoh thread per runtime
-    return process_main("recorder", "recorder", args, RecorderProcess)
+    return process_main("recorder", "recorder", args, RecorderProcess, watchdog=RECORDER_WATCHDOG)

@@ -286,6 +286,47 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
 
 
+STUCK = """
+import sys, time
+from protocol.transport import Stopper
+stop = Stopper().install(watchdog=0.5)
+print("ready", flush=True)
+if sys.argv[1] == "stuck":
+    while True:  # ignores its stop, as a process stuck in a call would
+        time.sleep(0.05)
+while not stop.wait(0.05):
+    pass
+"""
+
+
+@pytest.mark.parametrize("how", ["stuck", "stops"])
+def test_a_process_stuck_after_sigterm_exits_and_says_where(how: str) -> None:
+    """protocol.transport.STOP_WATCHDOG: the first stop signal arms a forced exit with every
+    thread's traceback; a process that stops in time exits as it would without it."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", STUCK, how],
+        cwd=ROOT,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert p.stdout.readline() == b"ready\n"
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    text = err.decode(errors="replace")
+    if how == "stuck":
+        assert p.returncode == 1, text
+        # where it was: the loop that ignores the stop (line 8 of STUCK)
+        assert "most recent call first" in text and 'File "<string>", line 8' in text, text
+    else:
+        assert p.returncode == 0 and text == "", text
+
+
 def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     """``spawn --serve --serve-host 0.0.0.0 --grpc-port P``: the recorder's stream listens on
     every interface at P while the run goes, and spawn says what to connect to; an address
