@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 import platform
 import subprocess
@@ -87,6 +88,7 @@ from world.pairs import (
 )
 from world.physics import graph, sense
 
+_log = logging.getLogger(__name__)  # debug: each flush's last step (tests/test_faults.py)
 APPLICATION_ID = "disagree"
 RECORD_DIR = Path("runs")
 FORMAT_VERSION = 1  # layout of the entities above; readers check it
@@ -269,6 +271,7 @@ class RunRecorder:
         self.steps_logged = 0
         self._closed = False
         self._last_flush = time.monotonic()
+        self._flushed_k: int | None = None  # the last step sent to the file
         self._buf: list[_Row] = []
         self._buf_cells = 0  # pair cells in _buf (FLUSH_CELLS)
         self._prev_ids: tuple[int, ...] | None = None
@@ -601,19 +604,22 @@ class RunRecorder:
 
     def flush(self) -> None:
         """Send every buffered step to the file (and viewer) and wait until it is written."""
-        if self._buf:
+        sent = bool(self._buf)
+        if sent:
             self._send(self._buf)
             self._accumulate_heatmap(self._buf)
             if self.trust is not None:
                 self.trust.accumulate(self._buf)
             self._heatmap_dirty = True
-            last = self._buf[-1].k
+            last = self._flushed_k = self._buf[-1].k
             self._buf = []
             self._buf_cells = 0
             if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
                 self._log_heatmap(last)
         self.rec.flush()
         self._last_flush = time.monotonic()
+        if sent:  # in the file now, whatever kills us next
+            _log.debug("flushed: steps up to %d are in %s", self._flushed_k, self.path)
 
     def _send(self, rows: list[_Row]) -> None:
         """Send a batch of steps, one ``send_columns`` (or a few) per entity; the raw state

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -41,6 +42,11 @@ def recorder_cmd(run_id: str, endpoint: str, out: Path, *extra: str) -> list[str
         "0",
         *extra,
     ]
+
+
+def flushed(log: str) -> list[int]:
+    """The last step of each flush a recorder logged at DEBUG (recorder.rrd), in order."""
+    return [int(k) for k in re.findall(r"flushed: steps up to (\d+) are in", log)]
 
 
 def reference(n: int, steps: int):
@@ -122,7 +128,9 @@ def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(
     trace = procs.tmp / "trace.npz"
     watch = Watch(router, "fr")
     try:
-        rec1 = procs.start("recorder 1", recorder_cmd("fr", router, out, *scen))
+        rec1 = procs.start(
+            "recorder 1", recorder_cmd("fr", router, out, "--log-level", "DEBUG", *scen)
+        )
         w = procs.start(
             "world",
             world_args("fr", router, "--realtime", "--wait-recorder", "--trace", str(trace), *scen),
@@ -130,18 +138,24 @@ def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(
         for i in range(n):
             procs.start(f"agent {i}", agent_args("fr", router, i, *scen))
         wait_for(lambda: watch.step >= k_kill or not w.running(), 60, f"step {k_kill}")
+        # then the kill just after a flush (the recorder logs each one once it is written)
+        before = len(flushed(rec1.text()))
+        wait_for(lambda: len(flushed(rec1.text())) > before, 30, f"a flush after {k_kill}")
         os.kill(rec1.pid, signal.SIGKILL)
+        rec1.wait(10)
+        k_seen, k_flushed = watch.step, flushed(rec1.text())[-1]
         rec2 = procs.start("recorder 2", recorder_cmd("fr", router, out, *scen))
         assert w.wait(60) == 0, w.text()[-3000:]
         assert rec2.wait(30) == 0, rec2.text()[-3000:]
     finally:
         watch.close()
     x = np.load(trace)["x"]
-    # the killed recorder's file loads up to its last flush (every second: 50 steps)
+    # the killed recorder's file loads every step of its last flush, and nothing the world
+    # had not run (its state's step comes at most 5 steps, 0.1 s, after the file's)
     first = load(out)
     assert first.truncated and first.run_id == "fr"
     assert first.k[0] == 0 and np.array_equal(first.k, np.arange(len(first.k)))
-    assert k_kill - 50 - 10 <= first.k[-1] <= k_kill + 5
+    assert 0 < k_flushed <= first.k[-1] <= k_seen + 5, (k_flushed, k_seen)
     assert np.array_equal(first.x, x[: len(first.k)])
     # the restarted one did not overwrite it: a second file of the same run, from where it
     # joined to the end, complete
