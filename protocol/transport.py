@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -249,13 +250,23 @@ def process_main(
 
 
 class Stopper:
-    """A stop flag set by SIGINT or SIGTERM (or by code), to wait on with a timeout."""
+    """A stop flag set by SIGINT or SIGTERM (or by code), to wait on with a timeout.
+
+    The signal handler sets no Event itself: Python runs it in the main thread between two
+    bytecodes, and when those were inside one of the same Events' methods (``wait``,
+    ``clear``: the world clears and waits on ``all_in`` every step), setting it there would
+    take the lock that thread already holds, and the process would never stop (a world
+    ignored compose's SIGTERM for 15 s this way, and tools/spawn.py's own Event could do the
+    same).  The handler writes a byte to a pipe instead, and a thread of ours sets the Events.
+    """
 
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signal: int | None = None
+        self.signalled_at: float | None = None  # time.monotonic() of the first signal
         self._also: list[threading.Event] = []
         self._watchdog: float | None = None
+        self._wake_w: int | None = None
 
     def also(self, event: threading.Event) -> None:
         """Set ``event`` too whenever this stops (for a loop that waits on other things)."""
@@ -265,15 +276,29 @@ class Stopper:
         """Handle SIGINT and SIGTERM; with ``watchdog``, the first of them also arms a forced
         exit (code 1, every thread's traceback on stderr) that many seconds later."""
         self._watchdog = watchdog
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        self._wake_w = w
+        threading.Thread(target=self._relay, args=(r,), name="stop signal", daemon=True).start()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum: int, _frame: Any) -> None:
-        if self.signal is None and self._watchdog is not None:
-            faulthandler.dump_traceback_later(self._watchdog, exit=True)
+        # no lock here (see the class docstring): attributes, a C call and a write
+        if self.signal is None:
+            self.signalled_at = time.monotonic()
+            if self._watchdog is not None:
+                faulthandler.dump_traceback_later(self._watchdog, exit=True)
         self.signal = signum
-        self.set()
+        try:
+            os.write(self._wake_w, b"\0")
+        except BlockingIOError:  # the pipe is full of earlier signals: one is enough
+            pass
+
+    def _relay(self, r: int) -> None:
+        while os.read(r, 64):
+            self.set()
 
     def set(self) -> None:
         self.event.set()

@@ -327,6 +327,42 @@ def test_a_process_stuck_after_sigterm_exits_and_says_where(how: str) -> None:
         assert p.returncode == 0 and text == "", text
 
 
+BUSY = """
+import threading
+from protocol.transport import Stopper
+stop, ev = Stopper(), threading.Event()
+stop.also(ev)
+stop.install()
+print("ready", flush=True)
+while not stop.is_set():  # as the world's lockstep loop does with all_in, without the rest
+    ev.clear()
+    ev.wait(0)
+"""
+
+
+def test_a_stop_signal_never_deadlocks_a_loop_on_the_stoppers_events() -> None:
+    """The handler takes no lock: interrupting the main thread inside ``ev.clear()`` or
+    ``ev.wait()`` and setting ``ev`` there deadlocked 18 of 40 such processes before."""
+    ps = [
+        subprocess.Popen([sys.executable, "-c", BUSY], cwd=ROOT, env=env(), stdout=subprocess.PIPE)
+        for _ in range(16)
+    ]
+    try:
+        for p in ps:
+            assert p.stdout.readline() == b"ready\n"
+        for p in ps:
+            p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 20
+        codes = [p.wait(max(0.1, deadline - time.monotonic())) for p in ps]
+    finally:
+        for p in ps:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+            p.stdout.close()
+    assert codes == [0] * len(ps)
+
+
 def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     """``spawn --serve --serve-host 0.0.0.0 --grpc-port P``: the recorder's stream listens on
     every interface at P while the run goes, and spawn says what to connect to; an address

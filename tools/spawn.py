@@ -31,7 +31,7 @@ from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is 
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
-from protocol.transport import make_config  # noqa: E402
+from protocol.transport import Stopper, make_config  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
@@ -359,8 +359,7 @@ class Spawner:
         self.run_id = run_id
         self.keys = Keys(run_id)
         self.children: dict[str, subprocess.Popen | int] = {}
-        self.stop = threading.Event()
-        self.stop_at: float | None = None  # when the signal came
+        self.stop = Stopper()  # SIGINT, SIGTERM (without locks in the handler: see there)
         self.end: dict[str, Any] | None = None
         self.summary: dict[str, Any] | None = None
         self.state: dict[str, Any] | None = None
@@ -374,19 +373,14 @@ class Spawner:
         else:
             self.scen_flags = ["--scenario", args.scenario, *cli.flags(cli.overrides(args))]
 
-    def _signal(self, signum: int, _frame: Any) -> None:
-        if self.stop_at is None:
-            self.stop_at = time.monotonic()
-        self.stop.set()
-
     def _until(self, after_signal: float) -> float:
         """Seconds left until ``after_signal`` s after the stop signal (0 when past)."""
-        start = self.stop_at if self.stop_at is not None else time.monotonic()
+        start = self.stop.signalled_at
+        start = start if start is not None else time.monotonic()
         return max(0.0, start + after_signal - time.monotonic())
 
     def run(self) -> int:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._signal)
+        self.stop.install()
         self.log = open(self.log_path, "ab", buffering=0)  # noqa: SIM115
         try:
             return self._run()
