@@ -255,9 +255,10 @@ class Stopper:
     The signal handler sets no Event itself: Python runs it in the main thread between two
     bytecodes, and when those were inside one of the same Events' methods (``wait``,
     ``clear``: the world clears and waits on ``all_in`` every step), setting it there would
-    take the lock that thread already holds, and the process would never stop (a world
-    ignored compose's SIGTERM for 15 s this way, and tools/spawn.py's own Event could do the
-    same).  The handler writes a byte to a pipe instead, and a thread of ours sets the Events.
+    take the lock that thread already holds, and the process would never stop (most likely
+    why a world ignored compose's SIGTERM for 15 s in CI; a loop doing only ``clear`` and
+    ``wait`` hung on 18 of 40 SIGTERMs).  The handler writes a byte to a pipe instead, and a
+    thread of ours sets the Events.
     """
 
     def __init__(self) -> None:

@@ -271,7 +271,6 @@ class RunRecorder:
         self.steps_logged = 0
         self._closed = False
         self._last_flush = time.monotonic()
-        self._flushed_k: int | None = None  # the last step sent to the file
         self._buf: list[_Row] = []
         self._buf_cells = 0  # pair cells in _buf (FLUSH_CELLS)
         self._prev_ids: tuple[int, ...] | None = None
@@ -611,7 +610,7 @@ class RunRecorder:
             if self.trust is not None:
                 self.trust.accumulate(self._buf)
             self._heatmap_dirty = True
-            last = self._flushed_k = self._buf[-1].k
+            last = self._buf[-1].k
             self._buf = []
             self._buf_cells = 0
             if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
@@ -619,7 +618,7 @@ class RunRecorder:
         self.rec.flush()
         self._last_flush = time.monotonic()
         if sent:  # in the file now, whatever kills us next
-            _log.debug("flushed: steps up to %d are in %s", self._flushed_k, self.path)
+            _log.debug("flushed: steps up to %d are in %s", last, self.path)
 
     def _send(self, rows: list[_Row]) -> None:
         """Send a batch of steps, one ``send_columns`` (or a few) per entity; the raw state
