@@ -300,31 +300,19 @@ while not stop.wait(0.05):
 
 
 @pytest.mark.parametrize("how", ["stuck", "stops"])
-def test_a_process_stuck_after_sigterm_exits_and_says_where(how: str) -> None:
+def test_a_process_stuck_after_sigterm_exits_and_says_where(procs: Procs, how: str) -> None:
     """protocol.transport.STOP_WATCHDOG: the first stop signal arms a forced exit with every
     thread's traceback; a process that stops in time exits as it would without it."""
-    p = subprocess.Popen(
-        [sys.executable, "-c", STUCK, how],
-        cwd=ROOT,
-        env=env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        assert p.stdout.readline() == b"ready\n"
-        p.send_signal(signal.SIGTERM)
-        _, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    text = err.decode(errors="replace")
+    p = procs.start(how, ["-c", STUCK, how])
+    wait_for(lambda: "ready" in p.text() or not p.running(), 30, "the process to be ready")
+    p.popen.send_signal(signal.SIGTERM)
+    code, text = p.wait(30), p.text()
     if how == "stuck":
-        assert p.returncode == 1, text
+        assert code == 1, text
         # where it was: the loop that ignores the stop (line 8 of STUCK)
         assert "most recent call first" in text and 'File "<string>", line 8' in text, text
     else:
-        assert p.returncode == 0 and text == "", text
+        assert code == 0 and text == "ready\n", text
 
 
 BUSY = """
@@ -340,26 +328,15 @@ while not stop.is_set():  # as the world's lockstep loop does with all_in, witho
 """
 
 
-def test_a_stop_signal_never_deadlocks_a_loop_on_the_stoppers_events() -> None:
+def test_a_stop_signal_never_deadlocks_a_loop_on_the_stoppers_events(procs: Procs) -> None:
     """The handler takes no lock: interrupting the main thread inside ``ev.clear()`` or
     ``ev.wait()`` and setting ``ev`` there deadlocked 18 of 40 such processes before."""
-    ps = [
-        subprocess.Popen([sys.executable, "-c", BUSY], cwd=ROOT, env=env(), stdout=subprocess.PIPE)
-        for _ in range(16)
-    ]
-    try:
-        for p in ps:
-            assert p.stdout.readline() == b"ready\n"
-        for p in ps:
-            p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 20
-        codes = [p.wait(max(0.1, deadline - time.monotonic())) for p in ps]
-    finally:
-        for p in ps:
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-            p.stdout.close()
+    ps = [procs.start(f"busy {i}", ["-c", BUSY]) for i in range(16)]
+    wait_for(lambda: all("ready" in p.text() for p in ps), 60, "every process to be ready")
+    for p in ps:
+        p.popen.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 20
+    codes = [p.wait(max(0.1, deadline - time.monotonic())) for p in ps]
     assert codes == [0] * len(ps)
 
 
