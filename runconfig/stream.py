@@ -34,7 +34,7 @@ def add_stream_args(p: argparse.ArgumentParser) -> None:
 
 def check_stream_args(args: argparse.Namespace) -> None:
     """ValueError, saying why, unless ``--serve-host`` is an IP address and ``--grpc-port`` a
-    port."""
+    port, and (with ``--serve``) that port free there."""
     try:
         ipaddress.ip_address(args.serve_host)
     except ValueError:
@@ -43,6 +43,24 @@ def check_stream_args(args: argparse.Namespace) -> None:
         ) from None
     if not 0 < args.grpc_port < 65536:
         raise ValueError(f"--grpc-port must be in 1..65535, got {args.grpc_port}")
+    if getattr(args, "serve", False):
+        check_port_free(args.serve_host, args.grpc_port)
+
+
+def check_port_free(host: str, port: int) -> None:
+    """ValueError unless a server could listen on ``host``:``port`` now.  Rerun's server
+    fails on a taken port only in its own thread, later: the recorder would stop at its
+    first flush, with the run waiting for it (a Rerun viewer listens on 9876 itself)."""
+    family = socket.AF_INET6 if ipaddress.ip_address(host).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers bind
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise ValueError(
+                f"the live stream cannot listen on {host}:{port} ({e.strerror}): another live "
+                "stream or a Rerun viewer may have it; choose a free port with --grpc-port"
+            ) from None
 
 
 def stream_url(serve_host: str, grpc_port: int) -> str:

@@ -361,6 +361,51 @@ def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     assert f"live stream: rerun --connect {url}" in text, text
 
 
+def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    """The port of ``--serve`` taken (a Rerun viewer listens on 9876 itself): spawn and the
+    recorder say so and exit 2 before starting anything.  Rerun's server would only fail in
+    its own thread: the recorder stopped at its first flush and the world waited for it."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("0.0.0.0", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        out = run_spawn(tmp_path, "--n", "3", "--serve", "--grpc-port", port, timeout=60)
+        assert out.returncode == 2, out.stdout + out.stderr
+        assert f"cannot listen on 127.0.0.1:{port} (Address already in use)" in out.stderr
+        assert "--grpc-port" in out.stderr and not list(tmp_path.glob("*.log"))
+        rec = [sys.executable, "-m", "recorder", "--run-id", "p", "--serve", "--grpc-port", port]
+        res = subprocess.run(
+            [*rec, "--record-dir", str(tmp_path)], cwd=ROOT, env=env(), capture_output=True,
+            text=True, timeout=60,
+        )  # fmt: skip
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "cannot listen on 127.0.0.1" in res.stderr and "Traceback" not in res.stderr
+    assert not list(tmp_path.glob("*.rrd"))
+
+
+def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
+    """A recorder gone before the run's end (kill -9 here) ends spawn at once, with exit code
+    1 and why, and every process it started gone: the world would run on unrecorded (or
+    wait for the recorder forever, with --wait-recorder, had it died before step 0)."""
+    flags = ("--n", "3", "--duration", "600", "--realtime", "--quiet", "--run-id", "norec")
+    log = tmp_path / "norec.log"
+    with spawn_running(tmp_path, *flags) as spawn:
+        wait_for(
+            lambda: log.is_file() and "recording run norec" in log.read_text(), 60, "the recorder"
+        )
+        kids = descendants(spawn.pid)
+        recorder = [k for k in kids if b"-m\0recorder\0" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        assert len(recorder) == 1, kids
+        os.kill(recorder[0], signal.SIGKILL)
+        out, _ = spawn.communicate(timeout=30)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 1, text
+    assert f"spawn: the recorder exited early; see {log}" in text, text
+    wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
+
+
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
     out = run_spawn(tmp_path, "--n", "7", "--steps", "300", "--run-id", "whole", timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr

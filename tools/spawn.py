@@ -593,6 +593,14 @@ class Spawner:
                     tail(self.log_path)
                     return 1
                 break
+            if not self.args.no_record and not self.alive("recorder"):
+                # the world would wait for it (--wait-recorder), or run on unrecorded
+                if not self.got_end.wait(1.0):
+                    bar.close()
+                    print(f"spawn: the recorder exited early; see {self.log_path}", file=sys.stderr)
+                    tail(self.log_path)
+                    return 1
+                break
         bar.update(self.state)
         bar.close()
         if self.stop.is_set():
