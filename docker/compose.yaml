@@ -9,6 +9,7 @@
 # Where eclipse/zenoh cannot be pulled, add `-f docker/compose.project-router.yaml` (the
 # project's own router from the project image, on the same generated config) and build the
 # image with docker/build.sh first (--offline --bootstrap without a registry; then no --build).
+# To watch the run live in a Rerun viewer on the host, add `-f docker/compose.live.yaml`.
 #
 # Secure by default: the `secrets` service first writes fresh credentials, the run's access
 # control list and one Zenoh config per process into docker/secure/ (python -m

@@ -57,6 +57,13 @@ def env() -> dict[str, str]:
     return e
 
 
+def save_stream(url: str, out: Path) -> subprocess.Popen:
+    """Rerun's CLI, as a viewer would, saving the live stream at ``url`` into ``out``: it
+    exits by itself, the file written, once the stream's server closes it."""
+    cmd = [sys.executable, "-m", "rerun", url, "--save", str(out), "--port", str(free_port())]
+    return subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
 class Proc:
     def __init__(self, name: str, popen: subprocess.Popen, log: Path) -> None:
         self.name, self.popen, self.log = name, popen, log

@@ -13,9 +13,11 @@ pulled, else offline from a bootstrapped Debian base and host-built wheels); com
 secrets, router, recorder, world and 7 agents in containers, and the recording, read back on
 the host by tools/review.py, is the in-process run of the same scenario and seed bit for bit,
 while a container without credentials gets no session and one with agent 3's credentials
-tries to command agent 5 for every step; and `compose down` in the middle of a run leaves a
-complete recording of the steps run so far.  Where the official eclipse/zenoh image cannot be
-pulled, the router is the project's own (docker/compose.project-router.yaml).
+tries to command agent 5 for every step, and a viewer on the host reading the recorder's live
+stream (docker/compose.live.yaml) gets the same recording; and `compose down` in the middle
+of a run leaves a complete recording of the steps run so far.  Where the official
+eclipse/zenoh image cannot be pulled, the router is the project's own
+(docker/compose.project-router.yaml).
 """
 
 from __future__ import annotations
@@ -35,11 +37,14 @@ from typing import Any
 import dockerenv as de
 import numpy as np
 import pytest
-from procs import ROOT, Procs, env, free_port, wait_for
+from procs import ROOT, Procs, env, free_port, save_stream, wait_for
+
+from recorder.readback import load
 
 DOCKER = ROOT / "docker"
 COMPOSE = DOCKER / "compose.yaml"
 PROJECT_ROUTER = DOCKER / "compose.project-router.yaml"
+LIVE = DOCKER / "compose.live.yaml"
 DOCKERFILE = DOCKER / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 ROUTER_ENDPOINT = "tcp/router:7447"
@@ -245,6 +250,10 @@ def test_compose_has_the_services_and_only_known_keys(compose: dict[str, Any]) -
     assert "COMPOSE_PROJECT_NAME=disagree" in env_file
 
 
+# every combination of the files a user may run
+OVERRIDES = ([COMPOSE], [COMPOSE, PROJECT_ROUTER], [COMPOSE, LIVE], [COMPOSE, PROJECT_ROUTER, LIVE])
+
+
 def test_docker_compose_config_accepts_the_file() -> None:
     """`docker compose config` validates the files fully and needs no engine, where it exists."""
     if shutil.which("docker") is None:
@@ -252,7 +261,7 @@ def test_docker_compose_config_accepts_the_file() -> None:
     version = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30)
     if version.returncode != 0:
         pytest.skip("the docker client has no compose plugin here")
-    for files in ([COMPOSE], [COMPOSE, PROJECT_ROUTER]):
+    for files in OVERRIDES:
         args = [a for f in files for a in ("-f", str(f))]
         res = subprocess.run(
             ["docker", "compose", *args, "config", "--quiet"],
@@ -264,10 +273,10 @@ def test_docker_compose_config_accepts_the_file() -> None:
 
 
 def test_docker_compose_v1_validates_the_files() -> None:
-    """Debian's docker-compose 1.29 (Python) checks the schema offline too, with the override."""
+    """Debian's docker-compose 1.29 (Python) checks the schema offline too, with the overrides."""
     if shutil.which("docker-compose") is None:
         pytest.skip("no docker-compose (apt-get install docker-compose) here")
-    for files in ([COMPOSE], [COMPOSE, PROJECT_ROUTER]):
+    for files in OVERRIDES:
         args = [a for f in files for a in ("-f", str(f))]
         res = subprocess.run(
             ["docker-compose", *args, "config", "-q"],
@@ -315,6 +324,25 @@ def test_override_runs_the_projects_router_on_the_same_config(compose: dict[str,
     test = router["healthcheck"]["test"]
     assert test[1:3] == ["python", "-c"] and "7447" in test[3]
     compile(test[3], "router healthcheck", "exec")
+
+
+def test_live_override_is_the_recorder_command_with_the_stream(compose: dict[str, Any]) -> None:
+    """docker/compose.live.yaml: the recorder's command of compose.yaml, unchanged, with the
+    live stream on every interface of its container, published on the host's VIEWER_PORT."""
+    from recorder.process import parse_args
+    from runconfig.stream import GRPC_PORT
+
+    over = load_yaml(LIVE)["services"]
+    assert set(over) == {"recorder"} and set(over["recorder"]) == {"command", "ports"}
+    base = [str(a) for a in services(compose)["recorder"]["command"]]
+    got = [str(a) for a in over["recorder"]["command"]]
+    assert got == [*base, "--serve", "--serve-host", "0.0.0.0"]
+    args = parse_args(module_of(got)[1])
+    assert args.serve and args.serve_host == "0.0.0.0" and args.grpc_port == GRPC_PORT
+    assert over["recorder"]["ports"] == [f"9876:{GRPC_PORT}"]
+    assert load_yaml(LIVE, {"VIEWER_PORT": "9999"})["services"]["recorder"]["ports"] == [
+        f"9999:{GRPC_PORT}"
+    ]
 
 
 def test_secrets_service_writes_the_runs_credentials(
@@ -690,10 +718,13 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, np.ndarray]
 def flock(
     engine: de.Engine, compose_files: list[Path], tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[de.Project]:
-    """One compose project for the runs below, its secrets step done and its router up; taken
-    down at the end, whatever happened (with the vfs storage driver, creating and removing
-    a container copies or deletes the whole image: the two runs share their containers)."""
-    proj = de.Project(engine, tmp_path_factory.mktemp("compose"), compose_files, {"RUN_ID": RUN_ID})
+    """One compose project for the runs below (with the live stream's override), its secrets
+    step done and its router up; taken down at the end, whatever happened (with the vfs
+    storage driver, creating and removing a container copies or deletes the whole image: the
+    two runs share their containers)."""
+    files = [*compose_files, LIVE]  # the live stream too: the first run's viewer reads it
+    variables = {"RUN_ID": RUN_ID, "VIEWER_PORT": str(free_port())}
+    proj = de.Project(engine, tmp_path_factory.mktemp("compose"), files, variables)
     try:
         proj.compose("up", "-d", "--no-build", "secrets", "router")
         yield proj
@@ -785,7 +816,10 @@ def test_compose_runs_the_in_process_run_and_keeps_intruders_out(
     tools/review.py, is the in-process run bit for bit (lockstep).  During the run a container
     on the compose network without credentials gets no session, and one with agent 3's
     credentials (tests/hostile.py) forges commands for agent 5 for every step, and beacons,
-    eavesdrops and claims id 5: the router refuses it all, so the run is unchanged."""
+    eavesdrops and claims id 5: the router refuses it all, so the run is unchanged.  A viewer
+    on the host (Rerun's CLI, saving what it gets) that connects to the recorder's live stream
+    once the run has started, through the port compose.live.yaml publishes, gets the whole
+    recording, as the file has it."""
     proj = flock
     # the intruders are created first (with vfs that takes seconds), so they can start within
     # a second once the run is going
@@ -809,11 +843,20 @@ def test_compose_runs_the_in_process_run_and_keeps_intruders_out(
     de.wait_for(lambda: f"run {RUN_ID} started" in proj.logs(rec), 180, "the run's start")
     engine("start", anon, check=True)
     engine("start", agent3, check=True)
-    assert proj.exit_code(anon, 120) == 3, proj.logs(anon)  # no session at all
-    assert proj.exit_code(world, 600) == 0, proj.logs(world)[-3000:]
-    for a in agents:
-        assert proj.exit_code(a, 60) == 0, proj.logs(a)[-2000:]
-    assert proj.exit_code(rec, 120) == 0, proj.logs(rec)[-2000:]
+    live = proj.tmp / "viewer.rrd"
+    viewer = save_stream(f"rerun+http://127.0.0.1:{proj.env['VIEWER_PORT']}/proxy", live)
+    try:
+        assert proj.exit_code(anon, 120) == 3, proj.logs(anon)  # no session at all
+        assert proj.exit_code(world, 600) == 0, proj.logs(world)[-3000:]
+        for a in agents:
+            assert proj.exit_code(a, 60) == 0, proj.logs(a)[-2000:]
+        assert proj.exit_code(rec, 120) == 0, proj.logs(rec)[-2000:]
+        said, _ = viewer.communicate(timeout=60)  # the stream closed: it saved and exited
+    finally:
+        if viewer.poll() is None:
+            viewer.kill()
+            viewer.wait()
+    assert viewer.returncode == 0, said.decode(errors="replace")[-2000:]
     assert proj.exit_code(agent3, 120) == 0, proj.logs(agent3)[-3000:]
     assert proj.state(router)["Running"], "the router keeps running after the run"
     wlog, rlog = proj.logs(world, timestamps=True), proj.logs(rec)
@@ -828,6 +871,9 @@ def test_compose_runs_the_in_process_run_and_keeps_intruders_out(
     table, got = review(rrd, proj.tmp / "compose.npz")
     assert "truncated" not in table
     assert_same_run(got, reference, STEPS + 1)
+    streamed = load(live)  # what the viewer got live: the whole run, as the file has it
+    assert np.array_equal(streamed.k, np.arange(STEPS + 1))
+    assert np.array_equal(streamed.x, got["x"]) and np.array_equal(streamed.v, got["v"])
     # the intruders: no credentials, no session; agent 3's got one and nothing it sent to
     # agent 5 mattered (the run above); its claim of id 5 (a query on join/5) was refused by
     # the router's ACL, so no reply ever came (docs/protocol.md: per-id join keys)

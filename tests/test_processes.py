@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, Procs, Watch, env, free_port, wait_for
+from procs import ROOT, Procs, Watch, env, free_port, save_stream, wait_for
 
 from engine.runner import run
 from protocol import messages as m
@@ -342,23 +342,42 @@ def test_a_stop_signal_never_deadlocks_a_loop_on_the_stoppers_events(procs: Proc
 
 def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     """``spawn --serve --serve-host 0.0.0.0 --grpc-port P``: the recorder's stream listens on
-    every interface at P while the run goes, and spawn says what to connect to; an address
-    that is not one is refused before anything starts."""
+    every interface at P while the run goes, and spawn says what to connect to; a viewer
+    (Rerun's CLI saving what it gets) connected mid-run receives the run from its start, the
+    file's steps; an address that is not one is refused before anything starts."""
     import socket
+
+    from recorder.readback import load
 
     bad = run_spawn(tmp_path, "--n", "3", "--serve", "--serve-host", "far", timeout=60)
     assert bad.returncode == 2 and "--serve-host must be an IP address" in bad.stderr
     port = free_port()
     flags = ("--n", "3", "--duration", "600", "--serve", "--serve-host", "0.0.0.0")
     flags += ("--grpc-port", str(port), "--quiet", "--run-id", "live")
-    with spawn_running(tmp_path, *flags) as spawn:
-        listening = f"00000000:{port:04X} 00000000:0000 0A"  # 0.0.0.0:port, LISTEN
-        wait_for(lambda: listening in Path("/proc/net/tcp").read_text(), 60, "the stream to listen")
-        spawn.send_signal(signal.SIGTERM)
-        out, _ = spawn.communicate(timeout=30)
+    viewer = None
+    try:
+        with spawn_running(tmp_path, *flags) as spawn:
+            listening = f"00000000:{port:04X} 00000000:0000 0A"  # 0.0.0.0:port, LISTEN
+            tcp = Path("/proc/net/tcp")
+            wait_for(lambda: listening in tcp.read_text(), 60, "the stream to listen")
+            live = tmp_path / "viewer.rrd"
+            viewer = save_stream(f"rerun+http://127.0.0.1:{port}/proxy", live)
+            rrd = tmp_path / "live.rrd"
+            wait_for(lambda: rrd.stat().st_size > 100_000, 60, "some steps in the file")
+            spawn.send_signal(signal.SIGTERM)
+            out, _ = spawn.communicate(timeout=30)
+        said, _ = viewer.communicate(timeout=30)  # the stream closed: it saved and exited
+    finally:
+        if viewer is not None and viewer.poll() is None:
+            viewer.kill()
+            viewer.wait()
     text = out.decode(errors="replace")
     url = f"rerun+http://{socket.gethostname()}:{port}/proxy"
     assert f"live stream: rerun --connect {url}" in text, text
+    assert viewer.returncode == 0, said.decode(errors="replace")
+    got, file = load(live), load(rrd)
+    assert got.k[0] == 0 and len(got.k) == len(file.k) > 10, (got.k, file.k)
+    assert np.array_equal(got.x, file.x) and got.config == file.config
 
 
 def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: Path) -> None:
