@@ -428,7 +428,7 @@ def _check_entry(msg: dict[str, Any]) -> dict[str, Any]:
     return msg
 
 
-MAX_BATCH = 1000  # steps in one telemetry batch
+MAX_BATCH = 1000  # steps in one telemetry or state batch
 
 
 def telemetry_batch(i: int, entries: list[dict[str, Any]], params: dict[str, Any] | None) -> bytes:
@@ -491,8 +491,54 @@ def state(
     )
 
 
+def state_entry(
+    step: int,
+    t: float,
+    ids: list[int],
+    x: list[list[float]],
+    v: list[list[float]],
+    pins: list[int],
+    stats: dict[str, Any],
+) -> bytes:
+    """One step's state as an entry of :func:`state_batch` (the fields of :func:`state`,
+    without ``v`` and ``type``), encoded now: the batch only joins the bytes."""
+    return encode(
+        {"step": step, "t": t, "ids": ids, "x": x, "vel": v, "pins": pins, "stats": stats}
+    )
+
+
+def state_batch(entries: list[bytes]) -> bytes:
+    """Several steps' states in one message, from :func:`state_entry` bytes in step order:
+    a msgpack map whose ``entries`` array is those encodings, joined as they are."""
+    if not 0 < len(entries) <= MAX_BATCH:
+        raise ValueError(f"a state batch holds 1 to {MAX_BATCH} entries, got {len(entries)}")
+    head = b"\x83" + b"".join(map(_pack(), ("v", VERSION, "type", "state_batch", "entries")))
+    array = msgpack.Packer().pack_array_header(len(entries))
+    return head + array + b"".join(entries)
+
+
+def decode_state_any(payload: bytes, dim: int) -> list[dict[str, Any]]:
+    """Validate a ``state`` or ``state_batch`` message: one state map per step, in the
+    message's order (all checked before any is returned)."""
+    msg = unpack(payload, ("state", "state_batch"))
+    if msg["type"] == "state":
+        return [_check_state(msg, dim)]
+    entries = msg.get("entries")
+    if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
+        raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} states")
+    out = []
+    for e in entries:
+        if type(e) is not dict:
+            raise ProtocolError("each entry must be a map")
+        out.append(_check_state(e, dim))
+    return out
+
+
 def decode_state(payload: bytes, dim: int) -> dict[str, Any]:
-    msg = unpack(payload, "state")
+    return _check_state(unpack(payload, "state"), dim)
+
+
+def _check_state(msg: dict[str, Any], dim: int) -> dict[str, Any]:
     _int(msg, "step", 0, MAX_STEP)
     _num(msg.get("t"), "t")
     ids = _ids(msg.get("ids"), "ids")

@@ -234,11 +234,13 @@ class RecorderProcess:
         key, payload = item
         try:
             if kind == "state":
-                msg = m.decode_state(payload, self.dim)
-                self._check_step(msg["step"])
-                if self.top is None or msg["step"] >= self.top[0]:
-                    self.top = (msg["step"], time.monotonic())
-                self.handle(kind, msg)
+                msgs = m.decode_state_any(payload, self.dim)  # one or a batch
+                for msg in msgs:
+                    self._check_step(msg["step"])
+                for msg in msgs:
+                    if self.top is None or msg["step"] >= self.top[0]:
+                        self.top = (msg["step"], time.monotonic())
+                    self.handle(kind, msg)
             elif kind == "telemetry":
                 msgs = m.decode_telemetry_any(payload, Keys.last_id(key))
                 for msg in msgs:

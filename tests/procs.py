@@ -167,9 +167,9 @@ class Watch:
         ]
 
     def _state(self, sample: Any) -> None:
-        msg = self.m.decode_state(sample.payload.to_bytes(), self.dim)
-        self.states[msg["step"]] = msg
-        self.step = max(self.step, msg["step"])
+        for msg in self.m.decode_state_any(sample.payload.to_bytes(), self.dim):
+            self.states[msg["step"]] = msg
+            self.step = max(self.step, msg["step"])
 
     def _end(self, sample: Any) -> None:
         self.end = self.m.decode_lifecycle(sample.payload.to_bytes())

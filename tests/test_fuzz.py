@@ -68,6 +68,9 @@ def valid(kind: str, step: int = 7, i: int = 1) -> dict[str, Any]:
         "command": m.command(step, i, v),
         "telemetry": m.telemetry(step, i, [0, 2], [10.0, 11.0], [9.0, 9.5], {"r": 20.0}),
         "state": m.state(step, step * 0.02, [0, i], [v, v], [v, v], [i], {"edges": 1}),
+        "state_batch": m.state_batch(
+            [m.state_entry(k, k * 0.02, [0, i], [v, v], [v, v], [i], {}) for k in (step, step + 1)]
+        ),
         "start": m.lifecycle("start", run="r", mode="lockstep", config={"n": 2}),
         "end": m.lifecycle("end", step=step, reason="done", stats={}),
         "summary": m.summary({"reason": "done", "steps": step}),
@@ -77,7 +80,8 @@ def valid(kind: str, step: int = 7, i: int = 1) -> dict[str, Any]:
     return msgpack.unpackb(msgs[kind])
 
 
-KINDS = ["beacon", "end_beacon", "command", "telemetry", "state", "start", "end", "summary"]
+KINDS = ["beacon", "end_beacon", "command", "telemetry", "state", "state_batch", "start", "end"]
+KINDS += ["summary"]
 KINDS += ["join", "join_reply"]
 
 
@@ -90,6 +94,8 @@ def decode_all(payload: bytes) -> None:
         lambda: m.decode_telemetry(payload, 1),
         lambda: m.decode_state(payload, DIM),
         lambda: m.decode_state(payload, 3),
+        lambda: m.decode_state_any(payload, DIM)[0],  # a list of maps: its first
+        lambda: m.decode_state_any(payload, 3)[-1],
         lambda: m.decode_lifecycle(payload),
         lambda: m.decode_summary(payload),
         lambda: m.decode_join(payload),
@@ -293,9 +299,11 @@ class Fuzzer:
         keys = self.keys
         if r < 0.4:
             key = keys.state
-            base = msgpack.unpackb(
-                m.state(0, 0.0, [0, 1], [[0.0, 0.0]] * 2, [[0.0, 0.0]] * 2, [], {})
-            )
+            one = (0.0, [0, 1], [[0.0, 0.0]] * 2, [[0.0, 0.0]] * 2, [], {})
+            if self.rng.random() < 0.5:
+                base = msgpack.unpackb(m.state(0, *one))
+            else:  # as the world sends them
+                base = msgpack.unpackb(m.state_batch([m.state_entry(k, *one) for k in (0, 1)]))
         elif r < 0.8:
             i = int(self.rng.integers(self.n + 3))
             key = keys.telemetry(i)
@@ -312,7 +320,9 @@ class Fuzzer:
         data = self.payload(base)
         try:
             if key == keys.state:
-                msg = m.decode_state(data, DIM)
+                states = m.decode_state_any(data, DIM)
+                msg = max(states, key=lambda st: st["step"])  # the one that decides
+                msg["type"] = "state"
             elif "/telemetry/" in key:
                 msg = m.decode_telemetry(data, Keys.last_id(key))
             else:
@@ -347,13 +357,14 @@ class StateWatch:
 
     def _state(self, sample: Any) -> None:
         try:
-            msg = m.decode_state(sample.payload.to_bytes(), DIM)
+            states = m.decode_state_any(sample.payload.to_bytes(), DIM)
         except m.ProtocolError:
             return
-        if msg["step"] < 5 or msg["step"] >= FAR:
-            return  # the fuzzer's own (the real ones come in order, one per step)
-        self.arrivals.append((msg["step"], time.monotonic()))
-        self.step = max(self.step, msg["step"])
+        for msg in states:
+            if msg["step"] < 5 or msg["step"] >= FAR:
+                continue  # the fuzzer's own (the real ones come in order, a few at a time)
+            self.arrivals.append((msg["step"], time.monotonic()))
+            self.step = max(self.step, msg["step"])
 
     def _end(self, sample: Any) -> None:
         try:

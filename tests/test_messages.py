@@ -221,3 +221,24 @@ def test_a_steps_beacons_are_the_bytes_of_beacon() -> None:
             assert beacons.beacon(a, ids[a], pinned, nb, rows, *extra) == want, (trial, a)
     for k in (0, 1, 15, 16, 65535, 65536):
         assert m._array_header(k) == msgpack.packb([0] * k)[: len(m._array_header(k))]
+
+
+def test_a_state_batch_is_its_states_in_order_checked_as_one() -> None:
+    """``state_batch`` (what the world sends): its entries decode to the maps single
+    ``state`` messages would give, in order; one bad entry refuses the whole message; and
+    the batch's size is bounded as telemetry's is."""
+    ids, x, v = [0, 4], [[1.0, 2.0], [3.5, -4.0]], [[0.0, 0.5], [1.0, 1.0]]
+    fields = [(k, k * 0.02, ids, x, v, [4], {"edges": 1}) for k in (7, 8, 9)]
+    got = m.decode_state_any(m.state_batch([m.state_entry(*f) for f in fields]), DIM)
+    singles = [m.decode_state(m.state(*f), DIM) for f in fields]
+    for g, one in zip(got, singles, strict=True):
+        assert g == {k: val for k, val in one.items() if k not in ("v", "type")}
+    assert m.decode_state_any(m.state(*fields[0]), DIM) == [singles[0]]  # a single one too
+    bad = m.state_entry(8, 0.16, ids, x, v, [5], {})  # a pin that is not a live id
+    with pytest.raises(m.ProtocolError, match="pins must be live ids"):
+        m.decode_state_any(m.state_batch([m.state_entry(*fields[0]), bad]), DIM)
+    with pytest.raises(ValueError, match="1 to 1000 entries"):
+        m.state_batch([])
+    over = msgpack.packb({"v": m.VERSION, "type": "state_batch", "entries": [{}] * 1001})
+    with pytest.raises(m.ProtocolError, match="entries must be a list of 1 to 1000 states"):
+        m.decode_state_any(over, DIM)

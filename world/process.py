@@ -46,6 +46,15 @@ ROUTE_WAIT = 2.0  # s: at most this long for new beacon publishers to see their 
 # freshly started process answers its first beacon slowly (page faults, first calls), and at
 # n = 1,000 on 2 cores 400-730 agents missed step 0 by the 1 s deadline (0 with 3 s)
 FIRST_DEADLINE = 10.0
+# The states for the recorder go a few steps per message (docs/protocol.md, `state_batch`):
+# one message a step woke the router and the recorder once more per step, in the middle of
+# the agents' part of it.  At n = 7 recorded (2026-12-21) the recorded / unrecorded ratio
+# went from a median of 0.83 to 0.96 (six alternated rounds, each run between two unrecorded
+# ones of its own code; higher in all six), the recorder's CPU per step from 0.23 to 0.16-0.19
+# of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
+STATE_BATCH = 10  # states in one message at most
+STATE_BATCH_BYTES = 16_384  # ... nor more bytes than this (a larger state goes alone)
+STATE_AGE = 0.05  # s: ... nor held longer than this (what a live viewer lags by, at most)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -94,6 +103,43 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.deadline <= 0 or args.max_misses < 1:
         p.error("--deadline must be > 0 and --max-misses >= 1")
     return args
+
+
+class StateOut:
+    """The world's states on their way to the recorder, sent in batches (see STATE_BATCH)."""
+
+    def __init__(self, pub: zenoh.Publisher) -> None:
+        self.pub = pub
+        self.pending: list[bytes] = []  # m.state_entry bytes, in step order
+        self.size = 0
+        self.since = 0.0  # when the oldest pending one was added
+        self.last_sent: bytes | None = None
+
+    def add(self, entry: bytes, now: float, last: bool) -> None:
+        """Step k's state; sent at once with those pending when the batch is full, old or
+        the run's last."""
+        if self.pending and self.size + len(entry) > STATE_BATCH_BYTES:
+            self.flush()
+        if not self.pending:
+            self.since = now
+        self.pending.append(entry)
+        self.size += len(entry)
+        if last or len(self.pending) >= STATE_BATCH or now - self.since >= STATE_AGE:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send what is pending, if anything."""
+        if self.pending:
+            self.last_sent = m.state_batch(self.pending)
+            self.pending, self.size = [], 0
+            self.pub.put(self.last_sent)
+
+    def again(self) -> None:
+        """After a router outage: the last message sent once more (it may have gone with
+        the router; the recorder keeps the first copy of a step), then what is pending."""
+        if self.last_sent is not None:
+            self.pub.put(self.last_sent)
+        self.flush()
 
 
 class WorldProcess:
@@ -290,7 +336,7 @@ class WorldProcess:
 
     def _run(self, session: zenoh.Session) -> int:
         keys, args = self.keys, self.args
-        self.state_pub = publisher(session, keys.state, "state")
+        self.states_out = StateOut(publisher(session, keys.state, "state"))
         self.progress_pub = publisher(session, keys.progress, "progress")
         self.progress_at = 0.0
         self.life_pub = publisher(session, keys.start, "lifecycle")
@@ -434,9 +480,8 @@ class WorldProcess:
             pins = sorted(w.pins)
             stats = {"edges": int(adj.sum()) // 2, "components": n_comp, "max_speed": vmax}
             self.last_stats = stats
-            state_msg = m.state(k, k * ts, ids, xl, vl, pins, stats)
-            self.state_pub.put(state_msg)
             now = time.monotonic()
+            self.states_out.add(m.state_entry(k, k * ts, ids, xl, vl, pins, stats), now, last)
             if last or now - self.progress_at >= PROGRESS_EVERY:
                 self.progress_at = now
                 self.progress_pub.put(m.progress(k, k * ts, stats))
@@ -447,7 +492,7 @@ class WorldProcess:
             if args.realtime:
                 cmds = self.collect_realtime(k, t_start + (k + 1) * ts, set(ids))
             else:
-                got = self.collect_lockstep(k, set(ids), epoch, state_msg, (ids, xl, vl, s))
+                got = self.collect_lockstep(k, set(ids), epoch, (ids, xl, vl, s))
                 if got is None:
                     return "interrupted" if self.stop.is_set() else "router lost"
                 cmds = got
@@ -468,7 +513,7 @@ class WorldProcess:
             self.beacon_pub[i].put(msg)
 
     def collect_lockstep(
-        self, k: int, asked: set[int], epoch: int, state_msg: bytes, beacons: tuple
+        self, k: int, asked: set[int], epoch: int, beacons: tuple
     ) -> dict[int, Any] | None:
         """Step k's commands; if the router went away meanwhile, pause and send step k again.
 
@@ -498,7 +543,7 @@ class WorldProcess:
                     self.all_in.clear()
                 else:
                     continue
-            self.state_pub.put(state_msg)
+            self.states_out.again()
             self.send_beacons(k, *beacons)
         with self.lock:
             leaving = set(self.members.to_remove)
@@ -543,6 +588,7 @@ class WorldProcess:
             pub.put(m.end_beacon(k, i, "dropped: missed too many steps"))
 
     def finish(self, reason: str, wall: float) -> None:
+        self.states_out.flush()  # every state before the end, which names the last one
         ages = np.repeat(
             np.array(list(self.ages), dtype=float), np.array(list(self.ages.values()), dtype=int)
         )
