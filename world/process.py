@@ -518,8 +518,9 @@ class WorldProcess:
         """Step k's commands; if the router went away meanwhile, pause and send step k again.
 
         A step cut by a router outage is not anybody's miss: once the router and the agents
-        are back, the world publishes step k's state and beacons again (an agent answers a
-        repeated beacon with the same command), so the run goes on as if nothing happened.
+        are back, the world publishes its last states again (:meth:`StateOut.again`) and step
+        k's beacons (an agent answers a repeated beacon with the same command), so the run
+        goes on as if nothing happened.
         None when the router did not come back (or on stop).
         """
         while True:
