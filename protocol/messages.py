@@ -440,22 +440,28 @@ def telemetry_batch(i: int, entries: list[dict[str, Any]], params: dict[str, Any
     return encode(msg)
 
 
+def _entries(msg: dict[str, Any], what: str) -> list[dict[str, Any]]:
+    """A batch message's ``entries``: a list of 1 to MAX_BATCH maps."""
+    entries = msg.get("entries")
+    if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
+        raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} {what}")
+    if any(type(e) is not dict for e in entries):
+        raise ProtocolError("each entry must be a map")
+    return entries
+
+
 def decode_telemetry_any(payload: bytes, key_id: int | None) -> list[dict[str, Any]]:
     """Validate a ``telemetry`` or ``telemetry_batch`` message: one map per step, each with
     ``id`` (and ``params`` on the first, when the message carries them)."""
     msg = unpack(payload, ("telemetry", "telemetry_batch"))
     if msg["type"] == "telemetry":
         return [_check_telemetry(msg, key_id)]
-    entries = msg.get("entries")
-    if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
-        raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} steps")
+    entries = _entries(msg, "steps")
     i = _sender(msg, key_id)
     if "params" in msg and type(msg["params"]) is not dict:
         raise ProtocolError("params must be a map")
     out = []
     for e in entries:
-        if type(e) is not dict:
-            raise ProtocolError("each entry must be a map")
         e["id"] = i  # the batch's sender, whatever the entry says (a map of our own)
         out.append(_check_entry(e))
     if "params" in msg:
@@ -466,7 +472,7 @@ def decode_telemetry_any(payload: bytes, key_id: int | None) -> list[dict[str, A
 # -- world state, lifecycle, summary --------------------------------------------------------
 
 
-def state(
+def state_fields(
     step: int,
     t: float,
     ids: list[int],
@@ -474,37 +480,21 @@ def state(
     v: list[list[float]],
     pins: list[int],
     stats: dict[str, Any],
-) -> bytes:
-    """The world's true state at the start of step k (before its commands)."""
-    return encode(
-        {
-            "v": VERSION,
-            "type": "state",
-            "step": step,
-            "t": t,
-            "ids": ids,
-            "x": x,
-            "vel": v,
-            "pins": pins,
-            "stats": stats,
-        }
-    )
+) -> dict[str, Any]:
+    """The world's true state at the start of step k (before its commands), as the map of
+    a ``state`` message's fields (docs/protocol.md, 4), in their wire order."""
+    return {"step": step, "t": t, "ids": ids, "x": x, "vel": v, "pins": pins, "stats": stats}
 
 
-def state_entry(
-    step: int,
-    t: float,
-    ids: list[int],
-    x: list[list[float]],
-    v: list[list[float]],
-    pins: list[int],
-    stats: dict[str, Any],
-) -> bytes:
-    """One step's state as an entry of :func:`state_batch` (the fields of :func:`state`,
-    without ``v`` and ``type``), encoded now: the batch only joins the bytes."""
-    return encode(
-        {"step": step, "t": t, "ids": ids, "x": x, "vel": v, "pins": pins, "stats": stats}
-    )
+def state(*fields: Any) -> bytes:
+    """A ``state`` message: one step's state, :func:`state_fields` of ``fields``."""
+    return encode({"v": VERSION, "type": "state", **state_fields(*fields)})
+
+
+def state_entry(*fields: Any) -> bytes:
+    """One step's state as an entry of :func:`state_batch` (:func:`state_fields` of
+    ``fields``, without ``v`` and ``type``), encoded now: the batch only joins the bytes."""
+    return encode(state_fields(*fields))
 
 
 def state_batch(entries: list[bytes]) -> bytes:
@@ -523,15 +513,7 @@ def decode_state_any(payload: bytes, dim: int) -> list[dict[str, Any]]:
     msg = unpack(payload, ("state", "state_batch"))
     if msg["type"] == "state":
         return [_check_state(msg, dim)]
-    entries = msg.get("entries")
-    if type(entries) is not list or not 0 < len(entries) <= MAX_BATCH:
-        raise ProtocolError(f"entries must be a list of 1 to {MAX_BATCH} states")
-    out = []
-    for e in entries:
-        if type(e) is not dict:
-            raise ProtocolError("each entry must be a map")
-        out.append(_check_state(e, dim))
-    return out
+    return [_check_state(e, dim) for e in _entries(msg, "states")]
 
 
 def decode_state(payload: bytes, dim: int) -> dict[str, Any]:
