@@ -407,7 +407,8 @@ def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: P
 def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
     """A recorder gone before the run's end (kill -9 here) ends spawn at once, with exit code
     1 and why, and every process it started gone: the world would run on unrecorded (or
-    wait for the recorder forever, with --wait-recorder, had it died before step 0)."""
+    wait for the recorder, with --wait-recorder, for its --start-timeout of 120 s and then
+    run unrecorded, had it died before step 0)."""
     flags = ("--n", "3", "--duration", "600", "--realtime", "--quiet", "--run-id", "norec")
     log = tmp_path / "norec.log"
     with spawn_running(tmp_path, *flags) as spawn:
