@@ -54,7 +54,7 @@ FIRST_DEADLINE = 10.0
 # of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
 STATE_BATCH = 10  # states in one message at most
 STATE_BATCH_BYTES = 16_384  # ... nor more bytes than this (a larger state goes alone)
-STATE_AGE = 0.05  # s: ... nor held longer than this (what a live viewer lags by, at most)
+STATE_AGE = 0.05  # s: ... sent when the next state finds its oldest this old (a live viewer's lag)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
