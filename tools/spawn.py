@@ -581,23 +581,18 @@ class Spawner:
         """Show progress until the run ends, then wait for the summary; returns exit code."""
         cfg = self.config
         bar = Progress(cfg.steps, cfg.world.ts, enabled=not self.args.quiet)
+        # the run's own processes: without the recorder, the world would wait for it
+        # (--wait-recorder), or run on unrecorded
+        needed = ["world"] + ([] if self.args.no_record else ["recorder"])
         while not self.stop.is_set():
             if self.got_end.wait(0.1):
                 break
             bar.update(self.state)
-            if not self.alive("world"):
-                self.got_end.wait(1.0)  # the end message may still be in flight
-                if self.end is None:
+            gone = next((name for name in needed if not self.alive(name)), None)
+            if gone is not None:
+                if not self.got_end.wait(1.0):  # the end message may still be in flight
                     bar.close()
-                    print(f"spawn: the world exited early; see {self.log_path}", file=sys.stderr)
-                    tail(self.log_path)
-                    return 1
-                break
-            if not self.args.no_record and not self.alive("recorder"):
-                # the world would wait for it (--wait-recorder), or run on unrecorded
-                if not self.got_end.wait(1.0):
-                    bar.close()
-                    print(f"spawn: the recorder exited early; see {self.log_path}", file=sys.stderr)
+                    print(f"spawn: the {gone} exited early; see {self.log_path}", file=sys.stderr)
                     tail(self.log_path)
                     return 1
                 break
