@@ -502,9 +502,14 @@ def state_batch(entries: list[bytes]) -> bytes:
     a msgpack map whose ``entries`` array is those encodings, joined as they are."""
     if not 0 < len(entries) <= MAX_BATCH:
         raise ValueError(f"a state batch holds 1 to {MAX_BATCH} entries, got {len(entries)}")
-    head = b"\x83" + b"".join(map(_pack(), ("v", VERSION, "type", "state_batch", "entries")))
     array = msgpack.Packer().pack_array_header(len(entries))
-    return head + array + b"".join(entries)
+    return _STATE_BATCH_HEAD + array + b"".join(entries)
+
+
+# a state batch's map up to its entries' array, packed once
+_STATE_BATCH_HEAD = b"\x83" + b"".join(
+    msgpack.packb(o, use_bin_type=True) for o in ("v", VERSION, "type", "state_batch", "entries")
+)
 
 
 def decode_state_any(payload: bytes, dim: int) -> list[dict[str, Any]]:
