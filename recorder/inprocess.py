@@ -17,7 +17,6 @@ def record_run(
     path: str | Path | None = None,
     run_id: str | None = None,
     *,
-    serve: bool = False,
     record: bool = True,
     engine: str = "reference",
     run_options: dict[str, Any] | None = None,
@@ -25,13 +24,13 @@ def record_run(
 ) -> tuple[RunResult, Path]:
     """Run ``config`` in-process while recording it; returns (result, recording path).
 
-    ``path`` defaults to ``runs/<run_id>.rrd``; ``serve`` also streams to a live viewer;
-    ``recorder_options`` go to :class:`recorder.rrd.RunRecorder`; ``engine`` is one of
+    ``path`` defaults to ``runs/<run_id>.rrd``; ``recorder_options`` (``live``: live viewers)
+    go to :class:`recorder.rrd.RunRecorder`; ``engine`` is one of
     ``engine.ENGINES`` (``batch``: the batched engine, the same numbers) and ``run_options``
     more keywords for its ``run`` (the batch engine's ``progress``, ``memory_limit``).
     The file is closed cleanly (footer written) even if the run raises.
     """
-    recorder = RunRecorder(config, path, run_id=run_id, serve=serve, **recorder_options)
+    recorder = RunRecorder(config, path, run_id=run_id, **recorder_options)
     try:
         run = runner.run if engine == "reference" else run_function(engine)
         result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))

@@ -149,7 +149,7 @@ class RecorderProcess:
         self.log = log
         self.sc, self.config = cli.resolve_args(args)
         try:
-            check_stream_args(args)
+            self.live = check_stream_args(args)
         except ValueError as e:
             raise ConfigError(str(e)) from None
         self.dim = self.config.dim
@@ -485,14 +485,12 @@ class RecorderProcess:
             self.config,
             self.path,
             run_id=self.keys.run_id,
-            serve=self.args.serve,
-            grpc_port=self.args.grpc_port,
-            serve_host=self.args.serve_host,
+            live=self.live,
             params=self.params,
             footer=FOOTERS[self.args.footer],
         )
-        if self.args.serve:
-            self.log.info("live stream at %s", self.rec.url)
+        for line in self.live.lines():
+            self.log.info("%s", line)
 
     def _run(self, session: zenoh.Session) -> int:
         keys = self.keys

@@ -74,7 +74,7 @@ from recorder.bins import pair_image
 from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
-from runconfig.stream import GRPC_PORT, SERVE_HOST, stream_url
+from runconfig.stream import LiveStream
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
 from world.pairs import (
     DENSE_PAIRS_MAX_N,
@@ -223,11 +223,10 @@ class RunRecorder:
     """Writes one run to a Rerun recording; feed it one step at a time.
 
     ``config`` is the resolved run (its scenario, seed, every agent's parameters and roles go
-    into the recording's properties); ``path`` defaults to ``runs/<run_id>.rrd``; ``serve``
-    also serves the stream over gRPC for a live viewer (``rerun --connect <url>``, see
-    :attr:`url`) on ``serve_host`` (an IP address: 127.0.0.1 by default, 0.0.0.0 for a viewer
-    on another host or outside a container; the stream has no authentication) while writing
-    the file.  Use as a context manager, or call :meth:`close`.
+    into the recording's properties); ``path`` defaults to ``runs/<run_id>.rrd``; ``live``
+    (:class:`runconfig.stream.LiveStream`) also serves the stream over gRPC for live viewers
+    (``rerun --connect <url>``, see :attr:`url`) and/or streams it to a viewer already open,
+    while writing the file.  Use as a context manager, or call :meth:`close`.
     """
 
     def __init__(
@@ -236,9 +235,7 @@ class RunRecorder:
         path: str | Path | None = None,
         *,
         run_id: str | None = None,
-        serve: bool = False,
-        grpc_port: int = GRPC_PORT,
-        serve_host: str = SERVE_HOST,
+        live: LiveStream | None = None,
         flush_steps: int = 1000,
         flush_seconds: float = 1.0,
         trail_seconds: float = 2.0,
@@ -306,13 +303,21 @@ class RunRecorder:
         self.footer = config.steps <= FOOTER_MAX_STEPS if footer is None else bool(footer)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.run_id)
         bp = blueprint(self.dim, self.large, trust=self.trust is not None)
-        if serve:
-            self.rec.set_sinks(
-                rr.FileSink(str(self.path), write_footer=self.footer),
-                rr.GrpcServerSink(bind_ip=serve_host, port=grpc_port),
-                default_blueprint=bp,
-            )
-            self.url = stream_url(serve_host, grpc_port)
+        self.live = live or LiveStream()
+        self._viewer_gone = False
+        if self.live.on:
+            sinks: list[Any] = [rr.FileSink(str(self.path), write_footer=self.footer)]
+            if self.live.serve:
+                server = rr.GrpcServerSink(
+                    bind_ip=self.live.host,
+                    port=self.live.port,
+                    server_memory_limit=self.live.memory,
+                )
+                sinks.append(server)
+                self.url = self.live.url
+            if self.live.viewer is not None:
+                sinks.append(rr.GrpcSink(self.live.viewer))
+            self.rec.set_sinks(*sinks, default_blueprint=bp)
         else:
             self.rec.save(self.path, default_blueprint=bp, write_footer=self.footer)
         self._log_header()
@@ -615,7 +620,7 @@ class RunRecorder:
             self._buf_cells = 0
             if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
                 self._log_heatmap(last)
-        self.rec.flush()
+        self._flush_sinks()
         self._last_flush = time.monotonic()
         if sent:  # in the file now, whatever kills us next
             _log.debug("flushed: steps up to %d are in %s", last, self.path)
@@ -834,11 +839,26 @@ class RunRecorder:
         self.flush()
         if self._heatmap_dirty and last >= 0:
             self._log_heatmap(last)
-        self.rec.flush()
+        self._flush_sinks()
         self.rec.send_property(CLOSED, rr.AnyValues(steps=self.steps_logged))
-        self.rec.flush()
+        self._flush_sinks()
         self.rec.disconnect()
         self._closed = True
+
+    def _flush_sinks(self) -> None:
+        """Rerun's flush, which waits until the file (and a viewer) has everything logged.  A
+        viewer that is gone, or never was one, costs the live view, never the file: Rerun
+        fails the flush for it after writing the file."""
+        try:
+            self.rec.flush()
+        except RuntimeError as e:
+            if self.live.viewer is None:
+                raise
+            if not self._viewer_gone:
+                self._viewer_gone = True
+                _log.warning(
+                    "the viewer at %s: %s; the run goes on to %s", self.live.viewer, e, self.path
+                )
 
     @property
     def closed(self) -> bool:

@@ -1,50 +1,158 @@
-"""The live stream of a recording (Rerun's gRPC server): its flags, checked, and its URL.
+"""Where a recording goes besides its file: its flags, checked, and their URLs.
+
+Two ways to watch a run live, both Rerun's own:
+
+- ``--serve``: the recorder hosts Rerun's gRPC server (``rr.GrpcServerSink``) and a viewer
+  connects to it (``rerun --connect <url>``), at any time: the server keeps the stream from
+  its start for late viewers, up to ``--serve-memory``;
+- ``--connect-viewer [URL]``: the recorder connects to a viewer already open (``rerun``, which
+  listens on 9876) and streams to it (``rr.GrpcSink``), Rerun's usual "open the viewer, then
+  run" workflow.
 
 Shared by ``python -m recorder`` and ``tools/spawn.py`` (which passes them on to the recorder
-process, or to the in-process recorder), so both take the same flags with the same defaults.
+process, or to the in-process recorder) through :class:`LiveStream`, so both take the same
+flags with the same defaults and checks.
 """
 
 from __future__ import annotations
 
 import argparse
 import ipaddress
+import re
 import socket
+import urllib.parse
+from dataclasses import dataclass
 
-GRPC_PORT = 9876  # Rerun's usual port for a live stream
+GRPC_PORT = 9876  # Rerun's usual port for a live stream, and the one its viewer listens on
 SERVE_HOST = "127.0.0.1"  # this host only: the stream has no authentication
+SERVE_MEMORY = "1GiB"  # Rerun's default server_memory_limit
+VIEWER_URL = f"rerun+http://127.0.0.1:{GRPC_PORT}/proxy"  # a viewer opened with `rerun`
+VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")  # what rr.GrpcSink takes
+VIEWER_TIMEOUT = 2.0  # s, to find the viewer listening before the run starts
+# Rerun's own syntax (re_memory::MemoryLimit::parse), checked here so that a typo stops the
+# run before it starts, not the recorder at its first flush
+_MEMORY = re.compile(r"(\d+(\.\d+)?) ?(B|kB|MB|GB|TB|KiB|MiB|GiB|TiB)|0|(\d+(\.\d+)?)%")
 
 
 def add_stream_args(p: argparse.ArgumentParser) -> None:
-    """``--serve``, ``--grpc-port``, ``--serve-host``."""
-    p.add_argument("--serve", action="store_true", help="also stream to a live Rerun viewer")
+    """``--serve``, ``--grpc-port``, ``--serve-host``, ``--serve-memory``, ``--connect-viewer``."""
+    p.add_argument(
+        "--serve",
+        action="store_true",
+        help="also serve the recording for live Rerun viewers (rerun --connect URL)",
+    )
     p.add_argument(
         "--grpc-port",
         type=int,
         default=GRPC_PORT,
-        help="port of the live stream (default %(default)s)",
+        help="port of the served stream (default %(default)s)",
     )
     p.add_argument(
         "--serve-host",
         default=SERVE_HOST,
-        help="IP address the live stream listens on (default %(default)s: this host only; "
+        help="IP address the served stream listens on (default %(default)s: this host only; "
         "0.0.0.0 for a viewer on another host or outside a container: the stream has no "
         "authentication)",
     )
+    p.add_argument(
+        "--serve-memory",
+        default=SERVE_MEMORY,
+        metavar="AMOUNT",
+        help="most memory the served stream keeps for viewers that connect late, as Rerun "
+        "writes it (default %(default)s; 500MB, 2GiB, 10%% of the RAM); past it, the "
+        "oldest steps are gone from the stream (never from the file)",
+    )
+    p.add_argument(
+        "--connect-viewer",
+        nargs="?",
+        const=VIEWER_URL,
+        default=None,
+        metavar="URL",
+        help="also stream the recording to a Rerun viewer already open (default URL "
+        f"{VIEWER_URL}: the viewer `rerun` opens on this host)",
+    )
 
 
-def check_stream_args(args: argparse.Namespace) -> None:
-    """ValueError, saying why, unless ``--serve-host`` is an IP address and ``--grpc-port`` a
-    port, and (with ``--serve``) that port free there."""
-    try:
-        ipaddress.ip_address(args.serve_host)
-    except ValueError:
-        raise ValueError(
-            f"--serve-host must be an IP address (127.0.0.1, 0.0.0.0, ...), got {args.serve_host!r}"
-        ) from None
-    if not 0 < args.grpc_port < 65536:
-        raise ValueError(f"--grpc-port must be in 1..65535, got {args.grpc_port}")
-    if getattr(args, "serve", False):
-        check_port_free(args.serve_host, args.grpc_port)
+@dataclass(frozen=True)
+class LiveStream:
+    """A recording's live streams: Rerun's server for viewers that connect (``serve`` on
+    ``host``:``port``, keeping up to ``memory``) and a viewer to stream to (``viewer``, a URL;
+    None: none)."""
+
+    serve: bool = False
+    port: int = GRPC_PORT
+    host: str = SERVE_HOST
+    memory: str = SERVE_MEMORY
+    viewer: str | None = None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> LiveStream:
+        """From the flags of :func:`add_stream_args`."""
+        return cls(
+            serve=args.serve,
+            port=args.grpc_port,
+            host=args.serve_host,
+            memory=args.serve_memory,
+            viewer=args.connect_viewer,
+        )
+
+    @property
+    def on(self) -> bool:
+        """Whether there is any live stream."""
+        return self.serve or self.viewer is not None
+
+    @property
+    def url(self) -> str:
+        """What ``rerun --connect`` takes for the served stream."""
+        return stream_url(self.host, self.port)
+
+    def argv(self) -> list[str]:
+        """The flags that give a recorder process this stream."""
+        out = ["--grpc-port", str(self.port), "--serve-host", self.host]
+        out += ["--serve-memory", self.memory]
+        if self.serve:
+            out.append("--serve")
+        if self.viewer is not None:
+            out += ["--connect-viewer", self.viewer]
+        return out
+
+    def lines(self) -> list[str]:
+        """What to tell the user who started the run."""
+        out = [f"live stream: rerun --connect {self.url}"] if self.serve else []
+        if self.viewer is not None:
+            out.append(f"streaming to the viewer at {self.viewer}")
+        return out
+
+    def check(self) -> None:
+        """ValueError, saying why, unless the host is an IP address, the port a port, the
+        memory in Rerun's syntax, and (with ``serve``) that port free there and (with
+        ``viewer``) a viewer listening at that URL, now."""
+        try:
+            ipaddress.ip_address(self.host)
+        except ValueError:
+            raise ValueError(
+                f"--serve-host must be an IP address (127.0.0.1, 0.0.0.0, ...), got {self.host!r}"
+            ) from None
+        if not 0 < self.port < 65536:
+            raise ValueError(f"--grpc-port must be in 1..65535, got {self.port}")
+        m = _MEMORY.fullmatch(self.memory)
+        if m is None or (m.group(4) is not None and float(m.group(4)) > 100):
+            raise ValueError(
+                f"--serve-memory takes an amount such as 1GiB, 500MB or 10% (of the RAM), "
+                f"got {self.memory!r}"
+            )
+        if self.serve:
+            check_port_free(self.host, self.port)
+        if self.viewer is not None:
+            check_viewer(self.viewer)
+
+
+def check_stream_args(args: argparse.Namespace) -> LiveStream:
+    """The live stream the flags ask for; ValueError, saying why, if they are wrong
+    (:meth:`LiveStream.check`)."""
+    live = LiveStream.from_args(args)
+    live.check()
+    return live
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -61,6 +169,31 @@ def check_port_free(host: str, port: int) -> None:
                 f"the live stream cannot listen on {host}:{port} ({e.strerror}): another live "
                 "stream or a Rerun viewer may have it; choose a free port with --grpc-port"
             ) from None
+
+
+def check_viewer(url: str) -> None:
+    """ValueError unless ``url`` is a viewer's URL (``rerun+http://HOST:PORT/proxy``) and
+    something listens there now.  Rerun's client would otherwise hold every log call for
+    seconds while it tries, and then fail the recorder's flush."""
+    parts = urllib.parse.urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme not in VIEWER_SCHEMES or parts.path != "/proxy" or not parts.hostname:
+        port = None
+    if port is None:
+        raise ValueError(
+            f"--connect-viewer takes a viewer's URL with its port, such as {VIEWER_URL}, "
+            f"got {url!r}"
+        )
+    try:
+        socket.create_connection((parts.hostname, port), timeout=VIEWER_TIMEOUT).close()
+    except OSError as e:
+        raise ValueError(
+            f"no Rerun viewer answers at {url} ({e.strerror or e}): open one first (`rerun` "
+            f"listens on {GRPC_PORT}), or record with --serve and connect the viewer to the run"
+        ) from None
 
 
 def stream_url(serve_host: str, grpc_port: int) -> str:

@@ -7,6 +7,7 @@ deadline (:func:`wait_for`), never a bare sleep.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -14,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,25 @@ def save_stream(url: str, out: Path) -> subprocess.Popen:
     exits by itself, the file written, once the stream's server closes it."""
     cmd = [sys.executable, "-m", "rerun", url, "--save", str(out), "--port", str(free_port())]
     return subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+@contextlib.contextmanager
+def open_viewer(out: Path, port: int) -> Iterator[subprocess.Popen]:
+    """Rerun's CLI as a viewer already open on ``port`` (``rerun --port P``, no window),
+    saving whatever SDKs send it into ``out``; stopped (Ctrl-C: it writes the file) at the
+    end of the block, and killed if it does not exit."""
+    cmd = [sys.executable, "-m", "rerun", "--port", str(port), "--save", str(out)]
+    viewer = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        yield viewer
+    finally:
+        if viewer.poll() is None:
+            viewer.send_signal(signal.SIGINT)
+            try:
+                viewer.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
+                viewer.communicate()
 
 
 class Proc:

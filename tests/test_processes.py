@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, Procs, Watch, env, free_port, save_stream, wait_for
+from procs import ROOT, Procs, Watch, env, free_port, open_viewer, save_stream, wait_for
 
 from engine.runner import run
 from protocol import messages as m
@@ -378,6 +378,54 @@ def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
     got, file = load(live), load(rrd)
     assert got.k[0] == 0 and len(got.k) == len(file.k) > 10, (got.k, file.k)
     assert np.array_equal(got.x, file.x) and got.config == file.config
+
+
+def test_spawn_streams_to_a_viewer_already_open(tmp_path: Path) -> None:
+    """``spawn --connect-viewer URL`` with a viewer open (Rerun's CLI, saving what it gets):
+    the viewer receives every step of the run, the file's; spawn says where it streams.  No
+    viewer at the URL, a URL that is not a viewer's, or ``--no-record``: refused with why,
+    before anything starts (Rerun's client would hold each log call for seconds, then fail
+    the recorder's flush)."""
+    from recorder.readback import load
+
+    nobody = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    out = run_spawn(tmp_path, "--n", "3", "--connect-viewer", nobody, timeout=60)
+    assert out.returncode == 2 and f"no Rerun viewer answers at {nobody}" in out.stderr
+    for url in (
+        "http://127.0.0.1:9876/proxy",
+        "rerun+http://127.0.0.1/proxy",
+        "rerun+http://h:1/x",
+    ):
+        out = run_spawn(tmp_path, "--n", "3", "--connect-viewer", url, timeout=60)
+        assert out.returncode == 2 and "takes a viewer's URL with its port" in out.stderr, url
+    out = run_spawn(tmp_path, "--n", "3", "--connect-viewer", "--no-record", timeout=60)
+    assert out.returncode == 2 and "--connect-viewer streams the recording" in out.stderr
+    assert not list(tmp_path.glob("*.log")) and not list(tmp_path.glob("*.rrd"))
+
+    port = free_port()
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    seen = tmp_path / "seen" / "viewer.rrd"
+    seen.parent.mkdir()
+    with open_viewer(seen, port) as viewer:
+        wait_for(lambda: port_open(port), 60, "the viewer to listen")
+        flags = ("--n", "3", "--steps", "300", "--quiet", "--run-id", "view")
+        out = run_spawn(tmp_path, *flags, "--connect-viewer", url, timeout=240)
+        assert out.returncode == 0, out.stdout + out.stderr
+        file = load(tmp_path / "view.rrd")
+        wait_for(lambda: seen.exists() and seen.stat().st_size > 0, 30, "the viewer's file")
+    assert viewer.returncode is not None
+    assert f"streaming to the viewer at {url}" in out.stderr, out.stderr
+    got = load(seen)
+    assert got.k[0] == 0 and len(got.k) == len(file.k) == 301, (got.k, file.k)
+    assert np.array_equal(got.x, file.x) and np.array_equal(got.v, file.v)
+    assert got.config == file.config
+
+
+def port_open(port: int) -> bool:
+    import socket
+
+    with socket.socket() as c:
+        return c.connect_ex(("127.0.0.1", port)) == 0
 
 
 def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: Path) -> None:

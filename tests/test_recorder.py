@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -22,6 +23,7 @@ from recorder.readback import RecordingError, _scan, load  # noqa: E402
 from recorder.rrd import FLUSH_CELLS, FOOTER_MAX_STEPS, RunRecorder, default_path  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
+from runconfig.stream import LiveStream  # noqa: E402
 from world.metrics import METRIC_NAMES  # noqa: E402
 
 STEPS = 200
@@ -297,10 +299,8 @@ def test_the_live_stream_listens_where_it_is_told(tmp_path: Path, host: str) -> 
     with socket.socket() as s:  # a free port
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    with RunRecorder(
-        config(steps=5), tmp_path / "l.rrd", run_id="l", serve=True, grpc_port=port,
-        serve_host=host,
-    ) as recorder:  # fmt: skip
+    live = LiveStream(serve=True, port=port, host=host)
+    with RunRecorder(config(steps=5), tmp_path / "l.rrd", run_id="l", live=live) as recorder:
         want = "127.0.0.1" if host == "127.0.0.1" else socket.gethostname()
         assert recorder.url == f"rerun+http://{want}:{port}/proxy"
 
@@ -313,6 +313,65 @@ def test_the_live_stream_listens_where_it_is_told(tmp_path: Path, host: str) -> 
         listening = Path("/proc/net/tcp").read_text().lower()
         bound = "0100007f" if host == "127.0.0.1" else "00000000"  # 127.0.0.1 or 0.0.0.0
         assert f"{bound}:{port:04x} 00000000:0000 0a" in listening
+
+
+def test_the_live_stream_flags_reach_the_recorder_process_as_given() -> None:
+    """spawn hands its stream flags to the recorder process (``LiveStream.argv``): the
+    recorder's parser makes the same stream of them."""
+    from recorder.process import parse_args
+
+    for live in (
+        LiveStream(),
+        LiveStream(serve=True, port=9999, host="0.0.0.0", memory="10%"),
+        LiveStream(viewer="rerun+http://10.0.0.2:9876/proxy", memory="2.5GiB"),
+        LiveStream(serve=True, viewer="rerun+https://viewer.example:443/proxy"),
+    ):
+        args = parse_args(["--run-id", "a", *live.argv()])
+        assert LiveStream.from_args(args) == live, live
+
+
+@pytest.mark.parametrize("memory", ["1GiB", "500MB", "1.5 GB", "10%", "100%", "0", "64kB"])
+def test_the_served_stream_takes_rerun_s_memory_amounts(memory: str) -> None:
+    LiveStream(memory=memory).check()
+
+
+@pytest.mark.parametrize("memory", ["1G", "1gib", "100", "150%", "-1GB", "lots", ""])
+def test_a_memory_amount_rerun_would_refuse_is_refused_first(memory: str) -> None:
+    """Rerun refuses these only when the recorder opens its sinks (RuntimeError)."""
+    with pytest.raises(ValueError, match="--serve-memory takes an amount such as 1GiB"):
+        LiveStream(memory=memory).check()
+
+
+def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Something listens at the viewer's URL but is no viewer (a viewer closed between the
+    check and the start would be the same): Rerun fails the recorder's flush for the viewer,
+    and the recording goes on, whole, with one warning."""
+    import socket
+    import threading
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(16)
+        port = srv.getsockname()[1]
+
+        def hang_up() -> None:
+            with contextlib.suppress(OSError):
+                while True:
+                    srv.accept()[0].close()
+
+        threading.Thread(target=hang_up, daemon=True).start()
+        live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy")
+        live.check()  # it listens
+        cfg = config(steps=300)
+        with caplog.at_level("WARNING", logger="recorder.rrd"):
+            _, path = record_run(cfg, tmp_path / "g.rrd", "g", live=live)
+    got = load(path)
+    assert len(got.k) == 301 and not got.truncated
+    assert np.array_equal(got.x, run(cfg).x)
+    gone = [r for r in caplog.records if "the run goes on to" in r.getMessage()]
+    assert len(gone) == 1, [r.getMessage() for r in caplog.records]
 
 
 def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:

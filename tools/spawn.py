@@ -35,7 +35,7 @@ from protocol.transport import Stopper, make_config  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
-from runconfig.stream import add_stream_args, check_stream_args, stream_url  # noqa: E402
+from runconfig.stream import LiveStream, add_stream_args, check_stream_args  # noqa: E402
 
 STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
 # Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
@@ -72,7 +72,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     # -- end of secure mode --
     p.add_argument("--record-dir", default="runs", help="where recordings go (default runs)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
-    add_stream_args(p)  # --serve, --grpc-port, --serve-host (runconfig/stream.py)
+    add_stream_args(p)  # --serve, --connect-viewer, ... (runconfig/stream.py)
     p.add_argument("--export", metavar="NPZ", help="--in-process: write the run's arrays here")
     p.add_argument(
         "--record-every",
@@ -112,15 +112,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _, config = cli.resolve_args(args)
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
+        if args.no_record and (args.serve or args.connect_viewer):
+            flag = "--serve" if args.serve else "--connect-viewer"
+            raise ValueError(f"{flag} streams the recording: not with --no-record")
         check_stream_args(args)
     except (ConfigError, ValueError) as e:
         print(f"spawn: {e}", file=sys.stderr)
         return 2
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
-        return 2
-    if args.serve and args.no_record:
-        print("spawn: --serve streams the recording: not with --no-record", file=sys.stderr)
         return 2
     if args.in_process:
         return run_in_process(args, config, run_id)
@@ -150,9 +150,9 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
 
     t0 = time.perf_counter()
     path = None
-    if args.serve:
-        url = stream_url(args.serve_host, args.grpc_port)
-        print(f"live stream: rerun --connect {url}", file=sys.stderr)
+    live = LiveStream.from_args(args)
+    for line in live.lines():
+        print(line, file=sys.stderr)
     keep = args.export is not None  # the arrays of every step, only for the export
     every = args.record_every or default_record_every(config.n)
     try:
@@ -176,9 +176,7 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
                 engine=args.engine,
                 run_options=opts,
                 record_every=every,
-                serve=args.serve,
-                grpc_port=args.grpc_port,
-                serve_host=args.serve_host,
+                live=live,
             )
     except ConfigError as e:
         print(f"spawn: {e}", file=sys.stderr)
@@ -355,6 +353,7 @@ class Spawner:
 
     def __init__(self, args: argparse.Namespace, config: RunConfig, run_id: str) -> None:
         self.args = args
+        self.live = LiveStream.from_args(args)  # checked by main
         self.config = config
         self.run_id = run_id
         self.keys = Keys(run_id)
@@ -457,9 +456,9 @@ class Spawner:
             f"log {self.log_path}",
             file=sys.stderr,
         )
-        if self.args.serve and not self.args.no_record:
-            url = stream_url(self.args.serve_host, self.args.grpc_port)
-            print(f"live stream: rerun --connect {url}", file=sys.stderr)
+        if not self.args.no_record:
+            for line in self.live.lines():
+                print(line, file=sys.stderr)
         import zenoh
 
         own = str(self.secure.config("spawn")) if self.secure else args.zenoh_config
@@ -509,9 +508,7 @@ class Spawner:
         if not args.no_record:
             rec_path = self.record_dir / f"{self.run_id}.rrd"
             extra = ["--out", str(rec_path)]
-            if args.serve:
-                extra += ["--serve", "--grpc-port", str(args.grpc_port)]
-                extra += ["--serve-host", args.serve_host]
+            extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
         wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
         if args.realtime:
