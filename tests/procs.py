@@ -68,20 +68,24 @@ def save_stream(url: str, out: Path) -> subprocess.Popen:
 @contextlib.contextmanager
 def open_viewer(out: Path, port: int) -> Iterator[subprocess.Popen]:
     """Rerun's CLI as a viewer already open on ``port`` (``rerun --port P``, no window),
-    saving whatever SDKs send it into ``out``; stopped (Ctrl-C: it writes the file) at the
-    end of the block, and killed if it does not exit."""
-    cmd = [sys.executable, "-m", "rerun", "--port", str(port), "--save", str(out)]
+    saving whatever SDKs send it into ``out`` as it comes; stopped with Ctrl-C at the end of
+    the block (which it dies of: wait for what it should have saved before), killed if it
+    does not exit."""
+    import rerun_cli  # the CLI itself: `python -m rerun` runs it as a child it leaves behind
+
+    cmd = [str(Path(rerun_cli.__file__).parent / "rerun"), "--port", str(port), "--save", str(out)]
     viewer = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         yield viewer
     finally:
         if viewer.poll() is None:
             viewer.send_signal(signal.SIGINT)
-            try:
-                viewer.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                viewer.kill()
-                viewer.communicate()
+        try:
+            said, _ = viewer.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            said, _ = viewer.communicate()
+        viewer.said = said.decode(errors="replace")  # type: ignore[attr-defined]
 
 
 class Proc:

@@ -11,6 +11,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -412,10 +413,15 @@ def test_spawn_streams_to_a_viewer_already_open(tmp_path: Path) -> None:
         out = run_spawn(tmp_path, *flags, "--connect-viewer", url, timeout=240)
         assert out.returncode == 0, out.stdout + out.stderr
         file = load(tmp_path / "view.rrd")
-        wait_for(lambda: seen.exists() and seen.stat().st_size > 0, 30, "the viewer's file")
-    assert viewer.returncode is not None
+
+        def viewer_has_all() -> Any:  # Rerun's CLI writes what it gets as it comes
+            with contextlib.suppress(Exception):
+                got = load(seen)
+                return got if len(got.k) >= len(file.k) else None
+
+        got = wait_for(viewer_has_all, 30, "the viewer to have every step")
+    assert viewer.returncode is not None, viewer.said
     assert f"streaming to the viewer at {url}" in out.stderr, out.stderr
-    got = load(seen)
     assert got.k[0] == 0 and len(got.k) == len(file.k) == 301, (got.k, file.k)
     assert np.array_equal(got.x, file.x) and np.array_equal(got.v, file.v)
     assert got.config == file.config
