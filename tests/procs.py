@@ -58,10 +58,18 @@ def env() -> dict[str, str]:
     return e
 
 
+def rerun_cli() -> str:
+    """Rerun's CLI binary itself: ``python -m rerun`` runs it as a child, which a kill of the
+    wrapper leaves behind (and which the wrapper SIGKILLs on Ctrl-C)."""
+    import rerun_cli as cli
+
+    return str(Path(cli.__file__).parent / "rerun")
+
+
 def save_stream(url: str, out: Path) -> subprocess.Popen:
     """Rerun's CLI, as a viewer would, saving the live stream at ``url`` into ``out``: it
     exits by itself, the file written, once the stream's server closes it."""
-    cmd = [sys.executable, "-m", "rerun", url, "--save", str(out), "--port", str(free_port())]
+    cmd = [rerun_cli(), url, "--save", str(out), "--port", str(free_port())]
     return subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
@@ -71,9 +79,7 @@ def open_viewer(out: Path, port: int) -> Iterator[subprocess.Popen]:
     saving whatever SDKs send it into ``out`` as it comes; stopped with Ctrl-C at the end of
     the block (which it dies of: wait for what it should have saved before), killed if it
     does not exit."""
-    import rerun_cli  # the CLI itself: `python -m rerun` runs it as a child it leaves behind
-
-    cmd = [str(Path(rerun_cli.__file__).parent / "rerun"), "--port", str(port), "--save", str(out)]
+    cmd = [rerun_cli(), "--port", str(port), "--save", str(out)]
     viewer = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         yield viewer
