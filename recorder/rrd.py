@@ -852,7 +852,7 @@ class RunRecorder:
         try:
             self.rec.flush()
         except RuntimeError as e:
-            if self.live.viewer is None:
+            if not self.live.names_viewer(str(e)):  # not the viewer's client: a real failure
                 raise
             if not self._viewer_gone:
                 self._viewer_gone = True

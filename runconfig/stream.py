@@ -106,6 +106,14 @@ class LiveStream:
         """What ``rerun --connect`` takes for the served stream."""
         return stream_url(self.host, self.port)
 
+    def names_viewer(self, message: str) -> bool:
+        """Whether Rerun's error ``message`` is about the viewer's connection (its client
+        names the URL's host and port, ``uri: rerun+http://HOST:PORT/proxy``)."""
+        if self.viewer is None:
+            return False
+        parts = urllib.parse.urlsplit(self.viewer)
+        return f"{parts.hostname}:{parts.port}" in message
+
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
         out = ["--grpc-port", str(self.port), "--serve-host", self.host]

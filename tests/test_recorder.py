@@ -372,6 +372,8 @@ def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
     assert np.array_equal(got.x, run(cfg).x)
     gone = [r for r in caplog.records if "the run goes on to" in r.getMessage()]
     assert len(gone) == 1, [r.getMessage() for r in caplog.records]
+    # only the viewer's failures are taken so: the served stream's server failing is not one
+    assert not live.names_viewer("RuntimeError: gRPC server thread shut down")
 
 
 def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:
