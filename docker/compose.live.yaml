@@ -12,7 +12,8 @@
 # interface of the host, so use this override only on a host and network you trust, or
 # publish it on the loopback only (`127.0.0.1:${VIEWER_PORT:-9876}:9876`).  For late
 # viewers the stream keeps the run in the recorder's memory, up to 1 GiB (Rerun's server's
-# default): for runs of hours, record to the file alone.
+# default; `--serve-memory AMOUNT` after `--serve` changes it): for runs of hours, record to
+# the file alone.
 #
 # The command is compose.yaml's recorder command with the three flags added at the end
 # (tests/test_docker.py checks that it stays so).
