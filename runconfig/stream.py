@@ -111,8 +111,7 @@ class LiveStream:
         names the URL's host and port, ``uri: rerun+http://HOST:PORT/proxy``)."""
         if self.viewer is None:
             return False
-        parts = urllib.parse.urlsplit(self.viewer)
-        return f"{parts.hostname}:{parts.port}" in message
+        return urllib.parse.urlsplit(self.viewer).netloc in message  # HOST:PORT, [::1]:PORT
 
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
