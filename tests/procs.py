@@ -28,6 +28,7 @@ def tool(name: str) -> Any:
 
     spec = importlib.util.spec_from_file_location(f"tool_{name}", ROOT / "tools" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # where dataclasses look up a module's annotations
     spec.loader.exec_module(mod)
     return mod
 

@@ -727,6 +727,37 @@ def _num(x: float) -> str:
     return f"{x:.0f}" if abs(x) >= 10 else f"{x:.4g}"
 
 
+def cpu_times(stat: str = "/proc/stat") -> list[int] | None:
+    """The machine's CPU time so far, all cores, by state (``/proc/stat``'s first line: user,
+    nice, system, idle, iowait, irq, softirq, steal, ...); None where there is none."""
+    try:
+        with open(stat) as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    return [int(x) for x in fields[1:9]]
+
+
+def machine_line(name: str, before: list[int] | None, after: list[int] | None) -> str | None:
+    """How busy the machine was between two :func:`cpu_times`: what ran (this benchmark and
+    anything else), and what the host's hypervisor gave other guests instead ("steal": time
+    these CPUs wanted and did not get).  The figures of this table are comparable only
+    between runs with similar shares."""
+    if before is None or after is None:
+        return None
+    d = [a - b for a, b in zip(after, before, strict=True)]
+    total = sum(d)
+    if total <= 0:
+        return None
+    idle = d[3] + d[4]  # idle, iowait
+    steal = d[7]
+    busy = total - idle - steal
+    busy_pc, steal_pc = 100 * busy / total, 100 * steal / total
+    return f"{name}: CPU {busy_pc:.0f} % busy, {steal_pc:.0f} % stolen by the host"
+
+
 def table(rows: list[Row]) -> str:
     """Aligned markdown table of the rows."""
     head = ("benchmark", "case", "steps", "value", "target", "")
@@ -778,9 +809,17 @@ def main(argv: list[str] | None = None) -> int:
     opts = Options(quick=args.quick, repeats=repeats, large=args.large)
     names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
     rows: list[Row] = []
+    load: list[str] = []
     for name in names:
+        before = cpu_times()
         rows.extend(BENCHMARKS[name](opts))
+        line = machine_line(name, before, cpu_times())
+        if line is not None:
+            load.append(line)
     print(table(rows))
+    if load:
+        print("\nThe machine meanwhile (/proc/stat, every core):")
+        print("\n".join(f"- {line}" for line in load))
     return 0
 
 
