@@ -401,6 +401,13 @@ def test_spawn_streams_to_a_viewer_already_open(tmp_path: Path) -> None:
         assert out.returncode == 2 and "takes a viewer's URL with its port" in out.stderr, url
     out = run_spawn(tmp_path, "--n", "3", "--connect-viewer", "--no-record", timeout=60)
     assert out.returncode == 2 and "--connect-viewer streams the recording" in out.stderr
+    rec = [sys.executable, "-m", "recorder", "--run-id", "p", "--connect-viewer", nobody]
+    res = subprocess.run(
+        [*rec, "--record-dir", str(tmp_path)], cwd=ROOT, env=env(), capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 2 and f"no Rerun viewer answers at {nobody}" in res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
     assert not list(tmp_path.glob("*.log")) and not list(tmp_path.glob("*.rrd"))
 
     port = free_port()
