@@ -74,15 +74,22 @@ def save_stream(url: str, out: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
+def port_open(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether something accepts connections on ``host``:``port`` now."""
+    with socket.socket() as c:
+        return c.connect_ex((host, port)) == 0
+
+
 @contextlib.contextmanager
 def open_viewer(out: Path, port: int) -> Iterator[subprocess.Popen]:
     """Rerun's CLI as a viewer already open on ``port`` (``rerun --port P``, no window),
-    saving whatever SDKs send it into ``out`` as it comes; stopped with Ctrl-C at the end of
-    the block (which it dies of: wait for what it should have saved before), killed if it
-    does not exit."""
+    listening when the block starts, saving whatever SDKs send it into ``out`` as it comes;
+    stopped with Ctrl-C at the end of the block (which it dies of: wait for what it should
+    have saved before), killed if it does not exit."""
     cmd = [rerun_cli(), "--port", str(port), "--save", str(out)]
     viewer = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
+        wait_for(lambda: port_open(port) or viewer.poll() is not None, 60, "the viewer to listen")
         yield viewer
     finally:
         if viewer.poll() is None:

@@ -415,7 +415,6 @@ def test_spawn_streams_to_a_viewer_already_open(tmp_path: Path) -> None:
     seen = tmp_path / "seen" / "viewer.rrd"
     seen.parent.mkdir()
     with open_viewer(seen, port) as viewer:
-        wait_for(lambda: port_open(port), 60, "the viewer to listen")
         flags = ("--n", "3", "--steps", "300", "--quiet", "--run-id", "view")
         out = run_spawn(tmp_path, *flags, "--connect-viewer", url, timeout=240)
         assert out.returncode == 0, out.stdout + out.stderr
@@ -432,13 +431,6 @@ def test_spawn_streams_to_a_viewer_already_open(tmp_path: Path) -> None:
     assert got.k[0] == 0 and len(got.k) == len(file.k) == 301, (got.k, file.k)
     assert np.array_equal(got.x, file.x) and np.array_equal(got.v, file.v)
     assert got.config == file.config
-
-
-def port_open(port: int) -> bool:
-    import socket
-
-    with socket.socket() as c:
-        return c.connect_ex(("127.0.0.1", port)) == 0
 
 
 def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: Path) -> None:

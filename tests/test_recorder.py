@@ -15,7 +15,7 @@ import pytest
 
 os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
 
-from procs import Procs, wait_for  # noqa: E402
+from procs import Procs, port_open, wait_for  # noqa: E402
 
 from engine.runner import RunResult, run  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
@@ -305,11 +305,7 @@ def test_the_live_stream_listens_where_it_is_told(tmp_path: Path, host: str) -> 
         assert recorder.url == f"rerun+http://{want}:{port}/proxy"
 
         # something listens on the port, from this host either way
-        def answers() -> bool:
-            with socket.socket() as c:
-                return c.connect_ex(("127.0.0.1", port)) == 0
-
-        wait_for(answers, 10, "the live stream to listen")
+        wait_for(lambda: port_open(port), 10, "the live stream to listen")
         listening = Path("/proc/net/tcp").read_text().lower()
         bound = "0100007f" if host == "127.0.0.1" else "00000000"  # 127.0.0.1 or 0.0.0.0
         assert f"{bound}:{port:04x} 00000000:0000 0a" in listening
