@@ -35,7 +35,7 @@ from protocol.transport import Stopper, make_config  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
-from runconfig.stream import LiveStream, add_stream_args, check_stream_args  # noqa: E402
+from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
 
 STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
 # Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
@@ -112,10 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _, config = cli.resolve_args(args)
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
-        if args.no_record and (args.serve or args.connect_viewer):
-            flag = "--serve" if args.serve else "--connect-viewer"
+        live = LiveStream.from_args(args)
+        if args.no_record and live.on:
+            flag = "--serve" if live.serve else "--connect-viewer"
             raise ValueError(f"{flag} streams the recording: not with --no-record")
-        check_stream_args(args)
+        live.check()
     except (ConfigError, ValueError) as e:
         print(f"spawn: {e}", file=sys.stderr)
         return 2
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
     if args.in_process:
-        return run_in_process(args, config, run_id)
+        return run_in_process(args, config, run_id, live)
     if args.engine != "reference":
         print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
         return 2
@@ -132,13 +133,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.secure and (args.connect or args.zenoh_config):
         print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
         return 2
-    return Spawner(args, config, run_id).run()
+    return Spawner(args, config, run_id, live).run()
 
 
 # -- in-process --------------------------------------------------------------------------
 
 
-def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> int:
+def run_in_process(
+    args: argparse.Namespace, config: RunConfig, run_id: str, live: LiveStream
+) -> int:
     # imported here, not at the top: the multi-process path forks every agent from this
     # process, and they should not carry Rerun and the engine with them
     from engine import run_function
@@ -150,7 +153,6 @@ def run_in_process(args: argparse.Namespace, config: RunConfig, run_id: str) -> 
 
     t0 = time.perf_counter()
     path = None
-    live = LiveStream.from_args(args)
     for line in live.lines():
         print(line, file=sys.stderr)
     keep = args.export is not None  # the arrays of every step, only for the export
@@ -351,9 +353,11 @@ def die_with_parent() -> None:
 class Spawner:
     """Starts and supervises every process of one run."""
 
-    def __init__(self, args: argparse.Namespace, config: RunConfig, run_id: str) -> None:
+    def __init__(
+        self, args: argparse.Namespace, config: RunConfig, run_id: str, live: LiveStream
+    ) -> None:
         self.args = args
-        self.live = LiveStream.from_args(args)  # checked by main
+        self.live = live  # checked by main; none without a recording
         self.config = config
         self.run_id = run_id
         self.keys = Keys(run_id)
@@ -456,9 +460,8 @@ class Spawner:
             f"log {self.log_path}",
             file=sys.stderr,
         )
-        if not self.args.no_record:
-            for line in self.live.lines():
-                print(line, file=sys.stderr)
+        for line in self.live.lines():
+            print(line, file=sys.stderr)
         import zenoh
 
         own = str(self.secure.config("spawn")) if self.secure else args.zenoh_config
