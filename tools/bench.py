@@ -805,6 +805,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
     parser.add_argument("--large", action="store_true", help="lockstep at n = 1,000 too")
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     repeats = 1 if args.quick else args.repeats
     opts = Options(quick=args.quick, repeats=repeats, large=args.large)
     names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
