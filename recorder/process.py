@@ -36,6 +36,7 @@ from protocol.transport import (
 )
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
+from runconfig.outputs import output_dir, output_file
 from runconfig.stream import add_stream_args, check_stream_args
 from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
@@ -158,6 +159,10 @@ class RecorderProcess:
         self.params = functools.partial(draws.params_for, self.sc, self.config)
         self.bounds = Bounds(self.params)
         want = Path(args.out) if args.out else Path(args.record_dir) / f"{args.run_id}.rrd"
+        if args.out:  # refused now, before the run, rather than at the first write
+            output_file(args.out, "--out")
+        else:
+            output_dir(args.record_dir, "--record-dir")
         self.path = free_path(want)
         if self.path != want:
             log.warning("%s exists: recording to %s instead", want, self.path)

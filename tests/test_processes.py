@@ -253,6 +253,28 @@ def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
         spawn.wait(5)
 
 
+def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:
+    """The trace's folder gone during the run: the world cannot write the trace at the end
+    and exits 1.  spawn said 0 with the summary, and the trace was lost in silence; now it
+    says which process failed and exits 1.  (A folder that cannot be made at the start is
+    refused before anything starts: tests/test_outputs.py.)"""
+    folder = tmp_path / "traces"
+    flags = ("--n", "3", "--steps", "100", "--realtime", "--no-record", "--quiet")
+    flags += ("--run-id", "lost", "--trace", str(folder / "t.npz"))
+    with spawn_running(tmp_path, *flags) as spawn:
+        log = tmp_path / "lost.log"
+        # the world checks its --trace at its start too: break the folder once it runs
+        wait_for(
+            lambda: log.exists() and log.read_text().count("joined run") >= 3, 60, "the agents in"
+        )
+        folder.rmdir()
+        folder.write_text("now a file: nothing can be written below it")
+        out, _ = spawn.communicate(timeout=120)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 1, text
+    assert "spawn: the world exited with code 1" in text and "steps/s" in text, text
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     flags = ("--n", str(N), "--duration", "600", "--run-id", f"stop{sig}", "--quiet")

@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from agent.law import bump, bump_gradient  # noqa: E402
 from recorder.readback import Recording, RecordingError, load  # noqa: E402
 from recorder.rrd import role_color  # noqa: E402
+from runconfig.outputs import OutputError, output_dir, output_file  # noqa: E402
 from world.export import export_arrays, write_npz  # noqa: E402
 from world.metrics import settled_time  # noqa: E402
 from world.pairs import ERROR_BIN_WIDTH, ERROR_BINS, error_histogram, sparse_export  # noqa: E402
@@ -57,6 +58,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--bounds: D_MIN must be < D_MAX")
     if not args.p > 1:
         parser.error("--p must be > 1")
+    try:  # the outputs, before the recording is read (it may take minutes)
+        if args.export:
+            output_file(args.export, "--export")
+        if args.out and not args.no_figures:
+            output_dir(args.out, "--out")
+    except OutputError as e:
+        print(f"review: {e}", file=sys.stderr)
+        return 2
     try:
         rec = load(args.recording)
     except RecordingError as e:

@@ -25,6 +25,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("RERUN_ANALYTICS", "false")  # no analytics from tools
 
+import zenoh  # noqa: E402
+
 from agent import process as agent_process  # noqa: E402  (imported once, then forked)
 from engine import ENGINES  # noqa: E402
 from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is built)
@@ -33,6 +35,7 @@ from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import Stopper, make_config  # noqa: E402
 from runconfig import cli  # noqa: E402
+from runconfig.outputs import output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
@@ -48,6 +51,7 @@ STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
 STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
 PR_SET_PDEATHSIG = 1
 AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
+ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within this
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -123,9 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
-    if args.in_process:
-        return run_in_process(args, config, run_id, live)
-    if args.engine != "reference":
+    if not args.in_process and args.engine != "reference":
         print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
         return 2
     if args.tls:
@@ -133,7 +135,38 @@ def main(argv: list[str] | None = None) -> int:
     if args.secure and (args.connect or args.zenoh_config):
         print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
         return 2
+    try:  # last: the folders they make are made only for a run that starts
+        if args.connect and not args.in_process:
+            check_router(args.connect)
+        check_outputs(args)
+    except ValueError as e:
+        print(f"spawn: {e}", file=sys.stderr)
+        return 2
+    if args.in_process:
+        return run_in_process(args, config, run_id, live)
     return Spawner(args, config, run_id, live).run()
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse, before anything starts, an output flag of the other runtime (it would be
+    ignored) or a path the run could not write at its end (``runconfig.outputs``)."""
+    if args.in_process:
+        if args.trace:
+            raise ValueError("--trace is the world process's: --in-process writes --export")
+        if args.record_every is not None and args.record_every < 1:
+            raise ValueError(f"--record-every must be >= 1, got {args.record_every}")
+        if args.export:
+            output_file(args.export, "--export")
+        if not args.no_record:
+            output_dir(args.record_dir, "--record-dir")
+        return
+    if args.export:
+        raise ValueError("--export goes with --in-process (a run of processes: --trace NPZ)")
+    if args.record_every is not None:
+        raise ValueError("--record-every goes with --in-process")
+    if args.trace:
+        output_file(args.trace, "--trace")
+    output_dir(args.record_dir, "--record-dir")  # the run's log, and its recording
 
 
 # -- in-process --------------------------------------------------------------------------
@@ -156,10 +189,8 @@ def run_in_process(
     for line in live.lines():
         print(line, file=sys.stderr)
     keep = args.export is not None  # the arrays of every step, only for the export
-    every = args.record_every or default_record_every(config.n)
+    every = args.record_every if args.record_every is not None else default_record_every(config.n)
     try:
-        if every < 1:
-            raise ConfigError(f"--record-every must be >= 1, got {every}")
         if args.engine == "reference" and is_sparse(config.n) and not args.no_record:
             raise ConfigError(
                 f"recording n = {config.n} (> {DENSE_PAIRS_MAX_N}) in-process needs the batch "
@@ -331,14 +362,50 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a tcp/ or tls/ Zenoh endpoint (``tls/[::1]:7447#...``); None for other
+    protocols or a malformed address."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "tls"):
+        return None
+    host, _, port = rest.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    if not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def check_router(endpoint: str) -> None:
+    """--connect: a Zenoh endpoint, and for tcp/ and tls/ one that something listens at (its
+    processes would each wait 15 s for it, then fail)."""
+    try:
+        make_config("client", connect=[endpoint])
+    except zenoh.ZError:
+        raise ValueError(
+            f"--connect {endpoint}: not a Zenoh endpoint (<protocol>/<address>, such as "
+            "tcp/127.0.0.1:7447)"
+        ) from None
+    address = tcp_address(endpoint)
+    if address is None:
+        return
+    try:
+        socket.create_connection(address, timeout=ROUTER_PROBE).close()
+    except OSError as e:
+        raise ValueError(
+            f"--connect {endpoint}: no router there ({e.strerror or e}); start one "
+            "(python -m protocol.router --listen ENDPOINT) or leave --connect out to have "
+            "spawn start its own"
+        ) from None
+
+
 def wait_port(endpoint: str, timeout: float, alive: Any) -> bool:
     """Wait until tcp/HOST:PORT accepts connections (False on timeout or if not alive())."""
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    address = tcp_address(endpoint)
+    assert address is not None, endpoint
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and alive():
         with socket.socket() as s:
             s.settimeout(0.2)
-            if s.connect_ex((host, int(port))) == 0:
+            if s.connect_ex(address) == 0:
                 return True
         time.sleep(0.02)
     return False
@@ -386,10 +453,27 @@ class Spawner:
         self.stop.install()
         self.log = open(self.log_path, "ab", buffering=0)  # noqa: SIM115
         try:
-            return self._run()
+            code = self._run()
         finally:
             self.shutdown()
             self.log.close()
+        # a world or recorder that failed after the run's end (the world's trace, the
+        # recording's last write) failed the run, though the summary came
+        failed = [
+            f"the {name} exited with code {c}"
+            for name in ("world", "recorder")
+            if (c := self.exit_code(name)) is not None and c > 0
+        ]
+        if code == 0 and failed:
+            print(f"spawn: {', '.join(failed)}; see {self.log_path}", file=sys.stderr)
+            tail(self.log_path)
+            return 1
+        return code
+
+    def exit_code(self, name: str) -> int | None:
+        """The exit code of a reaped ``python -m`` child (None: none, or not reaped)."""
+        child = self.children.get(name)
+        return child.returncode if isinstance(child, subprocess.Popen) else None
 
     def _python(self, name: str, module: str, extra: list[str], own_group: bool = False) -> None:
         """Start ``python -m module``; ``own_group``: out of the terminal's process group, so
@@ -462,11 +546,14 @@ class Spawner:
         )
         for line in self.live.lines():
             print(line, file=sys.stderr)
-        import zenoh
-
         own = str(self.secure.config("spawn")) if self.secure else args.zenoh_config
         conf = make_config("client", connect=[endpoint], config_file=own)
-        with zenoh.open(conf) as session:
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            print(f"spawn: cannot open a Zenoh session at {endpoint}: {e}", file=sys.stderr)
+            return 1
+        with session:
             subs = [  # noqa: F841  (declarations live while referenced)
                 session.declare_subscriber(self.keys.progress, self.on_progress),
                 session.declare_subscriber(self.keys.end, self.on_end),

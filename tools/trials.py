@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from protocol.config import ConfigError  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
+from runconfig.outputs import OutputError, output_dir  # noqa: E402
 from runconfig.roles import bounds_warnings  # noqa: E402
 from study.aggregate import aggregate  # noqa: E402
 from study.grid import build_tasks, grid, parse_ints, parse_kinds, parse_switch  # noqa: E402
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             args.jobs = 1 if args.processes else (os.cpu_count() or 1)
         if args.jobs < 1:
             raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
-        out = Path(args.out)
+        out = output_dir(args.out, "--out")
         tasks = build_tasks(
             cli.scenario_from_args(args),
             cells,
@@ -153,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             kparams,
             out / "runs" if args.record else None,
         )
-    except ConfigError as e:
+    except (ConfigError, OutputError) as e:
         print(f"trials: {e}", file=sys.stderr)
         return 2
     runner = (

@@ -31,6 +31,7 @@ from protocol.transport import (
 )
 from runconfig import cli, draws
 from runconfig.kinds import HONEST
+from runconfig.outputs import OutputError, output_file
 from world.membership import Membership
 from world.metrics import RunSummary
 from world.physics import World, components, graph, neighbours
@@ -102,6 +103,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.deadline <= 0 or args.max_misses < 1:
         p.error("--deadline must be > 0 and --max-misses >= 1")
+    if args.trace:
+        try:
+            output_file(args.trace, "--trace")  # written at the end: refused now, not lost then
+        except OutputError as e:
+            p.error(str(e))
     return args
 
 
