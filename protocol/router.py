@@ -23,10 +23,12 @@ from protocol import security
 from protocol.transport import (
     DEFAULT_ENDPOINT,
     Stopper,
+    ZenohConfigError,
     add_transport_args,
     make_config,
     open_session,
     setup_logging,
+    zenoh_reason,
 )
 
 
@@ -62,8 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     try:  # --listen, else the file's own endpoints (security init --listen writes some)
         listen = args.listen or file_listen(config_file) or [DEFAULT_ENDPOINT]
     except Exception as e:
-        parser.error(f"cannot read {config_file}: {e}")
-    conf = make_config("router", connect=args.connect, listen=listen, config_file=config_file)
+        parser.error(f"cannot read {config_file}: {zenoh_reason(e)}")
+    try:
+        conf = make_config("router", connect=args.connect, listen=listen, config_file=config_file)
+    except ZenohConfigError as e:
+        parser.error(str(e))
     try:
         if args.users:
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(args.users))

@@ -15,6 +15,7 @@ import faulthandler
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -72,6 +73,15 @@ def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) ->
         )
 
 
+class ZenohConfigError(ValueError):
+    """A Zenoh config file or endpoint that Zenoh refuses (the message names the flag)."""
+
+
+def zenoh_reason(e: Exception) -> str:
+    """Zenoh's error message without the Rust source location it ends with."""
+    return re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())
+
+
 def make_config(
     mode: str = "client",
     connect: list[str] | None = None,
@@ -79,8 +89,22 @@ def make_config(
     config_file: str | None = None,
     extra: dict[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config for this project's processes (see the module docstring)."""
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    """A Zenoh config for this project's processes (see the module docstring).  A config
+    file Zenoh cannot read or an endpoint it cannot parse raises :class:`ZenohConfigError`
+    naming the flag."""
+    try:
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except zenoh.ZError as e:
+        raise ZenohConfigError(f"--zenoh-config {config_file}: {zenoh_reason(e)}") from None
+    for flag, endpoints in (("--connect", connect), ("--listen", listen)):
+        for endpoint in endpoints or ():
+            try:
+                zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+            except zenoh.ZError:
+                raise ZenohConfigError(
+                    f"{flag} {endpoint}: not a Zenoh endpoint (<protocol>/<address>, such as "
+                    f"{DEFAULT_ENDPOINT})"
+                ) from None
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "client":
         conf.insert_json5("connect/endpoints", json.dumps(connect or [DEFAULT_ENDPOINT]))
@@ -220,7 +244,12 @@ def lean_runtime() -> None:
 def serve(args: argparse.Namespace, what: str, body: Callable[[zenoh.Session], int]) -> int:
     """Open this process's session, run ``body`` in it, and always close it (a zenoh-python
     process with callback subscribers hangs at exit otherwise)."""
-    session = open_session(config_from_args(args), what)
+    try:
+        conf = config_from_args(args)
+    except ZenohConfigError as e:  # a refused configuration: one line, exit code 2
+        print(f"{what}: {e}", file=sys.stderr)
+        return 2
+    session = open_session(conf, what)
     try:
         return body(session)
     finally:

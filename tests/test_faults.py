@@ -107,7 +107,7 @@ def test_recording_path_never_clobbers(tmp_path: Path) -> None:
     rec = tmp_path / "runs"
     args = recorder_args(["--run-id", "R", "--record-dir", str(rec)])
     assert RecorderProcess(args, log).path == rec / "R.rrd"
-    rec.mkdir()
+    assert rec.is_dir() and not list(rec.iterdir())  # made (and checked) at the start, empty
     (rec / "R.rrd").write_bytes(b"x")
     assert RecorderProcess(args, log).path == rec / "R-2.rrd"
     (rec / "R-2.rrd").write_bytes(b"x")

@@ -39,6 +39,7 @@ from runconfig.outputs import output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
+from world.process import lockstep_problem  # noqa: E402
 
 STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
 # Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
@@ -127,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
+    problem = None if args.in_process else lockstep_problem(args.deadline, args.max_misses)
+    if problem:
+        print(f"spawn: {problem}", file=sys.stderr)
+        return 2
     if not args.in_process and args.engine != "reference":
         print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
         return 2
@@ -136,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
         return 2
     try:  # last: the folders they make are made only for a run that starts
+        if args.zenoh_config and not args.in_process:
+            make_config("client", config_file=args.zenoh_config)  # Zenoh reads it
         if args.connect and not args.in_process:
             check_router(args.connect)
         check_outputs(args)
@@ -377,13 +384,7 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
 def check_router(endpoint: str) -> None:
     """--connect: a Zenoh endpoint, and for tcp/ and tls/ one that something listens at (its
     processes would each wait 15 s for it, then fail)."""
-    try:
-        make_config("client", connect=[endpoint])
-    except zenoh.ZError:
-        raise ValueError(
-            f"--connect {endpoint}: not a Zenoh endpoint (<protocol>/<address>, such as "
-            "tcp/127.0.0.1:7447)"
-        ) from None
+    make_config("client", connect=[endpoint])  # its form (ZenohConfigError)
     address = tcp_address(endpoint)
     if address is None:
         return

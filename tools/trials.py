@@ -109,10 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--engine",
         choices=("batch", "reference"),
-        default="batch",
         help="in-process engine: batch (default; engine/batch.py, all seeds of a grid cell as "
         "one batch, the reference's numbers to 1e-9) or reference (engine/runner.py, one "
-        "Agent object per agent); ignored with --processes",
+        "Agent object per agent); not with --processes",
     )
     r.add_argument(
         "--record",
@@ -146,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             args.jobs = 1 if args.processes else (os.cpu_count() or 1)
         if args.jobs < 1:
             raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.processes and args.engine is not None:
+            raise ConfigError("--engine chooses the in-process engine: not with --processes")
         out = output_dir(args.out, "--out")
         tasks = build_tasks(
             cli.scenario_from_args(args),
@@ -158,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"trials: {e}", file=sys.stderr)
         return 2
     runner = (
-        "processes" if args.processes else {"batch": "batch", "reference": "inprocess"}[args.engine]
+        "processes"
+        if args.processes
+        else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
     )
     warned = [(t, w) for t in tasks for w in bounds_warnings(t.config)[:1]]
     if warned:

@@ -101,14 +101,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add_transport_args(p)
     cli.add_scenario_args(p)
     args = p.parse_args(argv)
-    if args.deadline <= 0 or args.max_misses < 1:
-        p.error("--deadline must be > 0 and --max-misses >= 1")
+    problem = lockstep_problem(args.deadline, args.max_misses)
+    if problem:
+        p.error(problem)
     if args.trace:
         try:
             output_file(args.trace, "--trace")  # written at the end: refused now, not lost then
         except OutputError as e:
             p.error(str(e))
     return args
+
+
+def lockstep_problem(deadline: float, max_misses: int) -> str | None:
+    """What is wrong with ``--deadline`` and ``--max-misses`` (None: nothing); spawn checks
+    its own flags with this before it starts the world."""
+    if not deadline > 0:  # NaN too
+        return f"--deadline must be > 0, got {deadline}"
+    if max_misses < 1:
+        return f"--max-misses must be >= 1, got {max_misses}"
+    return None
 
 
 class StateOut:

@@ -46,6 +46,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from protocol.keys import check_run_id
 from protocol.security.certs import have_cryptography, make_certs
 from protocol.security.files import init
 from protocol.security.names import ROUTER_CN, users_of
@@ -84,7 +85,17 @@ def main(argv: list[str] | None = None) -> int:
     pc.add_argument("--names", nargs="*", default=[], help="more certificate names")
     pc.add_argument("--router-host", action="append", default=[], help=hosts_help)
     args = p.parse_args(argv)
+    try:
+        return _run(p, args)
+    except OSError as e:  # the folder: not made, not written
+        print(f"security: {args.dir}: cannot write there ({e.strerror or e})", file=sys.stderr)
+        return 2
+
+
+def _run(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.cmd == "certs":
+        if args.agents < 0:
+            p.error(f"--agents must be >= 0, got {args.agents}")
         if not have_cryptography():
             print("security: certs needs the cryptography package", file=sys.stderr)
             return 2
@@ -94,6 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.acl_by_cert and not args.tls:
         p.error("--acl-by-cert needs --tls")
+    if args.n < 1:
+        p.error(f"--n must be >= 1, got {args.n}")
+    try:
+        check_run_id(args.run_id)
+    except ValueError as e:
+        p.error(str(e))
     s = init(
         args.dir,
         args.run_id,

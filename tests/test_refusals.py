@@ -1,7 +1,8 @@
-"""Output paths are checked before a run starts (``runconfig.outputs``): a folder that
-cannot be made or a file that cannot be written is refused with its flag and the reason
-(exit 2, no traceback), instead of a traceback, or a trace lost with exit code 0, at the
-run's end."""
+"""What a run needs is checked before it starts, and refused with the flag and the reason
+(exit code 2, one line, no traceback).  Outputs (``runconfig.outputs``): a folder that cannot
+be made or a file that cannot be written, instead of a traceback, or a trace lost with exit
+code 0, at the run's end.  Zenoh's side (``protocol.transport.make_config``): a config file
+it cannot read, an endpoint it cannot parse, a router that is not there."""
 
 from __future__ import annotations
 
@@ -108,6 +109,48 @@ def test_the_processes_and_tools_refuse_their_outputs(tmp_path: Path, blocker: P
             "a folder, not a file")  # fmt: skip
     trials = [py, str(ROOT / "tools" / "trials.py"), "--seeds", "0", "--steps", "5"]
     refused([*trials, "--out", str(blocker / "t")], tmp_path, "trials: --out")
+    refused([*trials, "--processes", "--engine", "batch"], tmp_path, "not with --processes")
     review = [py, str(ROOT / "tools" / "review.py"), str(tmp_path / "none.rrd")]
     refused([*review, "--export", str(blocker / "e.npz")], tmp_path, "review: --export")
     refused([py, str(ROOT / "tools" / "bench.py"), "--repeats", "0"], tmp_path, "--repeats")
+
+
+def test_a_zenoh_config_or_endpoint_zenoh_refuses_is_one_line(tmp_path: Path) -> None:
+    py, missing = sys.executable, str(tmp_path / "missing.json5")
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ not json5")
+    spawn = [py, str(ROOT / "tools" / "spawn.py"), "--steps", "5"]
+    refused([*spawn, "--zenoh-config", missing], tmp_path, f"spawn: --zenoh-config {missing}")
+    refused([py, "-m", "world", "--run-id", "z", "--zenoh-config", str(bad)], tmp_path,
+            f"world: --zenoh-config {bad}")  # fmt: skip
+    refused([py, "-m", "agent", "--run-id", "z", "--id", "0", "--connect", "nowhere"], tmp_path,
+            "agent: --connect nowhere: not a Zenoh endpoint")  # fmt: skip
+    refused([py, "-m", "protocol.router", "--listen", "nowhere"], tmp_path,
+            "--listen nowhere: not a Zenoh endpoint")  # fmt: skip
+    assert not (tmp_path / "runs").exists()
+
+
+def test_spawn_refuses_the_worlds_limits_itself(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The world refused them at its start, after spawn had started every process."""
+    spawn = tool("spawn")
+    for flags, message in (
+        (["--deadline", "0"], "--deadline must be > 0, got 0.0"),
+        (["--deadline", "nan"], "--deadline must be > 0, got nan"),
+        (["--max-misses", "0"], "--max-misses must be >= 1, got 0"),
+    ):
+        assert spawn.main([*flags, "--record-dir", str(tmp_path / "runs")]) == 2
+        assert f"spawn: {message}" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_security_init_refuses_what_no_run_could_use(tmp_path: Path, blocker: Path) -> None:
+    sec = [sys.executable, "-m", "protocol.security"]
+    refused([*sec, "init", str(tmp_path / "s"), "--run-id", "r", "--n", "0"], tmp_path,
+            "--n must be >= 1, got 0")  # fmt: skip
+    refused([*sec, "init", str(tmp_path / "s"), "--run-id", "a/b", "--n", "3"], tmp_path,
+            "invalid run id 'a/b'")  # fmt: skip
+    refused([*sec, "init", str(blocker / "s"), "--run-id", "r", "--n", "3"], tmp_path,
+            f"security: {blocker / 's'}: cannot write there (Not a directory)")  # fmt: skip
+    assert not (tmp_path / "s").exists()
