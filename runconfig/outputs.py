@@ -17,22 +17,28 @@ class OutputError(ValueError):
     """An output path the run could not write (the message names the flag and the reason)."""
 
 
-def output_dir(path: str | Path, flag: str) -> Path:
-    """The folder ``path``, made if it is not there, and checked writable by writing a
-    temporary file in it (as root, permission bits say nothing: ``os.access`` says yes)."""
-    p = Path(path)
-    where = f"{flag} {path}" if flag else f" {path}"
+def _folder_problem(p: Path) -> str | None:
+    """Why the folder ``p`` cannot be written in, after trying to make it (None: it can)."""
     try:
         p.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
-        raise OutputError(f"{where}: not a folder") from None
+        return "not a folder"
     except OSError as e:
-        raise OutputError(f"{where}: cannot be made ({e.strerror})") from None
-    try:
+        return f"cannot be made ({e.strerror})"
+    try:  # as root, permission bits say nothing (os.access says yes): write a file
         with tempfile.TemporaryFile(dir=p):
             pass
     except OSError as e:
-        raise OutputError(f"{where}: cannot be written in ({e.strerror})") from None
+        return f"cannot be written in ({e.strerror})"
+    return None
+
+
+def output_dir(path: str | Path, flag: str) -> Path:
+    """The folder ``path``, made if it is not there, and checked writable."""
+    p = Path(path)
+    problem = _folder_problem(p)
+    if problem:
+        raise OutputError(f"{flag} {path}: {problem}")
     return p
 
 
@@ -42,10 +48,9 @@ def output_file(path: str | Path, flag: str) -> Path:
     p = Path(path)
     if str(path).endswith(os.sep) or p.is_dir():
         raise OutputError(f"{flag} {path}: a folder, not a file")
-    try:
-        output_dir(p.parent, "")
-    except OutputError as e:
-        raise OutputError(f"{flag} {path}: its folder{e}") from None
+    problem = _folder_problem(p.parent)
+    if problem:
+        raise OutputError(f"{flag} {path}: its folder {p.parent}: {problem}")
     if p.exists():
         try:
             with open(p, "ab"):  # appends nothing: the file is as it was

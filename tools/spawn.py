@@ -33,7 +33,7 @@ from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is 
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
-from protocol.transport import Stopper, make_config  # noqa: E402
+from protocol.transport import Stopper, make_config, zenoh_reason  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.outputs import output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
@@ -552,7 +552,7 @@ class Spawner:
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as e:
-            print(f"spawn: cannot open a Zenoh session at {endpoint}: {e}", file=sys.stderr)
+            print(f"spawn: no Zenoh session at {endpoint}: {zenoh_reason(e)}", file=sys.stderr)
             return 1
         with session:
             subs = [  # noqa: F841  (declarations live while referenced)
