@@ -12,6 +12,15 @@ from recorder.rrd import RunRecorder
 from runconfig.run import RunConfig
 
 
+class Interrupted(Exception):
+    """Ctrl-C (KeyboardInterrupt) during :func:`record_run`: the recording is closed cleanly,
+    with the ``steps`` logged so far, at ``path``."""
+
+    def __init__(self, steps: int, path: Path) -> None:
+        super().__init__(f"interrupted after {steps} recorded steps")
+        self.steps, self.path = steps, path
+
+
 def record_run(
     config: RunConfig,
     path: str | Path | None = None,
@@ -28,12 +37,16 @@ def record_run(
     go to :class:`recorder.rrd.RunRecorder`; ``engine`` is one of
     ``engine.ENGINES`` (``batch``: the batched engine, the same numbers) and ``run_options``
     more keywords for its ``run`` (the batch engine's ``progress``, ``memory_limit``).
-    The file is closed cleanly (footer written) even if the run raises.
+    The file is closed cleanly (footer written) even if the run raises; a Ctrl-C raises
+    :class:`Interrupted` once it is.
     """
     recorder = RunRecorder(config, path, run_id=run_id, **recorder_options)
     try:
         run = runner.run if engine == "reference" else run_function(engine)
         result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))
+    except KeyboardInterrupt:
+        recorder.close()
+        raise Interrupted(recorder.steps_logged, recorder.path) from None
     finally:
         recorder.close()
     return result, recorder.path

@@ -309,6 +309,32 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
+    tmp_path: Path, sig: int
+) -> None:
+    """``--in-process`` stopped: it said so with a KeyboardInterrupt traceback and no path
+    (and SIGTERM killed it, the recording left unclosed).  Now: how many steps were
+    recorded, the recording closed and named, exit code 130."""
+    from recorder.readback import load
+
+    rrd = tmp_path / "ip.rrd"
+    flags = ("--in-process", "--n", "3", "--steps", "1000000", "--run-id", "ip", "--quiet")
+    with spawn_running(tmp_path, *flags) as spawn:
+        wait_for(lambda: rrd.exists() and rrd.stat().st_size > 50_000, 120, "steps recorded")
+        spawn.send_signal(sig)
+        out, _ = spawn.communicate(timeout=60)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 130, text
+    assert "Traceback" not in text, text
+    said = re.search(r"spawn: interrupted after (\d+) recorded steps in [\d.]+ s; the recording "
+                     r"is closed", text)  # fmt: skip
+    assert said and f"recording: {rrd}" in text, text
+    rec = load(rrd)
+    assert not rec.truncated and rec.steps == int(said[1]) > 0
+    assert np.array_equal(rec.k, np.arange(rec.steps))
+
+
 STUCK = """
 import sys, time
 from protocol.transport import Stopper

@@ -185,7 +185,7 @@ def run_in_process(
     # imported here, not at the top: the multi-process path forks every agent from this
     # process, and they should not carry Rerun and the engine with them
     from engine import run_function
-    from recorder.inprocess import record_run
+    from recorder.inprocess import Interrupted, record_run
     from world.export import export_arrays, write_npz
     from world.metrics import settled_time
     from world.pairs import DENSE_PAIRS_MAX_N, default_record_every
@@ -195,6 +195,7 @@ def run_in_process(
     path = None
     for line in live.lines():
         print(line, file=sys.stderr)
+    signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C: the recording closed
     keep = args.export is not None  # the arrays of every step, only for the export
     every = args.record_every if args.record_every is not None else default_record_every(config.n)
     try:
@@ -221,6 +222,16 @@ def run_in_process(
     except ConfigError as e:
         print(f"spawn: {e}", file=sys.stderr)
         return 2
+    except Interrupted as e:
+        wall = time.perf_counter() - t0
+        print(
+            f"{tty_newline()}spawn: {e} in {wall:.1f} s; the recording is closed", file=sys.stderr
+        )
+        print(f"recording: {e.path}")
+        return 130
+    except KeyboardInterrupt:
+        print(f"{tty_newline()}spawn: interrupted", file=sys.stderr)
+        return 130
     if opts.get("progress") and sys.stderr.isatty():
         print(file=sys.stderr)
     wall = time.perf_counter() - t0
@@ -247,6 +258,16 @@ def run_in_process(
     if path is not None:
         print(f"recording: {path}")
     return 0
+
+
+def tty_newline() -> str:  # noqa: N802
+    """A new line after a terminal's ^C (or progress line), nothing in a file."""
+    return "\n" if sys.stderr.isatty() else ""
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM of an in-process run: raised like Ctrl-C, so the recording is closed."""
+    raise KeyboardInterrupt
 
 
 def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
