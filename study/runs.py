@@ -3,10 +3,12 @@ parallel, each finished run appended to the results file at once."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -93,7 +95,11 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
         rec_dir = Path(record).parent if record else Path(tmp)
         cmd = [sys.executable, str(spawn), "--config", str(cfg_path), "--run-id", run_id,
                "--record-dir", str(rec_dir), "--quiet"]  # fmt: skip
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        from protocol.transport import die_with_parent  # here: Zenoh only for this runner
+
+        # spawn stops (and stops every process of the trial) when its pool worker dies
+        stop = functools.partial(die_with_parent, signal.SIGTERM)
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop)
         if out.returncode != 0:
             raise RuntimeError(f"spawn.py failed ({out.returncode}): {out.stderr[-2000:]}")
         path = rec_dir / f"{run_id}.rrd"
@@ -230,7 +236,15 @@ def run_grid(
 
 def _pool(jobs: int, work: int) -> Any:
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    return ctx.Pool(min(jobs, work))
+    return ctx.Pool(min(jobs, work), initializer=_worker_start)
+
+
+def _worker_start() -> None:
+    """A pool worker leaves Ctrl-C to its parent, which stops the pool (one message, not a
+    traceback from every worker), and dies of the pool's SIGTERM (not of a handler its
+    parent may have installed before forking it)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any]:

@@ -195,3 +195,52 @@ def test_bad_flags_are_refused(capsys: pytest.CaptureFixture, tmp_path: Path) ->
     assert "--seeds" in capsys.readouterr().err
     assert trials.main(["--kinds", "close", "--adv-rate", "1", "--out", str(tmp_path)]) == 2
     assert "--adv-rate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_keeps_what_is_done_and_the_same_command_runs_the_rest(
+    tmp_path: Path, sig: str
+) -> None:
+    """Ctrl-C (to the terminal's whole process group) or SIGTERM (to trials alone) mid-grid:
+    one line saying how many runs are kept, exit code 130, no traceback from any pool
+    worker (there was one from each, and SIGTERM gave none of it); the runs kept are the
+    ones in results.csv, and the same command then runs only the others."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    from procs import ROOT, env, wait_for
+
+    out = tmp_path / "t"
+    cmd = [sys.executable, str(ROOT / "tools" / "trials.py"), "--seeds", "0-5", "--steps", "300"]
+    cmd += ["--engine", "reference", "--jobs", "2", "--out", str(out), "--n", "5"]
+    csv_path = out / "results.csv"
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,  # its own group, as a terminal's job
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    try:
+        wait_for(lambda: len(results.read_rows(csv_path)) >= 2, 120, "two runs done")
+        if sig == "SIGINT":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
+    said = re.search(r"trials: interrupted after [\d.]+ s: (\d+) of (\d+) run\(s\) are in", err)
+    assert said, err
+    kept, total = int(said[1]), int(said[2])
+    assert kept == len(results.read_rows(csv_path)) and 2 <= kept < total, err
+    again = subprocess.run(cmd, cwd=tmp_path, env=env(), capture_output=True, text=True,
+                           timeout=600)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    assert f"{total - kept} run(s) in" in again.stderr and f"{kept} skipped" in again.stderr
+    assert len(results.read_rows(csv_path)) == total

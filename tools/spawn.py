@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import os
 import signal
 import socket
@@ -33,7 +32,7 @@ from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is 
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
-from protocol.transport import Stopper, make_config, zenoh_reason  # noqa: E402
+from protocol.transport import Stopper, die_with_parent, make_config, zenoh_reason  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.outputs import output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
@@ -50,7 +49,6 @@ STOP_BUDGET = 2.0
 STOP_END = 0.8  # s after the signal: the world's lifecycle end has come by then ...
 STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
 STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
-PR_SET_PDEATHSIG = 1
 AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
 ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within this
 
@@ -431,12 +429,6 @@ def wait_port(endpoint: str, timeout: float, alive: Any) -> bool:
                 return True
         time.sleep(0.02)
     return False
-
-
-def die_with_parent() -> None:
-    """In a child: get SIGKILL when the parent dies, so no process outlives spawn."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 class Spawner:

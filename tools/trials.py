@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -54,6 +55,7 @@ from runconfig.roles import bounds_warnings  # noqa: E402
 from study.aggregate import aggregate  # noqa: E402
 from study.grid import build_tasks, grid, parse_ints, parse_kinds, parse_switch  # noqa: E402
 from study.report import markdown, plot, write_summary_csv  # noqa: E402
+from study.results import read_rows  # noqa: E402
 from study.runs import run_grid  # noqa: E402
 from study.trust_report import plot_trust  # noqa: E402
 
@@ -172,7 +174,18 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     t0 = time.perf_counter()
-    res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
+    signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C
+    try:
+        res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
+    except KeyboardInterrupt:
+        keys = {t.key for t in tasks}
+        done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
+        print(
+            f"\ntrials: interrupted after {time.perf_counter() - t0:.1f} s: {done} of "
+            f"{len(keys)} run(s) are in {out / 'results.csv'}; the same command runs the rest",
+            file=sys.stderr,
+        )
+        return 130
     wall = time.perf_counter() - t0
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
@@ -189,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(msg, file=sys.stderr)
     return 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM: raised like Ctrl-C, so what is done is said and kept."""
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
