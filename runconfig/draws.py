@@ -57,8 +57,10 @@ def place_all(rng: np.random.Generator, n: int, spread: float, dim: int) -> np.n
                 break
         else:
             raise ConfigError(
-                f"scenario: spread {spread} is too small to place {a + 1} agents "
-                f"at least {MIN_GAP} m apart"
+                f"scenario: spread {spread} is too small for {n} agents at least {MIN_GAP} m "
+                f"apart (agent {a} found no room in {MAX_TRIES:,} draws): give a larger --spread "
+                "(3 x sqrt(n) m is enough in 2D), or a scenario whose side grows with n "
+                "(large, large-heterogeneous)"
             )
         x0[a] = x
         cells.setdefault(key, []).append(a)
