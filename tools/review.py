@@ -13,6 +13,7 @@ A file that is not a readable recording gets a one-line error and exit code 2.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -61,8 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     try:  # the outputs, before the recording is read (it may take minutes)
         if args.export:
             output_file(args.export, "--export")
-        if args.out and not args.no_figures:
+        figures = not args.no_figures and importlib.util.find_spec("matplotlib") is not None
+        if args.out and figures:
             output_dir(args.out, "--out")
+        elif figures and Path(args.recording).is_file():  # (no folder beside no recording)
+            output_dir(default_out(Path(args.recording)), "the figures' folder (--out)")
     except OutputError as e:
         print(f"review: {e}", file=sys.stderr)
         return 2
