@@ -335,6 +335,57 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     assert np.array_equal(rec.k, np.arange(rec.steps))
 
 
+def test_no_agents_says_how_agents_join_and_they_do(tmp_path: Path) -> None:
+    """``--no-agents``: spawn said "2 agent processes" and nothing of how to start them; it
+    now prints the command, and agents started with it (I = their id) make the run."""
+    flags = ("--no-agents", "--n", "2", "--steps", "30", "--run-id", "na", "--quiet")
+    agents: list[subprocess.Popen] = []
+    with spawn_running(tmp_path, *flags) as spawn:
+        assert spawn.stdout is not None
+        lines = [spawn.stdout.readline().decode() for _ in range(2)]
+        assert "waiting for 2 agents (ids 0-1)" in lines[0], lines
+        cmd = lines[1].split("each: ", 1)[1].split()
+        assert cmd[:3] == ["python", "-m", "agent"] and cmd[-2:] == ["--id", "I"], lines
+        try:
+            for i in range(2):
+                agents.append(
+                    subprocess.Popen(
+                        [sys.executable, *cmd[1:-1], str(i)],
+                        cwd=ROOT,
+                        env=env(),
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )  # fmt: skip
+                )
+            out, _ = spawn.communicate(timeout=120)
+            codes = [a.wait(30) for a in agents]
+        finally:
+            for a in agents:
+                if a.poll() is None:
+                    a.kill()
+                    a.wait()
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 0 and codes == [0, 0], text
+    assert re.search(r"^steps\s+30$", text, re.M) and re.search(
+        r"^missed steps\s+0$", text, re.M
+    ), text
+
+
+def test_ctrl_c_before_the_run_starts_is_an_interrupt(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C while the world waits for its agents reaches the world and spawn
+    at once: the world exits before spawn has seen its own signal, and spawn said "the world
+    exited early" (exit 1).  It is an interrupt: exit 130, with the table of nothing done."""
+    flags = ("--no-agents", "--n", "2", "--steps", "30", "--run-id", "early", "--quiet")
+    log = tmp_path / "early.log"
+    with spawn_running(tmp_path, *flags) as spawn:
+        wait_for(lambda: log.exists() and "agents expected" in log.read_text(), 60, "the world")
+        os.killpg(spawn.pid, signal.SIGINT)
+        out, _ = spawn.communicate(timeout=30)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 130, text
+    assert "spawn: interrupted" in text and "exited early" not in text, text
+
+
 STUCK = """
 import sys, time
 from protocol.transport import Stopper

@@ -553,11 +553,20 @@ class Spawner:
         if endpoint is None:
             return 1
         self._start_processes([*transport, "--connect", endpoint])
-        print(
-            f"run {self.run_id}: {self.config.n} agent processes, router {endpoint}, "
-            f"log {self.log_path}",
-            file=sys.stderr,
-        )
+        n = self.config.n
+        if args.no_agents:  # they come from elsewhere: say how
+            creds = f" --zenoh-config {self.secure.config('agent-I')}" if self.secure else ""
+            print(
+                f"run {self.run_id}: waiting for {n} agents (ids 0-{n - 1}) at router "
+                f"{endpoint}; log {self.log_path}\n  each: python -m agent --run-id "
+                f"{self.run_id} --connect {endpoint} --id I{creds}",
+                file=sys.stderr,
+            )
+        else:
+            print(
+                f"run {self.run_id}: {n} agent processes, router {endpoint}, log {self.log_path}",
+                file=sys.stderr,
+            )
         for line in self.live.lines():
             print(line, file=sys.stderr)
         own = str(self.secure.config("spawn")) if self.secure else args.zenoh_config
@@ -692,6 +701,8 @@ class Spawner:
             gone = next((name for name in needed if not self.alive(name)), None)
             if gone is not None:
                 if not self.got_end.wait(1.0):  # the end message may still be in flight
+                    if self.stop.is_set():  # a terminal's Ctrl-C reached it and spawn at once
+                        break
                     bar.close()
                     print(f"spawn: the {gone} exited early; see {self.log_path}", file=sys.stderr)
                     tail(self.log_path)
