@@ -77,6 +77,7 @@ def test_spawn_refuses_outputs_before_starting_anything(
         ([*rec, "--record-every", "2"], "--record-every goes with --in-process"),
         ([*rec, "--in-process", "--trace", "t.npz"], "--trace is the world process's"),
         ([*rec, "--in-process", "--record-every", "0"], "--record-every must be >= 1, got 0"),
+        ([*rec, "--in-process", "--realtime", "--tls"], "--realtime, --tls: for a run of process"),
     ]
     for flags, message in cases:
         assert spawn.main(flags) == 2, flags

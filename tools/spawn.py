@@ -133,9 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.in_process and args.engine != "reference":
         print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
         return 2
-    if args.tls:
-        args.secure = True
-    if args.secure and (args.connect or args.zenoh_config):
+    if (args.secure or args.tls) and (args.connect or args.zenoh_config):
         print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
         return 2
     try:  # last: the folders they make are made only for a run that starts
@@ -149,7 +147,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.in_process:
         return run_in_process(args, config, run_id, live)
+    args.secure = args.secure or args.tls  # --tls is --secure over TLS
     return Spawner(args, config, run_id, live).run()
+
+
+# flags of a run of processes that an --in-process run would ignore (flag: its attribute)
+PROCESS_FLAGS = {
+    "--realtime": "realtime",
+    "--connect": "connect",
+    "--zenoh-config": "zenoh_config",
+    "--secure": "secure",
+    "--tls": "tls",
+    "--no-agents": "no_agents",
+}
 
 
 def check_outputs(args: argparse.Namespace) -> None:
@@ -158,6 +168,9 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.in_process:
         if args.trace:
             raise ValueError("--trace is the world process's: --in-process writes --export")
+        given = [f for f, on in PROCESS_FLAGS.items() if getattr(args, on)]
+        if given:
+            raise ValueError(f"{', '.join(given)}: for a run of processes, not --in-process")
         if args.record_every is not None and args.record_every < 1:
             raise ValueError(f"--record-every must be >= 1, got {args.record_every}")
         if args.export:
@@ -193,7 +206,7 @@ def run_in_process(
     path = None
     for line in live.lines():
         print(line, file=sys.stderr)
-    signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C: the recording closed
+    before = signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C: recording closed
     keep = args.export is not None  # the arrays of every step, only for the export
     every = args.record_every if args.record_every is not None else default_record_every(config.n)
     try:
@@ -230,6 +243,8 @@ def run_in_process(
     except KeyboardInterrupt:
         print(f"{tty_newline()}spawn: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, before)
     if opts.get("progress") and sys.stderr.isatty():
         print(file=sys.stderr)
     wall = time.perf_counter() - t0
@@ -710,7 +725,9 @@ class Spawner:
                 break
         bar.update(self.state)
         bar.close()
-        if self.stop.is_set():
+        # a terminal's Ctrl-C reaches the world too: its end ("interrupted") may come before
+        # spawn's own stop flag is set (seen once in the Ctrl-C test on a busy machine)
+        if self.stop.is_set() or (self.end or {}).get("reason") == "interrupted":
             print("spawn: interrupted, stopping every process", file=sys.stderr)
             # a terminal's Ctrl-C reaches every child; a SIGTERM to spawn only reaches spawn
             for name in self.children:

@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
         if args.processes and args.engine is not None:
             raise ConfigError("--engine chooses the in-process engine: not with --processes")
-        out = output_dir(args.out, "--out")
+        out = Path(args.out)
         tasks = build_tasks(
             cli.scenario_from_args(args),
             cells,
@@ -157,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             kparams,
             out / "runs" if args.record else None,
         )
+        output_dir(out, "--out")  # last: no folder is made for a grid refused
     except (ConfigError, OutputError) as e:
         print(f"trials: {e}", file=sys.stderr)
         return 2
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     t0 = time.perf_counter()
-    signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C
+    before = signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C
     try:
         res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
     except KeyboardInterrupt:
@@ -186,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, before)
     wall = time.perf_counter() - t0
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
