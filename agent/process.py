@@ -31,6 +31,7 @@ from protocol.transport import (
     lean_runtime,
     process_main,
     publisher,
+    seconds,
     serve,
 )
 from runconfig import cli, draws
@@ -62,13 +63,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--id", default="auto", help="agent id, or 'auto' for the lowest free id")
     p.add_argument(
         "--join-timeout",
-        type=float,
+        type=seconds,
         default=30.0,
         help="seconds to keep asking the world to join (default %(default)s)",
     )
     p.add_argument(
         "--world-timeout",
-        type=float,
+        type=seconds,
         default=5.0,
         help="seconds to wait for a vanished world to come back (default %(default)s)",
     )

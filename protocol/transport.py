@@ -16,6 +16,7 @@ import ctypes
 import faulthandler
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -73,6 +74,18 @@ def add_transport_args(parser: argparse.ArgumentParser, router: bool = False) ->
             metavar="FILE",
             help="the --user's password: the first line of this file",
         )
+
+
+def seconds(text: str) -> float:
+    """An argparse type: a duration in seconds, finite and > 0 (a timeout of 0 or less
+    would end a wait before it began)."""
+    try:
+        val = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(val) and val > 0):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text}")
+    return val
 
 
 class ZenohConfigError(ValueError):
@@ -216,7 +229,7 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as e:
-        raise SystemExit(f"{what}: cannot open a Zenoh session: {e}") from None
+        raise SystemExit(f"{what}: cannot open a Zenoh session: {zenoh_reason(e)}") from None
 
 
 # Zenoh's runtimes for the project's own processes (agents, the world, the recorder, the

@@ -32,6 +32,7 @@ from protocol.transport import (
     lean_runtime,
     process_main,
     qos,
+    seconds,
     serve,
 )
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
@@ -126,7 +127,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--world-timeout",
-        type=float,
+        type=seconds,
         default=10.0,
         help="seconds to wait for a vanished world before closing (default %(default)s)",
     )
@@ -139,7 +140,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--log-level", default="INFO")
     add_transport_args(p)
     cli.add_scenario_args(p)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.inbox < 1:
+        p.error(f"--inbox must be >= 1, got {args.inbox}")
+    if not 0 <= args.nice <= 19:
+        p.error(f"--nice must be in 0..19 (Linux's nice values above 0), got {args.nice}")
+    return args
 
 
 class RecorderProcess:
@@ -170,9 +176,7 @@ class RecorderProcess:
         self.rejects = m.RejectLog(log)
         # bounded: a recorder slower than the run drops the newest messages (counted in the
         # summary's `dropped`) rather than growing without limit; lost states are skipped
-        self.inbox: queue.Queue[tuple[str, tuple[str, bytes]]] = queue.Queue(
-            maxsize=max(1, args.inbox)
-        )
+        self.inbox: queue.Queue[tuple[str, tuple[str, bytes]]] = queue.Queue(maxsize=args.inbox)
         self.dropped = 0
         self._drop_lock = threading.Lock()
         self.first_k: int | None = None  # the first step this recorder saw (it may join late)

@@ -155,3 +155,19 @@ def test_security_init_refuses_what_no_run_could_use(tmp_path: Path, blocker: Pa
     refused([*sec, "init", str(blocker / "s"), "--run-id", "r", "--n", "3"], tmp_path,
             f"security: {blocker / 's'}: cannot write there (Not a directory)")  # fmt: skip
     assert not (tmp_path / "s").exists()
+
+
+def test_the_processes_refuse_timeouts_and_limits_that_cannot_work(tmp_path: Path) -> None:
+    """A timeout of 0 or less ended a wait before it began; the recorder's --inbox 0 was
+    taken for 1 and --nice 50 for 19, without a word."""
+    py = sys.executable
+    cases = [
+        (["-m", "world", "--run-id", "o", "--start-timeout", "0"], "--start-timeout: must be"),
+        (["-m", "agent", "--run-id", "o", "--join-timeout", "nan"], "--join-timeout: must be"),
+        (["-m", "agent", "--run-id", "o", "--world-timeout", "x"], "not a number of seconds"),
+        (["-m", "recorder", "--run-id", "o", "--world-timeout", "-1"], "--world-timeout: must"),
+        (["-m", "recorder", "--run-id", "o", "--inbox", "0"], "--inbox must be >= 1, got 0"),
+        (["-m", "recorder", "--run-id", "o", "--nice", "50"], "--nice must be in 0..19"),
+    ]
+    for flags, message in cases:
+        refused([py, *flags], tmp_path, message)

@@ -27,6 +27,7 @@ from protocol.transport import (
     process_main,
     publisher,
     qos,
+    seconds,
     serve,
 )
 from runconfig import cli, draws
@@ -83,7 +84,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--start-timeout",
-        type=float,
+        type=seconds,
         default=120.0,
         help="seconds to wait for the expected agents (default %(default)s)",
     )
