@@ -81,6 +81,11 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        if not isinstance(d, dict):
+            raise ConfigError(
+                f"run configuration: expected a map (the 'config' of an export or recording), "
+                f"got {type(d).__name__}"
+            )
         try:
             return cls(
                 name=str(d["name"]),
@@ -97,8 +102,10 @@ class RunConfig:
                     d.get("environment"), int(d["world"].get("dim", 2))
                 ),
             )
-        except (KeyError, TypeError) as e:
-            raise ConfigError(f"run configuration is incomplete or malformed: {e}") from None
+        except KeyError as e:
+            raise ConfigError(f"run configuration is incomplete: no {e} in it") from None
+        except TypeError as e:
+            raise ConfigError(f"run configuration is malformed: {e}") from None
 
 
 def _roles(roles: Any) -> tuple[str, ...]:
