@@ -37,7 +37,7 @@ from protocol.transport import (
 )
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
-from runconfig.outputs import output_dir, output_file
+from runconfig.outputs import free_path, output_dir, output_file
 from runconfig.stream import add_stream_args, check_stream_args
 from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
@@ -87,16 +87,6 @@ class _Pending(NamedTuple):
     state: dict[str, Any]
     trust: bool  # some agent has sent its w_ij by this step
     memories: list[Any]  # each agent's (nb, d, dhat, w) lists from its telemetry, or None
-
-
-def free_path(path: Path) -> Path:
-    """``path``, or ``<stem>-2<suffix>``, ``-3``... : the first that does not exist yet."""
-    if not path.exists():
-        return path
-    n = 2
-    while (alt := path.with_name(f"{path.stem}-{n}{path.suffix}")).exists():
-        n += 1
-    return alt
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -58,3 +58,14 @@ def output_file(path: str | Path, flag: str) -> Path:
         except OSError as e:
             raise OutputError(f"{flag} {path}: cannot write it ({e.strerror})") from None
     return p
+
+
+def free_path(path: Path) -> Path:
+    """``path``, or ``<stem>-2<suffix>``, ``-3``... : the first that does not exist yet (a
+    recording is never overwritten)."""
+    if not path.exists():
+        return path
+    n = 2
+    while (alt := path.with_name(f"{path.stem}-{n}{path.suffix}")).exists():
+        n += 1
+    return alt

@@ -20,10 +20,11 @@ import pytest
 from procs import Procs, Watch, wait_for
 
 from engine.runner import run
-from recorder.process import RecorderProcess, free_path
+from recorder.process import RecorderProcess
 from recorder.process import parse_args as recorder_args
 from recorder.readback import load
 from runconfig import scenario
+from runconfig.outputs import free_path
 
 TS = 0.02  # the heterogeneous scenario's step
 
@@ -115,6 +116,25 @@ def test_recording_path_never_clobbers(tmp_path: Path) -> None:
     out = tmp_path / "given.rrd"
     out.write_bytes(b"x")
     assert free_path(out) == tmp_path / "given-2.rrd"  # --out is not overwritten either
+
+
+def test_an_in_process_run_never_clobbers_a_recording_either(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``spawn --in-process`` with a run id already recorded overwrote the first file, where
+    a run of processes writes ``<id>-2.rrd`` (the README: a recording is never overwritten)."""
+    from procs import tool
+
+    spawn = tool("spawn")
+    flags = ["--in-process", "--steps", "20", "--run-id", "same", "--record-dir", str(tmp_path)]
+    assert spawn.main(flags) == 0
+    first = (tmp_path / "same.rrd").read_bytes()
+    assert spawn.main([*flags, "--seed", "1"]) == 0
+    out = capsys.readouterr()
+    assert f"recording: {tmp_path / 'same-2.rrd'}" in out.out
+    assert f"{tmp_path / 'same.rrd'} exists: recording to {tmp_path / 'same-2.rrd'}" in out.err
+    assert (tmp_path / "same.rrd").read_bytes() == first
+    assert (tmp_path / "same-2.rrd").stat().st_size > 0
 
 
 def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(

@@ -34,7 +34,7 @@ from protocol.config import ConfigError  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import Stopper, die_with_parent, make_config, zenoh_reason  # noqa: E402
 from runconfig import cli  # noqa: E402
-from runconfig.outputs import output_dir, output_file  # noqa: E402
+from runconfig.outputs import free_path, output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
@@ -219,7 +219,10 @@ def run_in_process(
         if args.no_record:
             res = run_function(args.engine)(config, record=keep, **opts)
         else:
-            rrd = Path(args.record_dir) / f"{run_id}.rrd"
+            want = Path(args.record_dir) / f"{run_id}.rrd"
+            rrd = free_path(want)  # never overwritten, as the recorder process does
+            if rrd != want:
+                print(f"spawn: {want} exists: recording to {rrd} instead", file=sys.stderr)
             res, path = record_run(
                 config,
                 rrd,
