@@ -40,6 +40,7 @@ def record_run(
     The file is closed cleanly (footer written) even if the run raises; a Ctrl-C raises
     :class:`Interrupted` once it is.
     """
+    # a Ctrl-C before this returns is a plain KeyboardInterrupt: no recording to speak of yet
     recorder = RunRecorder(config, path, run_id=run_id, **recorder_options)
     try:
         run = runner.run if engine == "reference" else run_function(engine)

@@ -318,10 +318,15 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     recorded, the recording closed and named, exit code 130."""
     from recorder.readback import load
 
+    # what a recording of no step holds (blueprint, properties: ~190 KB): steps come after
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    run_spawn(empty, "--in-process", "--n", "3", "--steps", "0", "--run-id", "e", timeout=120)
+    head = (empty / "e.rrd").stat().st_size
     rrd = tmp_path / "ip.rrd"
     flags = ("--in-process", "--n", "3", "--steps", "1000000", "--run-id", "ip", "--quiet")
     with spawn_running(tmp_path, *flags) as spawn:
-        wait_for(lambda: rrd.exists() and rrd.stat().st_size > 50_000, 120, "steps recorded")
+        wait_for(lambda: rrd.exists() and rrd.stat().st_size > head + 50_000, 120, "steps in it")
         spawn.send_signal(sig)
         out, _ = spawn.communicate(timeout=60)
     text = out.decode(errors="replace")

@@ -78,6 +78,7 @@ def test_spawn_refuses_outputs_before_starting_anything(
         ([*rec, "--in-process", "--trace", "t.npz"], "--trace is the world process's"),
         ([*rec, "--in-process", "--record-every", "0"], "--record-every must be >= 1, got 0"),
         ([*rec, "--in-process", "--realtime", "--tls"], "--realtime, --tls: for a run of process"),
+        ([*rec, "--in-process", "--deadline", "2"], "--deadline: for a run of processes"),
     ]
     for flags, message in cases:
         assert spawn.main(flags) == 2, flags

@@ -38,7 +38,7 @@ from runconfig.outputs import free_path, output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
-from world.process import lockstep_problem  # noqa: E402
+from world.process import DEADLINE, MAX_MISSES, lockstep_problem  # noqa: E402
 
 STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
 # Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
@@ -103,8 +103,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="start no agent processes (they join from elsewhere)",
     )
-    p.add_argument("--deadline", type=float, default=1.0, help="lockstep per-step deadline, s")
-    p.add_argument("--max-misses", type=int, default=5, help="drop an agent after this many")
+    p.add_argument(
+        "--deadline",
+        type=float,
+        help=f"lockstep: seconds the world waits for a step's commands (default {DEADLINE})",
+    )
+    p.add_argument(
+        "--max-misses",
+        type=int,
+        help=f"drop an agent after this many missed steps in a row (default {MAX_MISSES})",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_scenario_args(p)
     return p.parse_args(argv)
@@ -126,7 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
-    problem = None if args.in_process else lockstep_problem(args.deadline, args.max_misses)
+    problem = None
+    if not args.in_process:
+        deadline = DEADLINE if args.deadline is None else args.deadline
+        problem = lockstep_problem(
+            deadline, MAX_MISSES if args.max_misses is None else args.max_misses
+        )
     if problem:
         print(f"spawn: {problem}", file=sys.stderr)
         return 2
@@ -159,6 +172,8 @@ PROCESS_FLAGS = {
     "--secure": "secure",
     "--tls": "tls",
     "--no-agents": "no_agents",
+    "--deadline": "deadline",
+    "--max-misses": "max_misses",
 }
 
 
@@ -168,7 +183,7 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.in_process:
         if args.trace:
             raise ValueError("--trace is the world process's: --in-process writes --export")
-        given = [f for f, on in PROCESS_FLAGS.items() if getattr(args, on)]
+        given = [f for f, on in PROCESS_FLAGS.items() if getattr(args, on) not in (None, False)]
         if given:
             raise ValueError(f"{', '.join(given)}: for a run of processes, not --in-process")
         if args.record_every is not None and args.record_every < 1:
@@ -641,7 +656,8 @@ class Spawner:
             extra = ["--out", str(rec_path)]
             extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
-        wflags = ["--deadline", str(args.deadline), "--max-misses", str(args.max_misses)]
+        wflags = [] if args.deadline is None else ["--deadline", str(args.deadline)]
+        wflags += [] if args.max_misses is None else ["--max-misses", str(args.max_misses)]
         if args.realtime:
             wflags.append("--realtime")
         if args.trace:

@@ -54,6 +54,8 @@ FIRST_DEADLINE = 10.0
 # went from a median of 0.83 to 0.96 (six alternated rounds, each run between two unrecorded
 # ones of its own code; higher in all six), the recorder's CPU per step from 0.23 to 0.16-0.19
 # of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
+DEADLINE = 1.0  # s: lockstep, how long the world waits for a step's commands (--deadline)
+MAX_MISSES = 5  # missed steps in a row before an agent is dropped (--max-misses)
 STATE_BATCH = 10  # states in one message at most
 STATE_BATCH_BYTES = 16_384  # ... nor more bytes than this (a larger state goes alone)
 STATE_AGE = 0.05  # s: ... sent when the next state finds its oldest this old (a live viewer's lag)
@@ -70,13 +72,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--deadline",
         type=float,
-        default=1.0,
+        default=DEADLINE,
         help="lockstep: seconds to wait for a step's commands (default %(default)s)",
     )
     p.add_argument(
         "--max-misses",
         type=int,
-        default=5,
+        default=MAX_MISSES,
         help="drop an agent after this many missed steps in a row (default %(default)s)",
     )
     p.add_argument(
