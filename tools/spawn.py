@@ -84,7 +84,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="--in-process: record and export every K-th step and the last (default: 1 up to "
         "1,000 agents, ceil(n / 1,000) above; above 256 agents per-pair data are sparse)",
     )
-    p.add_argument("--trace", metavar="NPZ", help="the world writes t, x, v, pins of every step")
+    p.add_argument(
+        "--trace",
+        metavar="NPZ",
+        help="the world writes t, x, v, pins of every step here at the end (kept in its memory "
+        "until then, about 2 KB a step at n = 30: for checks and short runs; a long run's "
+        "states are in the recording)",
+    )
     p.add_argument(
         "--engine",
         choices=ENGINES,

@@ -99,7 +99,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=30.0,
         help="seconds to wait, paused, for a lost router to come back (default %(default)s)",
     )
-    p.add_argument("--trace", metavar="NPZ", help="write t, ids, x, v, pins of every step here")
+    p.add_argument(
+        "--trace",
+        metavar="NPZ",
+        help="write t, x, v, pins of every step here at the end (kept in memory until then: "
+        "for checks and short runs; a long run's states are in the recording)",
+    )
     p.add_argument("--log-level", default="INFO")
     add_transport_args(p)
     cli.add_scenario_args(p)
