@@ -387,7 +387,9 @@ def test_ten_thousand_hostile_messages_during_a_run(procs: Procs, router: str) -
 
     from protocol.transport import make_config
 
-    n, steps, clean_steps = 3, 1000, 300  # the fuzzed run: realtime, 20 s
+    # the fuzzed run: realtime, 30 s; the fuzz (8 s on a quiet machine) starts at step 100 and
+    # must end before step 1,450 (27 s), with room for a loaded CI machine
+    n, steps, clean_steps = 3, 1500, 300
     scen = ("--n", str(n), "--steps", str(steps))
     fz, clean = "fuzzed", "clean"
     common = ["--connect", router]
