@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
         conf = make_config("router", connect=args.connect, listen=listen, config_file=config_file)
     except ZenohConfigError as e:
         parser.error(str(e))
+    for flag, path in (("--users", args.users), ("--acl", args.acl)):
+        if path and not Path(path).is_file():  # Zenoh's own word for it: "Is a directory"
+            parser.error(f"{flag} {path}: no such file")
     try:
         if args.users:
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(args.users))
@@ -78,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         acl_on = json.loads(conf.get_json("access_control")).get("enabled", False)
         auth_on = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) is not None
     except Exception as e:
-        print(f"router: bad secure configuration: {e}", file=sys.stderr)
+        print(f"router: bad secure configuration: {zenoh_reason(e)}", file=sys.stderr)
         return 2
     denials = None
     if (acl_on or auth_on) and not args.no_log_denials:

@@ -129,6 +129,8 @@ def test_a_zenoh_config_or_endpoint_zenoh_refuses_is_one_line(tmp_path: Path) ->
             "agent: --connect nowhere: not a Zenoh endpoint")  # fmt: skip
     refused([py, "-m", "protocol.router", "--listen", "nowhere"], tmp_path,
             "--listen nowhere: not a Zenoh endpoint")  # fmt: skip
+    refused([py, "-m", "protocol.router", "--users", missing], tmp_path,
+            f"--users {missing}: no such file")  # fmt: skip
     assert not (tmp_path / "runs").exists()
 
 
