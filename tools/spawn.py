@@ -184,8 +184,9 @@ PROCESS_FLAGS = {
 
 
 def check_outputs(args: argparse.Namespace) -> None:
-    """Refuse, before anything starts, an output flag of the other runtime (it would be
-    ignored) or a path the run could not write at its end (``runconfig.outputs``)."""
+    """Refuse, before anything starts, a flag of the other runtime (it would be ignored:
+    :data:`PROCESS_FLAGS`, the output flags) or a path the run could not write at its end
+    (``runconfig.outputs``)."""
     if args.in_process:
         if args.trace:
             raise ValueError("--trace is the world process's: --in-process writes --export")
