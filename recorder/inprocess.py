@@ -45,8 +45,7 @@ def record_run(
     try:
         run = runner.run if engine == "reference" else run_function(engine)
         result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))
-    except KeyboardInterrupt:
-        recorder.close()
+    except KeyboardInterrupt:  # (closed by the finally before this reaches the caller)
         raise Interrupted(recorder.steps_logged, recorder.path) from None
     finally:
         recorder.close()

@@ -31,6 +31,7 @@ from engine import ENGINES  # noqa: E402
 from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is built)
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
+from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import Stopper, die_with_parent, make_config, zenoh_reason  # noqa: E402
 from runconfig import cli  # noqa: E402
@@ -140,12 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
-    problem = None
-    if not args.in_process:
-        deadline = DEADLINE if args.deadline is None else args.deadline
-        problem = lockstep_problem(
-            deadline, MAX_MISSES if args.max_misses is None else args.max_misses
-        )
+    problem = None if args.in_process else lockstep_problem(args.deadline, args.max_misses)
     if problem:
         print(f"spawn: {problem}", file=sys.stderr)
         return 2
@@ -156,10 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
         return 2
     try:  # last: the folders they make are made only for a run that starts
-        if args.zenoh_config and not args.in_process:
-            make_config("client", config_file=args.zenoh_config)  # Zenoh reads it
-        if args.connect and not args.in_process:
-            check_router(args.connect)
+        if not args.in_process:  # Zenoh reads the config file and the endpoint, then a probe
+            connect = [args.connect] if args.connect else None
+            make_config("client", connect=connect, config_file=args.zenoh_config)
+            if args.connect:
+                probe_router(args.connect)
         check_outputs(args)
     except ValueError as e:
         print(f"spawn: {e}", file=sys.stderr)
@@ -228,33 +225,33 @@ def run_in_process(
     path = None
     for line in live.lines():
         print(line, file=sys.stderr)
-    before = signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C: recording closed
     keep = args.export is not None  # the arrays of every step, only for the export
     every = args.record_every if args.record_every is not None else default_record_every(config.n)
     try:
-        if args.engine == "reference" and is_sparse(config.n) and not args.no_record:
-            raise ConfigError(
-                f"recording n = {config.n} (> {DENSE_PAIRS_MAX_N}) in-process needs the batch "
-                "engine (--engine batch: per-pair data sparse) or --no-record"
-            )
-        opts = batch_options(args, config, every) if args.engine == "batch" else {}
-        if args.no_record:
-            res = run_function(args.engine)(config, record=keep, **opts)
-        else:
-            want = Path(args.record_dir) / f"{run_id}.rrd"
-            rrd = free_path(want)  # never overwritten, as the recorder process does
-            if rrd != want:
-                print(f"spawn: {want} exists: recording to {rrd} instead", file=sys.stderr)
-            res, path = record_run(
-                config,
-                rrd,
-                run_id,
-                record=keep,
-                engine=args.engine,
-                run_options=opts,
-                record_every=every,
-                live=live,
-            )
+        with sigterm_as_ctrl_c():  # the recording closed, as for Ctrl-C
+            if args.engine == "reference" and is_sparse(config.n) and not args.no_record:
+                raise ConfigError(
+                    f"recording n = {config.n} (> {DENSE_PAIRS_MAX_N}) in-process needs the batch "
+                    "engine (--engine batch: per-pair data sparse) or --no-record"
+                )
+            opts = batch_options(args, config, every) if args.engine == "batch" else {}
+            if args.no_record:
+                res = run_function(args.engine)(config, record=keep, **opts)
+            else:
+                want = Path(args.record_dir) / f"{run_id}.rrd"
+                rrd = free_path(want)  # never overwritten, as the recorder process does
+                if rrd != want:
+                    print(f"spawn: {want} exists: recording to {rrd} instead", file=sys.stderr)
+                res, path = record_run(
+                    config,
+                    rrd,
+                    run_id,
+                    record=keep,
+                    engine=args.engine,
+                    run_options=opts,
+                    record_every=every,
+                    live=live,
+                )
     except ConfigError as e:
         print(f"spawn: {e}", file=sys.stderr)
         return 2
@@ -268,8 +265,6 @@ def run_in_process(
     except KeyboardInterrupt:
         print(f"{tty_newline()}spawn: interrupted", file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGTERM, before)
     if opts.get("progress") and sys.stderr.isatty():
         print(file=sys.stderr)
     wall = time.perf_counter() - t0
@@ -301,11 +296,6 @@ def run_in_process(
 def tty_newline() -> str:  # noqa: N802
     """A new line after a terminal's ^C (or progress line), nothing in a file."""
     return "\n" if sys.stderr.isatty() else ""
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    """SIGTERM of an in-process run: raised like Ctrl-C, so the recording is closed."""
-    raise KeyboardInterrupt
 
 
 def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
@@ -440,10 +430,9 @@ def tcp_address(endpoint: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def check_router(endpoint: str) -> None:
-    """--connect: a Zenoh endpoint, and for tcp/ and tls/ one that something listens at (its
-    processes would each wait 15 s for it, then fail)."""
-    make_config("client", connect=[endpoint])  # its form (ZenohConfigError)
+def probe_router(endpoint: str) -> None:
+    """--connect, a tcp/ or tls/ endpoint: something must listen there (its processes would
+    each wait 15 s for it, then fail)."""
     address = tcp_address(endpoint)
     if address is None:
         return
@@ -489,8 +478,7 @@ class Spawner:
         self.state: dict[str, Any] | None = None
         self.got_end = threading.Event()
         self.got_summary = threading.Event()
-        self.record_dir = Path(args.record_dir)
-        self.record_dir.mkdir(parents=True, exist_ok=True)
+        self.record_dir = Path(args.record_dir)  # made and checked by main (check_outputs)
         self.log_path = self.record_dir / f"{run_id}.log"
         if args.config:
             self.scen_flags = ["--config", str(Path(args.config).resolve())]

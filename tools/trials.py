@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -48,6 +47,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from protocol.config import ConfigError  # noqa: E402
+from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
 from runconfig.outputs import OutputError, output_dir  # noqa: E402
@@ -175,9 +175,9 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     t0 = time.perf_counter()
-    before = signal.signal(signal.SIGTERM, _interrupt)  # stops like Ctrl-C
     try:
-        res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
+        with sigterm_as_ctrl_c():
+            res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
     except KeyboardInterrupt:
         keys = {t.key for t in tasks}
         done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
@@ -187,8 +187,6 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-    finally:
-        signal.signal(signal.SIGTERM, before)
     wall = time.perf_counter() - t0
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
@@ -205,11 +203,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(msg, file=sys.stderr)
     return 0
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    """SIGTERM: raised like Ctrl-C, so what is done is said and kept."""
-    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
