@@ -251,14 +251,14 @@ LEAN_RUNTIME = (
 )
 
 
+PR_SET_PDEATHSIG = 1
+
+
 def die_with_parent(sig: int = signal.SIGKILL) -> None:
     """In a child (a ``preexec_fn``, or right after a fork): get ``sig`` when the parent dies,
     so that no process outlives the one that started it (Linux's PR_SET_PDEATHSIG)."""
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
-
-
-PR_SET_PDEATHSIG = 1
 
 
 def lean_runtime() -> None:

@@ -120,12 +120,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def lockstep_problem(deadline: float, max_misses: int) -> str | None:
-    """What is wrong with ``--deadline`` and ``--max-misses`` (None: nothing); spawn checks
-    its own flags with this before it starts the world."""
-    if not deadline > 0:  # NaN too
+def lockstep_problem(deadline: float | None, max_misses: int | None) -> str | None:
+    """What is wrong with ``--deadline`` and ``--max-misses`` (None: nothing; a value of None
+    is the default, which is fine); spawn checks its own flags with this before it starts
+    the world."""
+    if deadline is not None and not deadline > 0:  # NaN too
         return f"--deadline must be > 0, got {deadline}"
-    if max_misses < 1:
+    if max_misses is not None and max_misses < 1:
         return f"--max-misses must be >= 1, got {max_misses}"
     return None
 
