@@ -95,3 +95,64 @@ def test_run_summary_equals_the_whole_series() -> None:
         assert acc.last == tuple(rows[-1]) and acc.steps == k
     empty = RunSummary()
     assert empty.settled is None and math.isnan(empty.metric("edges"))
+
+
+def _trace_reference(n: int, dim: int, ts: float, steps: list) -> dict[str, np.ndarray]:
+    """The arrays the world wrote from its steps kept in memory (before the trace went to
+    disk): the layout :class:`world.trace.TraceWriter` must keep."""
+    width = max([n] + [max(ids) + 1 for _, ids, _, _, _ in steps if ids])
+    x = np.full((len(steps), width, dim), np.nan)
+    v = np.full((len(steps), width, dim), np.nan)
+    pins = np.zeros((len(steps), width), dtype=bool)
+    for row, (_, ids, xs, vs, pn) in enumerate(steps):
+        if ids:
+            x[row, ids] = xs
+            v[row, ids] = vs
+        pins[row, pn] = True
+    return {"t": np.array([k for k, *_ in steps]) * ts, "x": x, "v": v, "pins": pins}
+
+
+def test_the_world_trace_goes_to_disk_and_keeps_its_layout(tmp_path: Path) -> None:
+    """The world's ``--trace``: the steps of a run with joins, departures and pins give the
+    arrays the world always wrote, and the writer holds nothing per step in memory."""
+    import tracemalloc
+
+    from world.trace import TraceWriter
+
+    rng = np.random.default_rng(3)
+    steps = []
+    ids = [0, 1, 2]
+    for k in range(300):
+        if k % 37 == 5:
+            ids = sorted(set(ids) | {int(rng.integers(0, 9))})  # a joiner, maybe past n
+        if k % 53 == 7 and len(ids) > 1:
+            ids = ids[1:]  # a departure
+        if k == 250:
+            ids = []  # nobody left
+        xs, vs = rng.normal(size=(len(ids), 2)), rng.normal(size=(len(ids), 2))
+        steps.append((k, list(ids), xs, vs, [i for i in ids if i % 2]))
+    tw = TraceWriter(tmp_path / "run", 3, 2, TS)  # np.savez's name: run.npz
+    for step in steps:
+        tw.add(*step)
+    assert tw.close() == tmp_path / "run.npz"
+    assert [p.name for p in tmp_path.iterdir()] == ["run.npz"]  # part and maps gone
+    got, want = np.load(tmp_path / "run.npz"), _trace_reference(3, 2, TS, steps)
+    assert sorted(got.files) == sorted(want)
+    for name, arr in want.items():
+        assert got[name].dtype == arr.dtype and np.array_equal(got[name], arr, equal_nan=True)
+
+    # 20,000 steps of 30 agents: 19 MB of x and v, none of it held by the writer
+    tw = TraceWriter(tmp_path / "long.npz", 30, 2, TS)
+    x = rng.normal(size=(30, 2))
+    ids30, pins = list(range(30)), [0, 7]
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        for k in range(20_000):
+            tw.add(k, ids30, x, x, pins)
+        grown = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    assert grown < 200_000, grown  # the file's buffer; in memory the steps were 36 MB
+    tw.close()
+    assert np.load(tmp_path / "long.npz")["x"].shape == (20_000, 30, 2)

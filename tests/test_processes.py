@@ -254,25 +254,28 @@ def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
 
 
 def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:
-    """The trace's folder gone during the run: the world cannot write the trace at the end
-    and exits 1.  spawn said 0 with the summary, and the trace was lost in silence; now it
-    says which process failed and exits 1.  (A folder that cannot be made at the start is
-    refused before anything starts: tests/test_outputs.py.)"""
+    """The trace's path taken by a folder during the run: the world cannot write the trace
+    at the end and exits 1.  spawn said 0 with the summary, and the trace was lost in
+    silence; now it says which process failed and exits 1.  (A folder that cannot be made at
+    the start is refused before anything starts: tests/test_refusals.py.)"""
     folder = tmp_path / "traces"
     flags = ("--n", "3", "--steps", "100", "--realtime", "--no-record", "--quiet")
     flags += ("--run-id", "lost", "--trace", str(folder / "t.npz"))
     with spawn_running(tmp_path, *flags) as spawn:
         log = tmp_path / "lost.log"
-        # the world checks its --trace at its start too: break the folder once it runs
+        # the world checks its --trace at its start too: take the path once it runs
         wait_for(
             lambda: log.exists() and log.read_text().count("joined run") >= 3, 60, "the agents in"
         )
-        folder.rmdir()
-        folder.write_text("now a file: nothing can be written below it")
+        (folder / "t.npz").mkdir()
         out, _ = spawn.communicate(timeout=120)
     text = out.decode(errors="replace")
     assert spawn.returncode == 1, text
     assert "spawn: the world exited with code 1" in text and "steps/s" in text, text
+    log_text = log.read_text()
+    assert "the trace of 101 steps could not be written" in log_text, log_text[-3000:]
+    assert "Traceback" not in log_text, log_text[-3000:]
+    assert sorted(p.name for p in folder.iterdir()) == ["t.npz"]  # no part file left
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

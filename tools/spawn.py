@@ -88,9 +88,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--trace",
         metavar="NPZ",
-        help="the world writes t, x, v, pins of every step here at the end (kept in its memory "
-        "until then, about 2 KB a step at n = 30: for checks and short runs; a long run's "
-        "states are in the recording)",
+        help="the world writes t, x, v, pins of every step here at the end (streamed to "
+        "NPZ.part beside it meanwhile: a long run keeps none of it in memory)",
     )
     p.add_argument(
         "--engine",

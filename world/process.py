@@ -36,6 +36,7 @@ from runconfig.outputs import OutputError, output_file
 from world.membership import Membership
 from world.metrics import RunSummary
 from world.physics import World, components, graph, neighbours
+from world.trace import TraceWriter
 
 PROGRESS_EVERY = 0.1  # s between two progress messages (spawn's progress bar)
 LINK_GRACE = 3.0  # s: after the router is back, how long tokens lost with it have to return
@@ -102,8 +103,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--trace",
         metavar="NPZ",
-        help="write t, x, v, pins of every step here at the end (kept in memory until then: "
-        "for checks and short runs; a long run's states are in the recording)",
+        help="write t, x, v, pins of every step here at the end (streamed to NPZ.part "
+        "beside it during the run, so a long run keeps none of it in memory)",
     )
     p.add_argument("--log-level", default="INFO")
     add_transport_args(p)
@@ -186,6 +187,7 @@ class WorldProcess:
         self.recorder_present = threading.Event()
         self.gone = threading.Event()  # set when no agent token is left
         self.ended = False
+        self.trace: TraceWriter | None = None  # --trace, opened at step 0
         # the step in flight
         self.k = -1
         self.expect: set[int] = set()
@@ -394,10 +396,15 @@ class WorldProcess:
             m.lifecycle("start", run=keys.run_id, mode=mode, config=self.config.to_dict())
         )
         t0 = time.perf_counter()
-        reason = self.loop()
+        try:
+            reason = self.loop()
+        except BaseException:
+            if self.trace is not None:
+                self.trace.discard()
+            raise
         wall = time.perf_counter() - t0
-        self.finish(reason, wall)
-        return {"done": 0, "router lost": 3}.get(reason, 130)
+        traced = self.finish(reason, wall)
+        return {"done": 0, "router lost": 3}.get(reason, 130) if traced else 1
 
     def wait_start(self, expect: int) -> bool:
         deadline = time.monotonic() + self.args.start_timeout
@@ -472,7 +479,7 @@ class WorldProcess:
     def loop(self) -> str:
         args, cfg, w = self.args, self.config, self.world
         ts = cfg.world.ts
-        self.trace: list[tuple[int, list[int], np.ndarray, np.ndarray, list[int]]] = []
+        self.trace = TraceWriter(args.trace, cfg.n, self.dim, ts) if args.trace else None
         # the summary's settled time, in constant memory (a run of hours keeps no series)
         self.motion = RunSummary()
         self.last_stats = {"edges": 0, "components": 0}
@@ -511,8 +518,8 @@ class WorldProcess:
             if last or now - self.progress_at >= PROGRESS_EVERY:
                 self.progress_at = now
                 self.progress_pub.put(m.progress(k, k * ts, stats))
-            if args.trace:
-                self.trace.append((k, ids, x.copy(), v.copy(), pins))
+            if self.trace is not None:
+                self.trace.add(k, ids, x, v, pins)
             if last:
                 break
             if args.realtime:
@@ -614,7 +621,9 @@ class WorldProcess:
         if pub is not None:
             pub.put(m.end_beacon(k, i, "dropped: missed too many steps"))
 
-    def finish(self, reason: str, wall: float) -> None:
+    def finish(self, reason: str, wall: float) -> bool:
+        """The end: states flushed, the end sent, agents told, the trace written (False when
+        it could not be)."""
         self.states_out.flush()  # every state before the end, which names the last one
         ages = np.repeat(
             np.array(list(self.ages), dtype=float), np.array(list(self.ages.values()), dtype=int)
@@ -641,8 +650,7 @@ class WorldProcess:
             self.ended = self.members.ended = True
         self.end_pub.put(m.lifecycle("end", step=max(k_last, 0), reason=reason, stats=summary))
         self.say_goodbye(k_last, reason)
-        if self.args.trace:
-            self.write_trace()
+        traced = self.write_trace() if self.trace is not None else True
         self.log.info(
             "run %s ended (%s): %d steps in %.2f s (%.0f steps/s), %d missed",
             self.keys.run_id,
@@ -652,6 +660,7 @@ class WorldProcess:
             summary["steps_per_s"],
             self.stats["missed"],
         )
+        return traced
 
     def say_goodbye(self, k: int, reason: str) -> None:
         """Tell every agent the run is over, until their presence tokens are gone (<= 2 s;
@@ -670,20 +679,16 @@ class WorldProcess:
                 pub.put(m.end_beacon(max(k, 0), i, reason))
             self.gone.wait(0.25)
 
-    def write_trace(self) -> None:
-        cfg = self.config
-        width = max([cfg.n] + [max(ids) + 1 for _, ids, _, _, _ in self.trace if ids])
-        steps = len(self.trace)
-        x = np.full((steps, width, self.dim), np.nan)
-        v = np.full((steps, width, self.dim), np.nan)
-        pins = np.zeros((steps, width), dtype=bool)
-        for row, (_, ids, xs, vs, pn) in enumerate(self.trace):
-            if ids:
-                x[row, ids] = xs
-                v[row, ids] = vs
-            pins[row, pn] = True
-        t = np.array([k for k, *_ in self.trace]) * cfg.world.ts
-        np.savez(self.args.trace, t=t, x=x, v=v, pins=pins)
+    def write_trace(self) -> bool:
+        """The ``--trace`` npz, from the steps streamed to disk during the run."""
+        trace, self.trace = self.trace, None
+        try:
+            path = trace.close()
+        except OSError as e:
+            self.log.error("the trace of %d steps could not be written: %s", trace.steps, e)
+            return False
+        self.log.info("trace of %d steps written to %s", trace.steps, path)
+        return True
 
 
 def main(argv: list[str] | None = None) -> int:
