@@ -38,6 +38,7 @@ from protocol.transport import (
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
 from runconfig.outputs import free_path, output_dir, output_file
+from runconfig.run import config_differences
 from runconfig.stream import add_stream_args, check_stream_args
 from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
@@ -187,6 +188,7 @@ class RecorderProcess:
         self.totals = RunSummary()
         self.counts = {"telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
+        self.mismatch: list[str] = []  # how the world's configuration differs from ours
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
         self.rec: RunRecorder | None = None  # opened by run()
@@ -310,6 +312,10 @@ class RecorderProcess:
     def _lifecycle(self, msg: dict[str, Any]) -> None:
         if msg["type"] == "start":
             self.log.info("run %s started (%s)", self.keys.run_id, msg.get("mode"))
+            diff = config_differences(self.config, msg["config"])
+            if diff:  # the file would hold another run's configuration, bounds and metrics
+                self.mismatch = diff
+                self.stop.set()
         else:
             self.end = msg
 
@@ -531,6 +537,8 @@ class RecorderProcess:
                 self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
                 reason = "world vanished"
                 break
+        if self.mismatch:
+            return self._refuse_run()
         self.drain()  # what came before the end is checked too (its rejects are counted)
         self.write_ready(final=True)
         summary = self.summary(reason)
@@ -549,6 +557,22 @@ class RecorderProcess:
             self.counts["telemetry_missing"],
         )
         return 0
+
+    def _refuse_run(self) -> int:
+        """The world's run is not the one our flags resolve: say how, and record nothing
+        (exit 2).  The file holds only our header, and is removed unless a step is in it."""
+        diff = self.mismatch
+        self.log.error(
+            "this recorder's scenario flags disagree with the world's run: %s%s (give the "
+            "recorder the world's scenario flags)",
+            "; ".join(diff[:4]),
+            " ..." if len(diff) > 4 else "",
+        )
+        if self.rec is not None:
+            self.rec.close()
+            if self.totals.steps == 0:
+                self.path.unlink(missing_ok=True)
+        return 2
 
     def summary(self, reason: str) -> dict[str, Any]:
         run = self.totals

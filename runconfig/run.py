@@ -117,3 +117,34 @@ def _roles(roles: Any) -> tuple[str, ...]:
 def _adversary(params: Any) -> tuple[dict[str, Any], ...]:
     out = tuple(dict(a) for a in params)
     return () if all(not a for a in out) else out
+
+
+def _plain(value: Any) -> Any:
+    """A to_dict value as it comes off the wire (msgpack: tuples are lists)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_differences(mine: RunConfig, theirs: dict[str, Any]) -> list[str]:
+    """What differs between ``mine`` and another process's ``to_dict()`` (the world's, from
+    ``lifecycle/start``), one entry per top-level key, short enough for one log line."""
+    own = _plain(mine.to_dict())
+    other = _plain(theirs)
+    out = []
+    for key in sorted(set(own) | set(other)):
+        a, b = own.get(key), other.get(key)
+        if a == b:
+            continue
+        if key == "agents" and isinstance(b, list) and len(a) != len(b):
+            out.append(f"n: {len(a)} here, {len(b)} in the world's")
+        elif key == "agents" and isinstance(b, list):
+            first = next(i for i, (p, q) in enumerate(zip(a, b, strict=True)) if p != q)
+            out.append(f"agent {first}'s parameters (and maybe others')")
+        elif isinstance(a, str | int | float | None) and isinstance(b, str | int | float | None):
+            out.append(f"{key}: {a!r} here, {b!r} in the world's")
+        else:
+            out.append(f"{key}")
+    return out

@@ -709,3 +709,25 @@ def test_the_join_reply_carries_each_ids_parameters(procs: Procs, router: str) -
         ranged = Spec.of_reply(ask(8, "r8", 9.5))  # an agent's own range is the one sensed
         assert ranged.params.r == 9.5
         assert ranged.params.d_min == Spec.of_run(sc, cfg, 8).params.d_min
+
+
+def test_a_recorder_given_another_scenario_refuses_the_run(procs: Procs, router: str) -> None:
+    """The world's ``lifecycle/start`` carries the run's configuration: a recorder whose own
+    flags resolve another one (here the homogeneous scenario's 30 agents for the world's
+    heterogeneous 7) would have written a file of 30 agents, with the wrong bounds and
+    violations, without a word.  It says how they differ, records nothing and exits 2."""
+    out = procs.tmp / "other.rrd"
+    rec = procs.start(
+        "recorder",
+        ["-m", "recorder", "--run-id", "other", "--connect", router, "--out", str(out),
+         "--scenario", "homogeneous"],
+    )  # fmt: skip
+    wait_for(lambda: "recording run other" in rec.text() or not rec.running(), 60, "recorder")
+    w, agents, _ = start_flock(procs, router, "other", 100, range(N), ("--wait-recorder",))
+    assert rec.wait(60) == 2, rec.text()[-2000:]
+    text = rec.text()
+    assert "scenario flags disagree with the world's run" in text, text[-2000:]
+    assert "n: 30 here, 7 in the world's" in text and "name: 'homogeneous' here" in text, text
+    assert "Traceback" not in text, text[-2000:]
+    assert not out.exists()
+    assert w.wait(60) == 0, w.text()[-2000:]  # the run itself goes on, unrecorded
