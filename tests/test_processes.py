@@ -326,8 +326,9 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     empty.mkdir()
     run_spawn(empty, "--in-process", "--n", "3", "--steps", "0", "--run-id", "e", timeout=120)
     head = (empty / "e.rrd").stat().st_size
-    rrd = tmp_path / "ip.rrd"
+    rrd, npz = tmp_path / "ip.rrd", tmp_path / "ip.npz"
     flags = ("--in-process", "--n", "3", "--steps", "1000000", "--run-id", "ip", "--quiet")
+    flags += ("--export", str(npz))
     with spawn_running(tmp_path, *flags) as spawn:
         wait_for(lambda: rrd.exists() and rrd.stat().st_size > head + 50_000, 120, "steps in it")
         spawn.send_signal(sig)
@@ -341,6 +342,15 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     rec = load(rrd)
     assert not rec.truncated and rec.steps == int(said[1]) > 0
     assert np.array_equal(rec.k, np.arange(rec.steps))
+    # the export needs the run's end; it says so, and how to get the steps recorded
+    review = f"python tools/review.py {rrd} --export {npz}"
+    assert f"--export {npz} was not written (the run did not end); {review} writes" in text, text
+    assert not npz.exists()
+    if sig == signal.SIGTERM:  # (once is enough: the command is the same)
+        cmd = [sys.executable, *review.split()[1:], "--no-figures"]
+        done = subprocess.run(cmd, cwd=ROOT, env=env(), capture_output=True, timeout=300)
+        assert done.returncode == 0, done.stderr.decode(errors="replace")
+        assert np.array_equal(np.load(npz)["x"], rec.x)
 
 
 def test_no_agents_says_how_agents_join_and_they_do(tmp_path: Path) -> None:

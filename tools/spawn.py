@@ -259,10 +259,20 @@ def run_in_process(
         print(
             f"{tty_newline()}spawn: {e} in {wall:.1f} s; the recording is closed", file=sys.stderr
         )
+        if args.export:  # the runner's arrays end with the run; the recording has the steps
+            print(
+                f"spawn: --export {args.export} was not written (the run did not end); "
+                f"python tools/review.py {e.path} --export {args.export} writes the recorded "
+                "steps",
+                file=sys.stderr,
+            )
         print(f"recording: {e.path}")
         return 130
     except KeyboardInterrupt:
         print(f"{tty_newline()}spawn: interrupted", file=sys.stderr)
+        if args.export:
+            print(f"spawn: --export {args.export} was not written (the run did not end)",
+                  file=sys.stderr)  # fmt: skip
         return 130
     if opts.get("progress") and sys.stderr.isatty():
         print(file=sys.stderr)
