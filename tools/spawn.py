@@ -489,6 +489,7 @@ class Spawner:
         self.got_summary = threading.Event()
         self.record_dir = Path(args.record_dir)  # made and checked by main (check_outputs)
         self.log_path = self.record_dir / f"{run_id}.log"
+        self.rec_path: Path | None = None  # the recorder's file, once it is started
         if args.config:
             self.scen_flags = ["--config", str(Path(args.config).resolve())]
         else:
@@ -656,8 +657,9 @@ class Spawner:
     def _start_world_recorder(self, common: list[str]) -> None:
         args = self.args
         if not args.no_record:
-            rec_path = self.record_dir / f"{self.run_id}.rrd"
-            extra = ["--out", str(rec_path)]
+            # the free name, as the recorder would choose: spawn then knows the file's path
+            self.rec_path = free_path(self.record_dir / f"{self.run_id}.rrd")
+            extra = ["--out", str(self.rec_path)]
             extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
         wflags = [] if args.deadline is None else ["--deadline", str(args.deadline)]
@@ -688,9 +690,15 @@ class Spawner:
     def _print_path(self) -> None:
         if self.summary is not None and self.summary.get("path"):
             print(f"recording: {self.summary['path']}")
-        elif not self.args.no_record:  # no summary (yet): the file the recorder was given
-            rec = self.record_dir / f"{self.run_id}.rrd"
+        elif self.rec_path is not None and self.rec_path.exists():  # no summary (yet)
+            rec = self.rec_path
             print(f"recording: {rec} (no summary from the recorder; see {self.log_path})")
+        elif self.rec_path is not None:
+            print(
+                f"spawn: no recording was made (the recorder stopped before it opened "
+                f"{self.rec_path}; see {self.log_path})",
+                file=sys.stderr,
+            )
 
     def _report_interrupted(self) -> None:
         """Interrupted before the world's end came: the steps seen, and the recording."""
