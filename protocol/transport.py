@@ -97,6 +97,19 @@ def zenoh_reason(e: Exception) -> str:
     return re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())
 
 
+_PORTED = ("tcp", "tls", "udp", "quic", "ws")  # the protocols whose address is host:port
+
+
+def _lacks_port(endpoint: str) -> bool:
+    """An IP protocol's endpoint with no ``:<port>`` after its host (``tcp/127.0.0.1``)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in _PORTED:
+        return False
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    _, colon, port = address.rpartition(":")
+    return not colon or not port.isdigit() or address.endswith("]")
+
+
 def make_config(
     mode: str = "client",
     connect: list[str] | None = None,
@@ -120,6 +133,11 @@ def make_config(
                     f"{flag} {endpoint}: not a Zenoh endpoint (<protocol>/<address>, such as "
                     f"{DEFAULT_ENDPOINT})"
                 ) from None
+            if _lacks_port(endpoint):  # Zenoh takes it, then waits for nothing to answer
+                raise ZenohConfigError(
+                    f"{flag} {endpoint}: no port (<protocol>/<host>:<port>, such as "
+                    f"{DEFAULT_ENDPOINT})"
+                )
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "client":
         conf.insert_json5("connect/endpoints", json.dumps(connect or [DEFAULT_ENDPOINT]))

@@ -97,6 +97,10 @@ def test_spawn_refuses_a_router_that_is_not_there(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     refused([*spawn, "--connect", endpoint], tmp_path, f"--connect {endpoint}: no router there")
     refused([*spawn, "--connect", "localhost:7447"], tmp_path, "not a Zenoh endpoint")
+    # Zenoh takes an address with no port, and each process waited 15 s for nothing
+    refused([*spawn, "--connect", "tcp/127.0.0.1"], tmp_path, "--connect tcp/127.0.0.1: no port")
+    refused([sys.executable, "-m", "world", "--run-id", "p", "--connect", "tcp/127.0.0.1"],
+            tmp_path, "world: --connect tcp/127.0.0.1: no port")  # fmt: skip
     assert time.monotonic() - t0 < 60
     assert not (tmp_path / "runs").exists()
 
