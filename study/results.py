@@ -42,6 +42,20 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _drop_partial_row(path: Path) -> bool:
+    """A study cut while it wrote a row (a crash, a full disk) leaves a last line without its
+    newline: the next row would be glued to it, and its run's key counted done.  Cut it off
+    (its run runs again); True when there was one."""
+    if not path.is_file():
+        return False
+    with path.open("rb+") as f:
+        data = f.read()
+        if not data or data.endswith(b"\n"):
+            return False
+        f.truncate(data.rfind(b"\n") + 1)
+    return True
+
+
 def fmt_cell(v: Any) -> str:
     if isinstance(v, float):
         return "" if math.isnan(v) else repr(v)
@@ -54,6 +68,7 @@ class ResultsFile:
     def __init__(self, path: Path) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
+        self.partial = _drop_partial_row(path)
         rows = read_rows(path)
         if rows and tuple(rows[0].keys()) != COLUMNS:
             raise ConfigError(f"{path}: written by another version of trials.py (columns differ)")

@@ -219,6 +219,12 @@ def run_grid(
     results = ResultsFile(out / "results.csv")
     todo = [t for t in tasks if t.key not in results.done]
     todo = list({t.key: t for t in todo}.values())
+    if results.partial:
+        print(
+            f"trials: {results.path} ended in a partial row (a run cut while it was written): "
+            "removed, that run runs again",
+            file=stream if stream is not None else sys.stderr,
+        )
     progress = Progress(len(todo), len(tasks) - len(todo), stream)
     try:
         if runner == "batch":

@@ -195,6 +195,52 @@ def test_bad_flags_are_refused(capsys: pytest.CaptureFixture, tmp_path: Path) ->
     assert "--seeds" in capsys.readouterr().err
     assert trials.main(["--kinds", "close", "--adv-rate", "1", "--out", str(tmp_path)]) == 2
     assert "--adv-rate" in capsys.readouterr().err
+    # a resolved configuration was silently ignored (the default scenario ran instead)
+    assert trials.main(["--config", str(tmp_path / "run.json"), "--out", str(tmp_path)]) == 2
+    assert "--config: trials varies the seed" in capsys.readouterr().err
+    # a results.csv of another version: its message was the last line of a traceback
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "results.csv").write_text("key,seed\nabc,0\n")
+    assert trials.main(["--seeds", "0", "--steps", "5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "written by another version of trials.py" in err and "Traceback" not in err
+
+
+def test_a_row_cut_while_written_is_run_again_not_glued_to(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A study cut in the middle of a row (a crash, a full disk): the next row was appended
+    to the partial line, that run's key counted as done, and another run's row was lost."""
+    args = ["--seeds", "0-2", "--adversaries", "0", "--bump", "on", "--steps", "20"]
+    args += ["--out", str(tmp_path), "--jobs", "1"]
+    assert trials.main(args) == 0
+    path = tmp_path / "results.csv"
+    whole = rows(path)
+    text = path.read_text()
+    path.write_text(text[: text.rindex("\n", 0, len(text) - 1) + 1 + 30])  # 30 chars of row 3
+    capsys.readouterr()
+    assert trials.main(args) == 0
+    err = capsys.readouterr().err
+    assert "ended in a partial row" in err and "1 run(s)" in err and "2 skipped" in err, err
+    again = rows(path)
+    assert len(again) == 3 and {r["key"] for r in again} == {r["key"] for r in whole}
+    assert all(None not in r and r["wall_s"] for r in again)  # every row whole
+
+
+def test_record_says_which_runs_it_will_not_record(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """``--record`` on a grid already run without it: the finished runs are not run again,
+    so not recorded; it said nothing of that and recorded nothing."""
+    args = ["--seeds", "0-1", "--adversaries", "0", "--bump", "on", "--steps", "20"]
+    args += ["--out", str(tmp_path), "--jobs", "1"]
+    assert trials.main(args) == 0
+    capsys.readouterr()
+    assert trials.main([*args, "--seeds", "0-2", "--record"]) == 0
+    err = capsys.readouterr().err
+    assert "2 run(s) are already in" in err and "without a recording" in err, err
+    assert len(list((tmp_path / "runs").glob("*.rrd"))) == 1  # the one new run
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])

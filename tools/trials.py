@@ -129,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.seed is not None:
             raise ConfigError("--seed: use --seeds for trials (e.g. --seeds 0-9)")
+        if args.config is not None:  # a resolved run has one seed and its adversaries
+            raise ConfigError(
+                "--config: trials varies the seed and the adversaries of a scenario; give "
+                "--scenario (a name or a .toml file) and its flags instead"
+            )
         seeds = parse_ints(args.seeds, "seeds")
         counts = parse_ints(args.adversaries, "adversaries")
         kinds = parse_kinds(args.kinds)
@@ -166,6 +171,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.processes
         else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
     )
+    if args.record:  # a run already in results.csv is not run again, so not recorded either
+        done = {r["key"] for r in read_rows(out / "results.csv")}
+        unrecorded = [
+            t for t in tasks if t.key in done and t.record and not Path(t.record + ".rrd").exists()
+        ]
+        if unrecorded:
+            print(
+                f"trials: warning: {len(unrecorded)} run(s) are already in "
+                f"{out / 'results.csv'} without a recording, and are not run again: --record "
+                "keeps only the runs it runs (another --out records them all)",
+                file=sys.stderr,
+            )
     warned = [(t, w) for t in tasks for w in bounds_warnings(t.config)[:1]]
     if warned:
         t, w = warned[0]
@@ -178,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with sigterm_as_ctrl_c():
             res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
+    except ConfigError as e:  # a results.csv of another version
+        print(f"trials: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         keys = {t.key for t in tasks}
         done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
