@@ -197,6 +197,15 @@ class AgentProcess:
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
     def on_beacon(self, sample: zenoh.Sample) -> None:
+        try:
+            self._on_beacon(sample)
+        except zenoh.ZError:
+            if not self.stop.is_set():
+                raise
+            # stopping: the session closed while this beacon was answered (a Ctrl-C reaches
+            # every process at once); nobody waits for the command any more
+
+    def _on_beacon(self, sample: zenoh.Sample) -> None:
         if not self.joined:
             return  # the world sends beacons only once we have joined: nothing to read yet
         try:

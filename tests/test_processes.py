@@ -310,6 +310,9 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     assert "interrupted" in text and re.search(r"^steps\s+\d+", text, re.M), text
     assert f"recording: {tmp_path / f'stop{sig}.rrd'}" in text, text
     assert (tmp_path / f"stop{sig}.rrd").stat().st_size > 0
+    # a stop is no error: agents answering a beacon as their session closed logged a
+    # "session closed" traceback (a few at each Ctrl-C of a realtime n = 30 run)
+    assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
