@@ -44,22 +44,22 @@ def add_stream_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--grpc-port",
         type=int,
-        default=GRPC_PORT,
-        help="port of the served stream (default %(default)s)",
+        default=None,
+        help=f"--serve: port of the served stream (default {GRPC_PORT})",
     )
     p.add_argument(
         "--serve-host",
-        default=SERVE_HOST,
-        help="IP address the served stream listens on (default %(default)s: this host only; "
+        default=None,
+        help=f"--serve: IP address the stream listens on (default {SERVE_HOST}: this host only; "
         "0.0.0.0 for a viewer on another host or outside a container: the stream has no "
         "authentication)",
     )
     p.add_argument(
         "--serve-memory",
-        default=SERVE_MEMORY,
+        default=None,
         metavar="AMOUNT",
-        help="most memory the served stream keeps for viewers that connect late, as Rerun "
-        "writes it (default %(default)s; 500MB, 2GiB, 10%% of the RAM); past it, the "
+        help="--serve: most memory the stream keeps for viewers that connect late, as Rerun "
+        f"writes it (default {SERVE_MEMORY}; 500MB, 2GiB, 10%% of the RAM); past it, the "
         "oldest steps are gone from the stream (never from the file)",
     )
     p.add_argument(
@@ -87,12 +87,18 @@ class LiveStream:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> LiveStream:
-        """From the flags of :func:`add_stream_args`."""
+        """From the flags of :func:`add_stream_args`; ValueError for a flag of the served
+        stream without ``--serve`` (it would be ignored)."""
+        given = {"--grpc-port": args.grpc_port, "--serve-host": args.serve_host,
+                 "--serve-memory": args.serve_memory}  # fmt: skip
+        stray = [flag for flag, value in given.items() if value is not None]
+        if stray and not args.serve:
+            raise ValueError(f"{', '.join(stray)} go(es) with --serve (the served stream's)")
         return cls(
             serve=args.serve,
-            port=args.grpc_port,
-            host=args.serve_host,
-            memory=args.serve_memory,
+            port=GRPC_PORT if args.grpc_port is None else args.grpc_port,
+            host=SERVE_HOST if args.serve_host is None else args.serve_host,
+            memory=SERVE_MEMORY if args.serve_memory is None else args.serve_memory,
             viewer=args.connect_viewer,
         )
 
@@ -115,10 +121,10 @@ class LiveStream:
 
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
-        out = ["--grpc-port", str(self.port), "--serve-host", self.host]
-        out += ["--serve-memory", self.memory]
+        out = []
         if self.serve:
-            out.append("--serve")
+            out += ["--serve", "--grpc-port", str(self.port), "--serve-host", self.host]
+            out += ["--serve-memory", self.memory]
         if self.viewer is not None:
             out += ["--connect-viewer", self.viewer]
         return out

@@ -330,7 +330,7 @@ def test_live_override_is_the_recorder_command_with_the_stream(compose: dict[str
     """docker/compose.live.yaml: the recorder's command of compose.yaml, unchanged, with the
     live stream on every interface of its container, published on the host's VIEWER_PORT."""
     from recorder.process import parse_args
-    from runconfig.stream import GRPC_PORT
+    from runconfig.stream import GRPC_PORT, LiveStream
 
     over = load_yaml(LIVE)["services"]
     assert set(over) == {"recorder"} and set(over["recorder"]) == {"command", "ports"}
@@ -338,7 +338,8 @@ def test_live_override_is_the_recorder_command_with_the_stream(compose: dict[str
     got = [str(a) for a in over["recorder"]["command"]]
     assert got == [*base, "--serve", "--serve-host", "0.0.0.0"]
     args = parse_args(module_of(got)[1])
-    assert args.serve and args.serve_host == "0.0.0.0" and args.grpc_port == GRPC_PORT
+    live = LiveStream.from_args(args)
+    assert live.serve and live.host == "0.0.0.0" and live.port == GRPC_PORT
     assert over["recorder"]["ports"] == [f"9876:{GRPC_PORT}"]
     assert load_yaml(LIVE, {"VIEWER_PORT": "9999"})["services"]["recorder"]["ports"] == [
         f"9999:{GRPC_PORT}"

@@ -319,11 +319,18 @@ def test_the_live_stream_flags_reach_the_recorder_process_as_given() -> None:
     for live in (
         LiveStream(),
         LiveStream(serve=True, port=9999, host="0.0.0.0", memory="10%"),
-        LiveStream(viewer="rerun+http://10.0.0.2:9876/proxy", memory="2.5GiB"),
+        LiveStream(viewer="rerun+http://10.0.0.2:9876/proxy"),
+        LiveStream(serve=True, memory="2.5GiB", viewer="rerun+http://10.0.0.2:9876/proxy"),
         LiveStream(serve=True, viewer="rerun+https://viewer.example:443/proxy"),
     ):
         args = parse_args(["--run-id", "a", *live.argv()])
         assert LiveStream.from_args(args) == live, live
+    # a served stream's flag without --serve was ignored
+    for flag, value in (("--grpc-port", "9999"), ("--serve-host", "0.0.0.0"),
+                        ("--serve-memory", "1GiB")):  # fmt: skip
+        args = parse_args(["--run-id", "a", flag, value])
+        with pytest.raises(ValueError, match=f"{flag} go\\(es\\) with --serve"):
+            LiveStream.from_args(args)
 
 
 @pytest.mark.parametrize("memory", ["1GiB", "500MB", "1.5 GB", "10%", "100%", "0", "64kB"])
@@ -378,6 +385,8 @@ def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:
     from protocol.config import ConfigError
     from recorder.process import RecorderProcess, parse_args
 
-    args = parse_args(["--run-id", "h", "--record-dir", str(tmp_path), "--serve-host", "far"])
+    args = parse_args(
+        ["--run-id", "h", "--record-dir", str(tmp_path), "--serve", "--serve-host", "far"]
+    )
     with pytest.raises(ConfigError, match="--serve-host must be an IP address"):
         RecorderProcess(args, logging.getLogger("h"))
