@@ -147,10 +147,15 @@ def test_spawn_refuses_the_worlds_limits_itself(
         (["--deadline", "0"], "--deadline must be > 0, got 0.0"),
         (["--deadline", "nan"], "--deadline must be > 0, got nan"),
         (["--max-misses", "0"], "--max-misses must be >= 1, got 0"),
+        # lockstep's limits were silently ignored by a realtime world
+        (["--realtime", "--deadline", "2"], "--deadline is lockstep's: a --realtime world"),
+        (["--realtime", "--max-misses", "3"], "--max-misses is lockstep's"),
     ):
         assert spawn.main([*flags, "--record-dir", str(tmp_path / "runs")]) == 2
         assert f"spawn: {message}" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+    refused([sys.executable, "-m", "world", "--run-id", "w", "--realtime", "--deadline", "2"],
+            tmp_path, "--deadline is lockstep's")  # fmt: skip
 
 
 def test_security_init_refuses_what_no_run_could_use(tmp_path: Path, blocker: Path) -> None:

@@ -117,7 +117,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--max-misses",
         type=int,
-        help=f"drop an agent after this many missed steps in a row (default {MAX_MISSES})",
+        help=f"lockstep: drop an agent after this many missed steps in a row (default "
+        f"{MAX_MISSES})",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_scenario_args(p)
@@ -140,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.kernel is not None and not (args.in_process and args.engine == "batch"):
         print("spawn: --kernel goes with --in-process --engine batch", file=sys.stderr)
         return 2
-    problem = None if args.in_process else lockstep_problem(args.deadline, args.max_misses)
+    problem = (
+        None if args.in_process else lockstep_problem(args.deadline, args.max_misses, args.realtime)
+    )
     if problem:
         print(f"spawn: {problem}", file=sys.stderr)
         return 2

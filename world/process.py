@@ -73,14 +73,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--deadline",
         type=float,
-        default=DEADLINE,
-        help="lockstep: seconds to wait for a step's commands (default %(default)s)",
+        help=f"lockstep: seconds to wait for a step's commands (default {DEADLINE})",
     )
     p.add_argument(
         "--max-misses",
         type=int,
-        default=MAX_MISSES,
-        help="drop an agent after this many missed steps in a row (default %(default)s)",
+        help=f"lockstep: drop an agent after this many missed steps in a row (default "
+        f"{MAX_MISSES})",
     )
     p.add_argument(
         "--expect", type=int, help="agents to wait for before step 0 (default: the scenario's n)"
@@ -110,9 +109,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add_transport_args(p)
     cli.add_scenario_args(p)
     args = p.parse_args(argv)
-    problem = lockstep_problem(args.deadline, args.max_misses)
+    problem = lockstep_problem(args.deadline, args.max_misses, args.realtime)
     if problem:
         p.error(problem)
+    args.deadline = DEADLINE if args.deadline is None else args.deadline
+    args.max_misses = MAX_MISSES if args.max_misses is None else args.max_misses
     if args.trace:
         try:
             output_file(args.trace, "--trace")  # written at the end: refused now, not lost then
@@ -121,10 +122,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def lockstep_problem(deadline: float | None, max_misses: int | None) -> str | None:
+def lockstep_problem(
+    deadline: float | None, max_misses: int | None, realtime: bool = False
+) -> str | None:
     """What is wrong with ``--deadline`` and ``--max-misses`` (None: nothing; a value of None
     is the default, which is fine); spawn checks its own flags with this before it starts
-    the world."""
+    the world.  Both are lockstep's: a realtime world steps on the clock and would ignore
+    them."""
+    if realtime and (deadline is not None or max_misses is not None):
+        flag = "--deadline" if deadline is not None else "--max-misses"
+        return f"{flag} is lockstep's: a --realtime world steps on the clock, it waits for nobody"
     if deadline is not None and not deadline > 0:  # NaN too
         return f"--deadline must be > 0, got {deadline}"
     if max_misses is not None and max_misses < 1:
