@@ -118,6 +118,8 @@ def test_the_processes_and_tools_refuse_their_outputs(tmp_path: Path, blocker: P
     refused([*trials, "--processes", "--engine", "batch"], tmp_path, "not with --processes")
     review = [py, str(ROOT / "tools" / "review.py"), str(tmp_path / "none.rrd")]
     refused([*review, "--export", str(blocker / "e.npz")], tmp_path, "review: --export")
+    refused([*review, "--no-figures", "--bounds", "5", "15"], tmp_path,
+            "--bounds: for the figures, not with --no-figures")  # fmt: skip
     refused([py, str(ROOT / "tools" / "bench.py"), "--repeats", "0"], tmp_path, "--repeats")
 
 

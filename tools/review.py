@@ -50,11 +50,17 @@ def main(argv: list[str] | None = None) -> int:
         nargs=2,
         type=float,
         metavar=("D_MIN", "D_MAX"),
-        default=(5.0, 15.0),
         help="d_i,min and d_i,max of the bump figure (default: 5 15, the paper's Fig. 3)",
     )
-    parser.add_argument("--p", type=float, default=4.0, help="p of the bump figure (default 4)")
+    parser.add_argument("--p", type=float, help="p of the bump figure (default 4)")
     args = parser.parse_args(argv)
+    if args.no_figures:  # the figures' flags would be ignored
+        given = [f for f, v in (("--out", args.out), ("--bounds", args.bounds), ("--p", args.p))
+                 if v is not None]  # fmt: skip
+        if given:
+            parser.error(f"{', '.join(given)}: for the figures, not with --no-figures")
+    args.bounds = (5.0, 15.0) if args.bounds is None else args.bounds
+    args.p = 4.0 if args.p is None else args.p
     if not args.bounds[0] < args.bounds[1]:
         parser.error("--bounds: D_MIN must be < D_MAX")
     if not args.p > 1:
