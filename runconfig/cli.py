@@ -131,6 +131,13 @@ def kind_args(kind: str, args: argparse.Namespace) -> dict[str, float]:
     return out
 
 
+def stray_trust_flags(args: argparse.Namespace) -> list[str]:
+    """The trust extension's parameter flags (``--trust-*``, not ``--trust`` itself) given on
+    the command line: they change nothing in a run without the extension."""
+    names = [name for name, *_ in field_docs(AgentParams) if name.startswith("trust_")]
+    return [flag(n) for n in names if getattr(args, f"p_{n}", None) is not None]
+
+
 def unused_kind_flags(kinds: list[str], args: argparse.Namespace) -> list[str]:
     """``--adv-*`` flags given on the command line that apply to none of ``kinds``."""
     return [
@@ -198,7 +205,14 @@ def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig
     path = getattr(args, "config", None)
     if not path:
         sc = scenario_from_args(args)
-        return sc, scenario.resolve(sc)
+        config = scenario.resolve(sc)
+        stray = stray_trust_flags(args)
+        if stray and not any(a.trust for a in config.agents):
+            raise ConfigError(
+                f"{', '.join(stray)}: the trust extension's, and it is off in this run: give "
+                "--trust on too, or leave them out"
+            )
+        return sc, config
     given_flags = overrides(args)
     if given_flags or args.scenario not in (None, DEFAULT_SCENARIO):
         drop = [flag(k) for k in given_flags] or ["--scenario"]
@@ -209,5 +223,7 @@ def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig
         raise ConfigError(f"--config {path}: {e.strerror}") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"--config {path}: not JSON: {e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"--config {path}: not JSON (not even text)") from None
     config.validate()
     return scenario.of_config(config), config

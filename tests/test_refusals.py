@@ -185,3 +185,21 @@ def test_the_processes_refuse_timeouts_and_limits_that_cannot_work(tmp_path: Pat
     ]
     for flags, message in cases:
         refused([py, *flags], tmp_path, message)
+
+
+def test_flags_that_would_change_nothing_are_refused(tmp_path: Path) -> None:
+    """The trust extension's parameters without the extension ran as if they were not given
+    (and trials re-ran finished runs for them); a binary ``--config`` said only "'utf-8'
+    codec can't decode byte ..."."""
+    py = sys.executable
+    spawn = [py, str(ROOT / "tools" / "spawn.py"), "--steps", "5", "--in-process", "--no-record"]
+    refused([*spawn, "--trust-tol", "3"], tmp_path,
+            "spawn: --trust-tol: the trust extension's, and it is off in this run")  # fmt: skip
+    trials = [py, str(ROOT / "tools" / "trials.py"), "--seeds", "0", "--steps", "5"]
+    refused([*trials, "--trust-decay", "3", "--out", str(tmp_path / "t")], tmp_path,
+            "--trust is off in every cell")  # fmt: skip
+    binary = tmp_path / "run.npz"
+    binary.write_bytes(b"PK\x03\x04\xff\xfe\x00")
+    refused([py, str(ROOT / "tools" / "spawn.py"), "--config", str(binary)], tmp_path,
+            "not JSON (not even text)")  # fmt: skip
+    assert not (tmp_path / "t").exists()

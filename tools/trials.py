@@ -144,6 +144,12 @@ def main(argv: list[str] | None = None) -> int:
             parse_switch(args.bump, "bump"),
             parse_switch(args.trust, "trust"),
         )
+        stray = cli.stray_trust_flags(args)
+        if stray and not any(c.trust for c in cells):
+            raise ConfigError(
+                f"{', '.join(stray)}: the trust extension's, and --trust is off in every cell: "
+                "give --trust on (or on,off) too, or leave them out"
+            )
         bad = cli.unused_kind_flags(kinds, args)
         if bad:
             raise ConfigError(f"{', '.join(bad)} apply to none of the kinds {', '.join(kinds)}")
