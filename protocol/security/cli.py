@@ -29,8 +29,8 @@ Rules, with ``i`` an agent and every key under ``flock/<run>/``:
   token ``presence/agent/i``; query ``join``;
 * world: put ``beacon/*``, ``state``, ``progress``, ``lifecycle/*``; subscribe
   ``command/*``; queryable and replies on ``join``; token ``presence/world``;
-* recorder: put ``summary``; subscribe ``state``, ``telemetry/*``, ``lifecycle/*``,
-  ``beacon/*``, ``command/*``; token ``presence/recorder``;
+* recorder: put ``summary``; subscribe ``state``, ``telemetry/*``, ``lifecycle/*``; token
+  ``presence/recorder``;
 * spawn: subscribe ``progress``, ``lifecycle/*``, ``summary`` (not ``state``: only the
   recorder sees positions);
 
