@@ -151,7 +151,10 @@ def main(argv: list[str] | None = None) -> int:
         print("spawn: --engine batch runs in one process: add --in-process", file=sys.stderr)
         return 2
     if (args.secure or args.tls) and (args.connect or args.zenoh_config):
-        print("spawn: --secure starts its own router: no --connect/--zenoh-config", file=sys.stderr)
+        which = "--connect" if args.connect else "--zenoh-config"
+        mode = "--tls" if args.tls else "--secure"
+        print(f"spawn: {mode} starts its own router with its own configuration: not with {which}",
+              file=sys.stderr)  # fmt: skip
         return 2
     try:  # last: the folders they make are made only for a run that starts
         if not args.in_process:  # Zenoh reads the config file and the endpoint, then a probe
