@@ -311,10 +311,16 @@ class AgentProcess:
         backoff, jitter = JOIN_RETRY, random.Random(nonce)  # the nonce: not the parent's seed
         while not self.stop.is_set():
             if time.monotonic() > deadline:
+                acl = getattr(self.args, "zenoh_config", None) or getattr(self.args, "user", None)
+                hint = (
+                    " Under an ACL, a query the router refuses gets no answer either: are "
+                    "these credentials this id's? The router logs each denial."
+                    if acl
+                    else ""
+                )
                 raise SystemExit(
-                    f"agent: no world answered on {key} within "
-                    f"{self.args.join_timeout} s (is the world running with --run-id "
-                    f"{self.args.run_id}?)"
+                    f"agent: no world answered on {key} within {self.args.join_timeout} s (is "
+                    f"the world running with --run-id {self.args.run_id}?{hint})"
                 )
             for reply in session.get(key, payload=payload, timeout=1.0):
                 if reply.ok is None:
