@@ -802,11 +802,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="a tenth of the steps and one repeat (smoke test)"
     )
-    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
-    parser.add_argument("--large", action="store_true", help="lockstep at n = 1,000 too")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs of each case (default 3): lockstep takes the best, the recording rows the "
+        "median of the sandwiched shares",
+    )
+    parser.add_argument(
+        "--large", action="store_true", help="lockstep at n = 1,000 too (profile: n = 300 too)"
+    )
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.large and args.only not in (None, "lockstep", "profile"):
+        parser.error(f"--large adds cases to lockstep and profile only, not to {args.only}")
     repeats = 1 if args.quick else args.repeats
     opts = Options(quick=args.quick, repeats=repeats, large=args.large)
     names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
