@@ -60,12 +60,18 @@ def output_file(path: str | Path, flag: str) -> Path:
     return p
 
 
-def free_path(path: Path) -> Path:
+def free_path(path: Path, *also: str) -> Path:
     """``path``, or ``<stem>-2<suffix>``, ``-3``... : the first that does not exist yet (a
-    recording is never overwritten)."""
-    if not path.exists():
+    recording is never overwritten); with ``also`` (suffixes), the first stem with no file of
+    any of those suffixes either (a run's recording and its log: ``<id>-2.rrd``,
+    ``<id>-2.log``)."""
+
+    def taken(p: Path) -> bool:
+        return p.exists() or any(p.with_suffix(s).exists() for s in also)
+
+    if not taken(path):
         return path
     n = 2
-    while (alt := path.with_name(f"{path.stem}-{n}{path.suffix}")).exists():
+    while taken(alt := path.with_name(f"{path.stem}-{n}{path.suffix}")):
         n += 1
     return alt

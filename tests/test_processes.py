@@ -744,3 +744,17 @@ def test_a_recorder_given_another_scenario_refuses_the_run(procs: Procs, router:
     assert "Traceback" not in text, text[-2000:]
     assert not out.exists()
     assert w.wait(60) == 0, w.text()[-2000:]  # the run itself goes on, unrecorded
+
+
+def test_a_run_id_used_again_gets_its_own_log_and_recording(tmp_path: Path) -> None:
+    """The recording of a second run with the same id went to ``<id>-2.rrd`` but its log was
+    appended to the first run's ``<id>.log``: both now take the next free name."""
+    flags = ("--n", "3", "--steps", "20", "--run-id", "dup", "--quiet")
+    for _ in range(2):
+        out = run_spawn(tmp_path, *flags, timeout=120)
+        assert out.returncode == 0, out.stdout + out.stderr
+    assert f"recording: {tmp_path / 'dup-2.rrd'}" in out.stdout, out.stdout
+    assert f"log {tmp_path / 'dup-2.log'}" in out.stdout + out.stderr, out.stdout + out.stderr
+    first, second = (tmp_path / "dup.log").read_text(), (tmp_path / "dup-2.log").read_text()
+    assert first.count("router ready") == second.count("router ready") == 1
+    assert "dup-2.rrd" in second and "dup-2.rrd" not in first

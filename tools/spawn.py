@@ -494,8 +494,12 @@ class Spawner:
         self.got_end = threading.Event()
         self.got_summary = threading.Event()
         self.record_dir = Path(args.record_dir)  # made and checked by main (check_outputs)
-        self.log_path = self.record_dir / f"{run_id}.log"
+        # a run id used before: this run's log and recording both get the next free name
+        # (<id>-2.log and <id>-2.rrd), as the recorder never overwrites
+        stem = free_path(self.record_dir / f"{run_id}.rrd", ".log")
+        self.log_path = stem.with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
+        self._rec_want = stem
         if args.config:
             self.scen_flags = ["--config", str(Path(args.config).resolve())]
         else:
@@ -664,7 +668,7 @@ class Spawner:
         args = self.args
         if not args.no_record:
             # the free name, as the recorder would choose: spawn then knows the file's path
-            self.rec_path = free_path(self.record_dir / f"{self.run_id}.rrd")
+            self.rec_path = free_path(self._rec_want)
             extra = ["--out", str(self.rec_path)]
             extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
