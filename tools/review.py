@@ -135,8 +135,8 @@ def summary_table(rec: Recording) -> str:
         ("scenario", f"{s['scenario']} (seed {s['seed']})"),
         ("agents (n)", str(s["n"]) + "".join(f", {c} {r}" for r, c in adv.items())),
         (
-            "steps",
-            str(s["steps"])
+            "steps",  # as spawn counts them: the states recorded are one more (k = 0..K)
+            (f"{s['steps'] - 1} (states of k = {rec.k[0]}..{rec.k[-1]})" if s["steps"] else "0")
             + ("  (truncated file: read up to its last flush)" if s["truncated"] else ""),
         ),
         ("duration", f"{s['duration']:.2f} s"),
