@@ -35,7 +35,12 @@ from protocol.geometry import norm
 def _vec(d: dict[str, Any], name: str, dim: int, who: str) -> tuple[float, ...]:
     val = d.get(name)
     if not isinstance(val, list | tuple) or len(val) != dim:
-        raise ConfigError(f"{who}: {name} must be a list of {dim} numbers")
+        got = (
+            f" (it has {len(val)}: a scenario written for dim {len(val)}?)"
+            if isinstance(val, list | tuple)
+            else ""
+        )
+        raise ConfigError(f"{who}: {name} must be a list of {dim} numbers, one per dim{got}")
     out = []
     for c in val:
         if isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c):
