@@ -233,7 +233,7 @@ def write_figures(
 
 def _fig_flock(plt: Any, rec: Recording, path: Path) -> Path:
     """Initial and final flock (paper Figs. 1, 4)."""
-    fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4), layout="constrained")  # no overlap
     for ax, a, title in ((axes[0], 0, "initial state"), (axes[1], rec.steps - 1, "final state")):
         _draw_flock(ax, rec, a, role_color)
         ax.set_title(f"{title} (t = {rec.t[a]:.1f} s)")
@@ -430,7 +430,8 @@ def _fig_paths(plt: Any, rec: Recording, path: Path) -> Path:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"{cfg.name}, seed {cfg.seed}: paths among the obstacles")
+    where = "among the obstacles" if cfg.environment.obstacles else "after the moving target"
+    ax.set_title(f"{cfg.name}, seed {cfg.seed}: paths {where}")
     ax.legend(loc="upper left", frameon=False)
     return _save(fig, path)
 
