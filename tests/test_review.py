@@ -83,6 +83,23 @@ def test_export_round_trips(recorded: tuple, tmp_path: Path) -> None:
     assert got["x"].shape == (251, cfg.n, 2)
 
 
+def test_the_export_of_a_run_among_obstacles_is_the_in_process_export(tmp_path: Path) -> None:
+    """review's export lacked the environment's metrics a step (obstacle_dist, collisions,
+    track_error) that ``spawn --in-process --export`` has: now they are there, the same."""
+    from procs import tool
+
+    flags = ["--in-process", "--scenario", "obstacles", "--steps", "80", "--run-id", "ob"]
+    ip = tmp_path / "ip.npz"
+    assert tool("spawn").main([*flags, "--record-dir", str(tmp_path), "--export", str(ip)]) == 0
+    rv = tmp_path / "rv.npz"
+    assert review.main([str(tmp_path / "ob.rrd"), "--no-figures", "--export", str(rv)]) == 0
+    a, b = np.load(ip), np.load(rv)
+    assert set(b.files) - set(a.files) == {"k"} and set(a.files) <= set(b.files)
+    for key in ("obstacle_dist", "collisions", "track_error", "x"):
+        assert np.array_equal(a[key], b[key], equal_nan=True), key
+    assert a["role"].tolist() == b["role"].tolist()
+
+
 def test_separation_error_matches_definition(recorded: tuple) -> None:
     _, res, path = recorded
     from recorder.readback import load
