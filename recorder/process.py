@@ -38,7 +38,7 @@ from protocol.transport import (
 from recorder.rrd import FOOTER_MAX_STEPS, RunRecorder
 from runconfig import cli, draws
 from runconfig.outputs import free_path, output_dir, output_file
-from runconfig.run import config_differences
+from runconfig.run import RunConfig, config_differences
 from runconfig.stream import add_stream_args, check_stream_args
 from world.metrics import Bounds, RunSummary, step_metrics, steps_metrics
 from world.physics import sense
@@ -189,6 +189,7 @@ class RecorderProcess:
         self.counts = {"telemetry_missing": 0, "steps_missing": 0}
         self.end: dict[str, Any] | None = None
         self.mismatch: list[str] = []  # how the world's configuration differs from ours
+        self.started = False  # the world's start came (and was checked)
         self.world_gone_at: float | None = None
         self.telemetry_params: dict[int, dict[str, Any]] = {}
         self.rec: RunRecorder | None = None  # opened by run()
@@ -311,6 +312,13 @@ class RecorderProcess:
 
     def _lifecycle(self, msg: dict[str, Any]) -> None:
         if msg["type"] == "start":
+            if self.started:
+                return  # the world sends one: a second (a hostile process) changes nothing
+            try:  # a configuration at all (junk on the key is refused, not compared)
+                RunConfig.from_dict(msg["config"]).validate()
+            except (ConfigError, KeyError, TypeError, ValueError, AttributeError) as e:
+                raise m.ProtocolError(f"start: not a run's configuration ({e})") from None
+            self.started = True
             self.log.info("run %s started (%s)", self.keys.run_id, msg.get("mode"))
             diff = config_differences(self.config, msg["config"])
             if diff:  # the file would hold another run's configuration, bounds and metrics
