@@ -191,6 +191,20 @@ def flags(values: dict[str, Any]) -> list[str]:
     return out
 
 
+def wire_n_problem(n: int | None) -> str | None:
+    """A flock too large for the wire (ids 0 <= id < ``protocol.messages.MAX_AGENTS``): a run
+    of processes refuses it before resolving it (placing 10^8 agents takes many minutes);
+    None when n fits (or is not given)."""
+    from protocol.messages import MAX_AGENTS
+
+    if n is not None and n > MAX_AGENTS:
+        return (
+            f"--n {n}: a run of processes has at most {MAX_AGENTS:,} agents (the wire's ids "
+            f"are 0..{MAX_AGENTS - 1:,}); --in-process --engine batch runs larger flocks"
+        )
+    return None
+
+
 def scenario_from_args(args: argparse.Namespace) -> scenario.Scenario:
     """Load ``--scenario`` (the default one when none is given) and apply every override."""
     return scenario.override(scenario.load(args.scenario or DEFAULT_SCENARIO), overrides(args))

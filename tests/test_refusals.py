@@ -203,3 +203,16 @@ def test_flags_that_would_change_nothing_are_refused(tmp_path: Path) -> None:
     refused([py, str(ROOT / "tools" / "spawn.py"), "--config", str(binary)], tmp_path,
             "not JSON (not even text)")  # fmt: skip
     assert not (tmp_path / "t").exists()
+
+
+def test_a_flock_the_wire_cannot_carry_is_refused_before_it_is_placed(tmp_path: Path) -> None:
+    """``spawn --scenario large --n 100000000`` placed its agents for many minutes (9 min
+    here, unfinished) before anything could say that ids stop at 9,999 on the wire."""
+    py = sys.executable
+    spawn = [py, str(ROOT / "tools" / "spawn.py"), "--scenario", "large", "--steps", "1"]
+    t0 = time.monotonic()
+    refused([*spawn, "--n", "100000000"], tmp_path,
+            "--n 100000000: a run of processes has at most 10,000 agents")  # fmt: skip
+    refused([py, "-m", "world", "--run-id", "w", "--n", "20000"], tmp_path,
+            "world: --n 20000: a run of processes has at most 10,000 agents")  # fmt: skip
+    assert time.monotonic() - t0 < 30

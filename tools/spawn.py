@@ -128,7 +128,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        problem = None if args.in_process else cli.wire_n_problem(args.n)
+        if problem:  # before resolving: placing a flock the wire cannot carry takes minutes
+            raise ValueError(problem)
         _, config = cli.resolve_args(args)
+        problem = None if args.in_process else cli.wire_n_problem(config.n)
+        if problem:
+            raise ValueError(problem.replace(f"--n {config.n}", f"n = {config.n}"))
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
         live = LiveStream.from_args(args)
         if args.no_record and live.on:

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS (protocol.messages.MAX_AGENTS)
+from protocol.messages import MAX_AGENTS  # ids are 0 <= id < MAX_AGENTS
+
 MAX_PENDING = 1000  # joins waiting for their token at once; more are refused (a join flood)
 JOIN_GRACE = 10.0  # s: a join whose presence token never appears frees its id after this
 
