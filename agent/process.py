@@ -31,6 +31,7 @@ from protocol.transport import (
     lean_runtime,
     process_main,
     publisher,
+    relabel_logging,
     seconds,
     serve,
 )
@@ -392,6 +393,8 @@ class AgentProcess:
             self.joined = True
         self._keep.append(session.liveliness().declare_token(keys.agent_presence(i)))
         self.log.info("joined run %s as agent %d (pid %d)", keys.run_id, i, os.getpid())
+        if want is None:
+            relabel_logging(f"agent[{i}]")
         code = 0
         said = None  # the world_gone_at we have logged about
         while True:

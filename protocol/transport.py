@@ -385,10 +385,21 @@ class Stopper:
         return self.event.wait(timeout)
 
 
+def _log_format(name: str) -> str:
+    return f"%(asctime)s {name} %(levelname)s %(message)s"
+
+
 def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
     logging.basicConfig(
         level=getattr(logging, level.upper(), logging.INFO),
-        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        format=_log_format(name),
         datefmt="%H:%M:%S",
     )
     return logging.getLogger(name)
+
+
+def relabel_logging(name: str) -> None:
+    """Log as ``name`` from now on (an ``--id auto`` agent, once it has its id: its lines
+    said ``agent[auto]`` to the end, whichever of several agents wrote them)."""
+    for handler in logging.getLogger().handlers:
+        handler.setFormatter(logging.Formatter(_log_format(name), datefmt="%H:%M:%S"))

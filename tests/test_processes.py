@@ -134,6 +134,9 @@ def test_late_agent_joins_with_auto_id(procs: Procs, router: str) -> None:
         watch.close()
     assert late.wait(10) == 0, late.text()
     assert "as agent 6" in late.text()
+    # its lines say which agent it became, from the join on (they said agent[auto] to the end)
+    after = late.text().split("as agent 6", 1)[1].strip().splitlines()
+    assert after and all(" agent[6] " in line for line in after if line[:2].isdigit()), after
     k_join = dict((i, k) for i, k in joined)[6]
     assert k_join > 100
     got = np.load(trace)
