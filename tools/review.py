@@ -93,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             print("review: matplotlib is not installed (pip install -e '.[plot]'): no figures")
         else:
             print(f"figures: {', '.join(str(w) for w in written)}")
+            if rec.config.environment and rec.config.dim != 2:
+                print("review: no paths.png for a 3-D run (the paths figure is a plan view)")
     return 0
 
 
