@@ -242,12 +242,25 @@ def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Co
     )
 
 
-def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
-    """Open a session, turning Zenoh's failure into a one-line error."""
+def open_session(conf: zenoh.Config, what: str, hint: str = "") -> zenoh.Session:
+    """Open a session, turning Zenoh's failure into a one-line error (``hint``: its likely
+    causes, after it)."""
     try:
         return zenoh.open(conf)
     except Exception as e:
-        raise SystemExit(f"{what}: cannot open a Zenoh session: {zenoh_reason(e)}") from None
+        raise SystemExit(f"{what}: cannot open a Zenoh session: {zenoh_reason(e)}{hint}") from None
+
+
+def _session_hint(args: argparse.Namespace) -> str:
+    """What a client's failed session most likely means, from its flags."""
+    where = ", ".join(getattr(args, "connect", None) or [DEFAULT_ENDPOINT])
+    if getattr(args, "zenoh_config", None) or getattr(args, "user", None):
+        return (
+            f" (is the router at {where} up? A secure router also refuses a session without "
+            "valid credentials or certificate, and a second session of a user already "
+            "connected; its log names the refusal)"
+        )
+    return f" (is a router listening at {where}?)"
 
 
 # Zenoh's runtimes for the project's own processes (agents, the world, the recorder, the
@@ -292,7 +305,7 @@ def serve(args: argparse.Namespace, what: str, body: Callable[[zenoh.Session], i
     except ZenohConfigError as e:  # a refused configuration: one line, exit code 2
         print(f"{what}: {e}", file=sys.stderr)
         return 2
-    session = open_session(conf, what)
+    session = open_session(conf, what, _session_hint(args))
     try:
         return body(session)
     finally:
