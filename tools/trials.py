@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
     )
     if args.record:  # a run already in results.csv is not run again, so not recorded either
-        done = {r["key"] for r in read_rows(out / "results.csv")}
+        done = {r.get("key") for r in read_rows(out / "results.csv")}
         unrecorded = [
             t for t in tasks if t.key in done and t.record and not Path(t.record + ".rrd").exists()
         ]
