@@ -28,6 +28,7 @@ from protocol.observation import Observation
 from protocol.transport import (
     Stopper,
     add_transport_args,
+    has_credentials,
     lean_runtime,
     process_main,
     publisher,
@@ -312,11 +313,10 @@ class AgentProcess:
         backoff, jitter = JOIN_RETRY, random.Random(nonce)  # the nonce: not the parent's seed
         while not self.stop.is_set():
             if time.monotonic() > deadline:
-                acl = getattr(self.args, "zenoh_config", None) or getattr(self.args, "user", None)
                 hint = (
                     " Under an ACL, a query the router refuses gets no answer either: are "
                     "these credentials this id's? The router logs each denial."
-                    if acl
+                    if has_credentials(self.args)
                     else ""
                 )
                 raise SystemExit(

@@ -97,17 +97,21 @@ def zenoh_reason(e: Exception) -> str:
     return re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())
 
 
-_PORTED = ("tcp", "tls", "udp", "quic", "ws")  # the protocols whose address is host:port
+IP_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws")  # the protocols whose address is host:port
 
 
-def _lacks_port(endpoint: str) -> bool:
-    """An IP protocol's endpoint with no ``:<port>`` after its host (``tcp/127.0.0.1``)."""
+def endpoint_address(endpoint: str) -> tuple[str, str, int | None] | None:
+    """(protocol, host, port) of an IP protocol's Zenoh endpoint (``tls/[::1]:7447#...``: the
+    host without its brackets; port None when the address has none); None for the other
+    protocols (``unixsock-stream/...``)."""
     proto, _, rest = endpoint.partition("/")
-    if proto not in _PORTED:
-        return False
+    if proto not in IP_PROTOCOLS:
+        return None
     address = rest.split("?", 1)[0].split("#", 1)[0]
-    _, colon, port = address.rpartition(":")
-    return not colon or not port.isdigit() or address.endswith("]")
+    host, colon, port = address.rpartition(":")
+    if not colon or not port.isdigit():
+        return proto, address.strip("[]"), None
+    return proto, host.strip("[]"), int(port)
 
 
 def make_config(
@@ -133,7 +137,8 @@ def make_config(
                     f"{flag} {endpoint}: not a Zenoh endpoint (<protocol>/<address>, such as "
                     f"{DEFAULT_ENDPOINT})"
                 ) from None
-            if _lacks_port(endpoint):  # Zenoh takes it, then waits for nothing to answer
+            address = endpoint_address(endpoint)
+            if address is not None and address[2] is None:  # Zenoh takes it, then waits
                 raise ZenohConfigError(
                     f"{flag} {endpoint}: no port (<protocol>/<host>:<port>, such as "
                     f"{DEFAULT_ENDPOINT})"
@@ -251,10 +256,16 @@ def open_session(conf: zenoh.Config, what: str, hint: str = "") -> zenoh.Session
         raise SystemExit(f"{what}: cannot open a Zenoh session: {zenoh_reason(e)}{hint}") from None
 
 
+def has_credentials(args: argparse.Namespace) -> bool:
+    """Whether the process authenticates (``--zenoh-config`` or ``--user``): a secure
+    router's refusals are then a likely cause of what fails."""
+    return bool(getattr(args, "zenoh_config", None) or getattr(args, "user", None))
+
+
 def _session_hint(args: argparse.Namespace) -> str:
     """What a client's failed session most likely means, from its flags."""
     where = ", ".join(getattr(args, "connect", None) or [DEFAULT_ENDPOINT])
-    if getattr(args, "zenoh_config", None) or getattr(args, "user", None):
+    if has_credentials(args):
         return (
             f" (is the router at {where} up? A secure router also refuses a session without "
             "valid credentials or certificate, and a second session of a user already "

@@ -191,18 +191,25 @@ def flags(values: dict[str, Any]) -> list[str]:
     return out
 
 
-def wire_n_problem(n: int | None) -> str | None:
-    """A flock too large for the wire (ids 0 <= id < ``protocol.messages.MAX_AGENTS``): a run
-    of processes refuses it before resolving it (placing 10^8 agents takes many minutes);
-    None when n fits (or is not given)."""
+def resolve_for_wire(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig]:
+    """:func:`resolve_args` for a run of processes, which refuses a flock too large for the
+    wire (ids 0 <= id < ``protocol.messages.MAX_AGENTS``): ``--n`` before the flock is placed
+    (placing 10^8 agents takes many minutes), a scenario file's n after."""
     from protocol.messages import MAX_AGENTS
 
-    if n is not None and n > MAX_AGENTS:
-        return (
-            f"--n {n}: a run of processes has at most {MAX_AGENTS:,} agents (the wire's ids "
+    def refuse(what: str) -> ConfigError:
+        return ConfigError(
+            f"{what}: a run of processes has at most {MAX_AGENTS:,} agents (the wire's ids "
             f"are 0..{MAX_AGENTS - 1:,}); --in-process --engine batch runs larger flocks"
         )
-    return None
+
+    n = getattr(args, "n", None)
+    if n is not None and n > MAX_AGENTS:
+        raise refuse(f"--n {n}")
+    sc, config = resolve_args(args)
+    if config.n > MAX_AGENTS:
+        raise refuse(f"n = {config.n}")
+    return sc, config
 
 
 def scenario_from_args(args: argparse.Namespace) -> scenario.Scenario:

@@ -33,7 +33,13 @@ from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
-from protocol.transport import Stopper, die_with_parent, make_config, zenoh_reason  # noqa: E402
+from protocol.transport import (  # noqa: E402
+    Stopper,
+    die_with_parent,
+    endpoint_address,
+    make_config,
+    zenoh_reason,
+)
 from runconfig import cli  # noqa: E402
 from runconfig.outputs import free_path, output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
@@ -128,13 +134,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        problem = None if args.in_process else cli.wire_n_problem(args.n)
-        if problem:  # before resolving: placing a flock the wire cannot carry takes minutes
-            raise ValueError(problem)
-        _, config = cli.resolve_args(args)
-        problem = None if args.in_process else cli.wire_n_problem(config.n)
-        if problem:
-            raise ValueError(problem.replace(f"--n {config.n}", f"n = {config.n}"))
+        _, config = (cli.resolve_args if args.in_process else cli.resolve_for_wire)(args)
         run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
         live = LiveStream.from_args(args)
         if args.no_record and live.on:
@@ -442,13 +442,11 @@ def free_port() -> int:
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
     """(host, port) of a tcp/ or tls/ Zenoh endpoint (``tls/[::1]:7447#...``); None for other
     protocols or a malformed address."""
-    proto, _, rest = endpoint.partition("/")
-    if proto not in ("tcp", "tls"):
+    address = endpoint_address(endpoint)
+    if address is None or address[0] not in ("tcp", "tls") or address[2] is None:
         return None
-    host, _, port = rest.split("?", 1)[0].split("#", 1)[0].rpartition(":")
-    if not host or not port.isdigit():
-        return None
-    return host.strip("[]"), int(port)
+    _, host, port = address
+    return (host, port) if host else None
 
 
 def probe_router(endpoint: str) -> None:
@@ -502,10 +500,8 @@ class Spawner:
         self.record_dir = Path(args.record_dir)  # made and checked by main (check_outputs)
         # a run id used before: this run's log and recording both get the next free name
         # (<id>-2.log and <id>-2.rrd), as the recorder never overwrites
-        stem = free_path(self.record_dir / f"{run_id}.rrd", ".log")
-        self.log_path = stem.with_suffix(".log")
+        self.log_path = free_path(self.record_dir / f"{run_id}.rrd", ".log").with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
-        self._rec_want = stem
         if args.config:
             self.scen_flags = ["--config", str(Path(args.config).resolve())]
         else:
@@ -674,7 +670,7 @@ class Spawner:
         args = self.args
         if not args.no_record:
             # the free name, as the recorder would choose: spawn then knows the file's path
-            self.rec_path = free_path(self._rec_want)
+            self.rec_path = free_path(self.log_path.with_suffix(".rrd"))
             extra = ["--out", str(self.rec_path)]
             extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])

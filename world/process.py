@@ -18,7 +18,6 @@ import numpy as np
 import zenoh
 
 from protocol import messages as m
-from protocol.config import ConfigError
 from protocol.geometry import norm
 from protocol.keys import Keys
 from protocol.transport import (
@@ -183,13 +182,7 @@ class WorldProcess:
     def __init__(self, args: argparse.Namespace, log: logging.Logger) -> None:
         self.args = args
         self.log = log
-        problem = cli.wire_n_problem(getattr(args, "n", None))
-        if problem:  # before resolving: a flock the wire cannot carry
-            raise ConfigError(problem)
-        self.sc, self.config = cli.resolve_args(args)
-        problem = cli.wire_n_problem(self.config.n)  # (a scenario file's n)
-        if problem:
-            raise ConfigError(problem.replace(f"--n {self.config.n}", f"n = {self.config.n}"))
+        self.sc, self.config = cli.resolve_for_wire(args)
         self.dim = self.config.dim
         self.keys = Keys(args.run_id)
         self.world = World(self.config.world, self.config.environment)
