@@ -163,16 +163,10 @@ def export(rec: Recording) -> dict[str, np.ndarray]:
         extra.update(sparse_export(rec.pairs))
     if rec.trust is not None:  # the trust extension's w_ij (issue 13)
         extra["trust"] = rec.trust
-    env = rec.config.environment
-    if env:  # issue 16's metrics a step, as the in-process export has them (from x)
-        from world.envmetrics import ENV_METRIC_NAMES, environment_metrics
+    if rec.config.environment:  # issue 16's metrics a step, as the in-process export has them
+        from world.envmetrics import environment_series
 
-        rows = [
-            environment_metrics(env, x[~np.isnan(x[:, 0])], float(t), rec.config.dim)
-            for x, t in zip(rec.x, rec.t, strict=True)
-        ]
-        cols = np.array(rows, dtype=float).reshape(len(rows), len(ENV_METRIC_NAMES))
-        extra.update({name: cols[:, c] for c, name in enumerate(ENV_METRIC_NAMES)})
+        extra.update(environment_series(rec.config.environment, rec.t, rec.x, rec.config.dim))
     return export_arrays(
         rec.config,
         rec.t,

@@ -42,13 +42,25 @@ def environment_metrics(
 RUN_ENV_COLUMNS = ("obstacle_min", "collisions_max", "track_mean")  # trials' results columns
 
 
+def environment_series(
+    env: Environment, t: np.ndarray, x: np.ndarray, dim: int
+) -> dict[str, np.ndarray]:
+    """Each step's metrics by name (:data:`ENV_METRIC_NAMES`) of x (K+1, n, dim) at the times
+    t; an agent not in the flock at a step (a NaN row, as in a recording) is left out."""
+    rows = [
+        environment_metrics(env, xk[~np.isnan(xk[:, 0])], float(tk), dim)
+        for xk, tk in zip(x, t, strict=True)
+    ]
+    cols = np.array(rows, dtype=float).reshape(len(rows), len(ENV_METRIC_NAMES))
+    return {name: cols[:, c] for c, name in enumerate(ENV_METRIC_NAMES)}
+
+
 def run_environment_metrics(
     env: Environment, t: np.ndarray, x: np.ndarray, dim: int
 ) -> dict[str, float]:
     """Over a run (x (K+1, n, dim) at the times t): the smallest obstacle clearance, the most
     agents inside obstacles at once and the mean tracking error; NaN where not defined."""
-    rows = np.array([environment_metrics(env, x[k], float(t[k]), dim) for k in range(len(t))])
-    return summarise(dict(zip(ENV_METRIC_NAMES, rows.T, strict=True)) if len(t) else {})
+    return summarise(environment_series(env, t, x, dim) if len(t) else {})
 
 
 def summarise(extra: dict[str, np.ndarray]) -> dict[str, float]:
