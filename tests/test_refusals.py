@@ -120,7 +120,10 @@ def test_the_processes_and_tools_refuse_their_outputs(tmp_path: Path, blocker: P
     refused([*review, "--export", str(blocker / "e.npz")], tmp_path, "review: --export")
     refused([*review, "--no-figures", "--bounds", "5", "15"], tmp_path,
             "--bounds: for the figures, not with --no-figures")  # fmt: skip
-    refused([py, str(ROOT / "tools" / "bench.py"), "--repeats", "0"], tmp_path, "--repeats")
+    bench = [py, str(ROOT / "tools" / "bench.py")]
+    refused([*bench, "--repeats", "0"], tmp_path, "--repeats")
+    refused([*bench, "--minutes", "60"], tmp_path, "--minutes", "with --only soak")
+    refused([*bench, "--only", "soak", "--minutes", "0.1"], tmp_path, "between 1 and 1440")
 
 
 def test_a_zenoh_config_or_endpoint_zenoh_refuses_is_one_line(tmp_path: Path) -> None:

@@ -59,6 +59,7 @@ class Options:
     quick: bool = False
     repeats: int = 3
     large: bool = False  # lockstep at n = 1,000 too
+    minutes: float | None = None  # the soak's length (default 10, a minute with --quick)
 
 
 def config_for(name: str, n: int, steps: int, seed: int = 0) -> RunConfig:
@@ -512,11 +513,15 @@ def bench_memory(opts: Options) -> list[Row]:
 
 
 def bench_soak(opts: Options) -> list[Row]:
-    """30 agents for 10 minutes in realtime (a minute with --quick): memory, misses, ages.
+    """30 agents for 10 minutes in realtime (a minute with --quick, ``--minutes M`` for M):
+    memory, misses, ages.
 
     Not run by default (``--only soak``): it takes the whole ten minutes.
     """
-    return soak(30, 60.0 if opts.quick else 600.0, settle=10.0 if opts.quick else 20.0)
+    seconds = 60.0 if opts.quick else 600.0
+    if opts.minutes is not None:
+        seconds = 60.0 * opts.minutes
+    return soak(30, seconds, settle=min(20.0, seconds / 6))
 
 
 @dataclass
@@ -812,13 +817,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--large", action="store_true", help="lockstep at n = 1,000 too (profile: n = 300 too)"
     )
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        help="the soak's length in minutes (default 10; 1 with --quick): an hour's run is "
+        "--only soak --minutes 60",
+    )
     args = parser.parse_args(argv)
+    if args.minutes is not None:
+        if args.only != "soak":
+            parser.error("--minutes sets the soak's length: use it with --only soak")
+        if not 1.0 <= args.minutes <= 24 * 60 or math.isnan(args.minutes):
+            parser.error(f"--minutes must be between 1 and 1440, got {args.minutes}")
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
     if args.large and args.only not in (None, "lockstep", "profile"):
         parser.error(f"--large adds cases to lockstep and profile only, not to {args.only}")
     repeats = 1 if args.quick else args.repeats
-    opts = Options(quick=args.quick, repeats=repeats, large=args.large)
+    opts = Options(quick=args.quick, repeats=repeats, large=args.large, minutes=args.minutes)
     names = [args.only] if args.only else [b for b in BENCHMARKS if b not in OPT_IN]
     rows: list[Row] = []
     load: list[str] = []
