@@ -1,8 +1,8 @@
 """The flocking law of one agent, pure: no I/O, no transport.
 
-Implements steps 5-7 of the model in ``docs/model.md`` (paper sections III and IV): cohesion
+Implements steps 5-7 of the model in ``docs/model.md`` (paper sections II and III): cohesion
 (eq:lj), alignment (eq:Va, eq:align1), pinned navigation (eq:dVn), the neighbour-separation
-filter (eq:filter) and the bump-weighted negotiation of d_ij (eq:bump, eq:d_c, eq:dij_feedback).
+filter (eq. filter) and the bump-weighted negotiation of d_ij (eq:bump, eq:d_c, eq:dij_feedback).
 Equations are named by their labels in ``agree_to_disagree.tex``.  The same :class:`Agent` runs
 in-process (``engine.runner``) and inside an agent process (``agent.process``), so both give
 identical numbers.  The order in which every formula is evaluated is part of the model (it
@@ -30,20 +30,30 @@ from protocol.observation import Observation
 
 
 def bump1(s: float, d_min: float, d_max: float, p: float) -> float:
-    """Bump function V_i^b(s) (paper eq:bump, with the sign inside the power as in the spec).
+    """Bump function V_i^b(s) (paper eq:bump, with the minus sign outside the power:
+    docs/model.md, "Differences from the paper").
 
     exp(-(lam^2 / (1 - lam^2))^p) for d_min < s < d_max, else 0, with
-    lam = 2 (s - (d_min + d_max) / 2) / (d_max - d_min).
+    lam = 2 (s - (d_min + d_max) / 2) / (d_max - d_min).  Where rounding makes lam^2 = 1
+    just inside a bound, or (lam^2 / (1 - lam^2))^p would overflow, it is 0, the limit (and
+    what :func:`bump` gives), instead of an exception.
     """
     if not d_min < s < d_max:
         return 0.0
     lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
     lam2 = lam * lam
-    return math.exp(-((lam2 / (1.0 - lam2)) ** p))
+    den = 1.0 - lam2
+    if den <= 0.0:  # s an ulp or so inside a bound, lam rounded to +-1: the limit, 0
+        return 0.0
+    q = lam2 / den
+    if q > 1.0 and p * math.log(q) > 709.0:  # q ** p would overflow; exp(-q ** p) is 0 anyway
+        return 0.0
+    return math.exp(-(q**p))
 
 
 def cohesion1(d: float, dist: float, k_c: float) -> float:
-    """Cohesion magnitude over D (minus the gradient of paper eq:lj, divided by D).
+    """Cohesion factor over D: minus the gradient the paper states after eq:lj (not eq:lj's
+    own gradient: docs/model.md, "Differences from the paper"), divided by D; signed.
 
     6 k_c (d_ij^6 / D^13 - 1 / D^7) / D, to multiply by x_i - x_j: zero at D = d_ij, along
     x_i - x_j (repulsive) below it, towards x_j (attractive) above it.
@@ -78,7 +88,8 @@ def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.nda
 
 
 def cohesion_factor(d: np.ndarray, dist: np.ndarray, k_c: np.ndarray | float) -> np.ndarray:
-    """:func:`cohesion1` on arrays: 6 k_c (d_ij^6 / D^13 - 1 / D^7) / D (eq:lj's gradient)."""
+    """:func:`cohesion1` on arrays: 6 k_c (d_ij^6 / D^13 - 1 / D^7) / D (the paper's stated
+    gradient of eq:lj)."""
     return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
 
 
@@ -127,7 +138,7 @@ def navigation(
 
 
 def filtered(dhat: np.ndarray, dist: np.ndarray, a: np.ndarray | float) -> np.ndarray:
-    """Array form of the filter eq:filter (model step 7): dhat_ji + (ts / tau)(D - dhat_ji)."""
+    """Array form of the filter eq. filter (model step 7): dhat_ji + (ts / tau)(D - dhat_ji)."""
     return dhat + a * (dist - dhat)
 
 
@@ -225,7 +236,7 @@ class Agent:
             self.negotiate(ids, dists)
 
     def negotiate(self, ids: list[int], dists: list[float]) -> None:
-        """Filter (eq:filter), then bump-weighted descent of d_ij (eq:d_c, eq:dij_feedback).
+        """Filter (eq. filter), then bump-weighted descent of d_ij (eq:d_c, eq:dij_feedback).
 
         dhat_ji += (ts / tau)(D - dhat_ji);  d_ij -= ts k_d V_b(dhat_ji) (d_ij - dhat_ji).
         """

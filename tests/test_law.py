@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.law import Agent, bump, bump_gradient, cohesion, rho, sigma
+from agent.law import Agent, bump, bump1, bump_gradient, cohesion, rho, sigma
 from protocol.config import AgentParams
 from protocol.geometry import norm
 from protocol.observation import Observation
@@ -137,6 +137,36 @@ def test_bump_property_zero_outside_in_unit_interval_inside(
             assert b > 0.0
     else:
         assert b == 0.0
+
+
+def test_the_scalar_bump_is_the_limit_an_ulp_inside_a_bound() -> None:
+    """Rounding can make lam^2 exactly 1 a float step inside a bound (about 6 % of the
+    heterogeneous draws' bounds), and (lam^2 / (1 - lam^2))^p overflows for a large p there:
+    the scalar bump the agents run gave ZeroDivisionError and OverflowError; it is 0, as the
+    array form."""
+    rng = np.random.default_rng(5)
+    cases = [(1.0, 3.4, 4.0), (5.0, 15.0, 30.0)]
+    cases += [
+        (float(a), float(b), 4.0)
+        for a, b in zip(rng.uniform(5, 7, 300), rng.uniform(9, 13, 300), strict=True)
+    ]
+    hit = 0
+    for d_min, d_max, p in cases:
+        for s in (math.nextafter(d_min, d_max), math.nextafter(d_max, d_min)):
+            for _ in range(3):
+                val = bump1(s, d_min, d_max, p)
+                assert val == float(bump(s, d_min, d_max, p))
+                assert 0.0 <= val < 1e-300
+                lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
+                hit += lam * lam == 1.0
+                s = math.nextafter(s, 0.5 * (d_min + d_max))
+    assert hit >= 10  # the inputs do reach the rounding case
+    # everywhere else the scalar form is the formula, to the bit of the law's evaluation order
+    for s in np.linspace(5.001, 14.999, 101):
+        lam = 2.0 * (s - 0.5 * 20.0) / 10.0
+        assert bump1(float(s), 5.0, 15.0, 4.0) == math.exp(
+            -((lam * lam / (1.0 - lam * lam)) ** 4.0)
+        )
 
 
 def test_bump_gradient_matches_finite_differences_and_is_zero_outside() -> None:
