@@ -47,6 +47,10 @@ PARAMS_EVERY = 100  # telemetry carries the agent's parameters every this many s
 # recorded, 2026-12-18, tools/cpu_share.py, three interleaved pairs); slower runs send on age
 TELEMETRY_BATCH = 50
 TELEMETRY_AGE = 0.2  # ... or after this many seconds, whichever comes first
+# ... or once the entries hold this many remembered pairs (about 30 bytes each, with w): a
+# message stays far below the 4 MiB receivers refuse (protocol.messages.MAX_BYTES) even for an
+# agent that remembers thousands of neighbours; 50 steps of 1,000 neighbours are 50,000
+TELEMETRY_CELLS = 60_000
 # the main thread wakes this often when nothing happens (the world's presence and a stop wake
 # it at once): each wake costs CPU in every agent process, so not every 0.1 s
 IDLE_WAKE = 1.0
@@ -195,6 +199,7 @@ class AgentProcess:
         self.tel_buf: list[tuple[int, dict[int, float], dict[int, float]]] = []
         self.tel_params: dict[str, Any] | None = None
         self.tel_since = 0.0  # when the oldest buffered entry was made
+        self.tel_cells = 0  # remembered pairs in the buffered entries
         self.session: zenoh.Session | None = None
 
     # -- callbacks (Zenoh threads) --------------------------------------------------------
@@ -261,17 +266,27 @@ class AgentProcess:
             cmd = m.command(k, self.id, u)
             self.cmd_pub.put(cmd)
             self.last_cmd = cmd
-            # then, off the world's critical path, the memory at the start of step k + 1
-            # (copies now, the message's maps at the flush: less code run per step)
-            if self.steps_done % PARAMS_EVERY == 0:
-                self.tel_params = self.law.params.to_dict()
-            if not self.tel_buf:
-                self.tel_since = now
-            w = getattr(self.law, "w", None)  # the trust extension's w_ij (agent/trust.py)
-            self.tel_buf.append((k + 1, self.law.d.copy(), self.law.dhat.copy(), w and w.copy()))
-            if len(self.tel_buf) >= TELEMETRY_BATCH or now - self.tel_since >= TELEMETRY_AGE:
-                self.flush_telemetry()
+            self.buffer_telemetry(k + 1, now)
             self.steps_done += 1
+
+    def buffer_telemetry(self, step: int, now: float) -> None:
+        """Off the world's critical path, the memory at the start of ``step``: copies now, the
+        message's maps at the flush (less code run per step); sent every TELEMETRY_BATCH
+        steps, TELEMETRY_AGE seconds or TELEMETRY_CELLS remembered pairs (lock held)."""
+        if self.steps_done % PARAMS_EVERY == 0:
+            self.tel_params = self.law.params.to_dict()
+        if not self.tel_buf:
+            self.tel_since = now
+        w = getattr(self.law, "w", None)  # the trust extension's w_ij (agent/trust.py)
+        d = self.law.d
+        self.tel_buf.append((step, d.copy(), self.law.dhat.copy(), w and w.copy()))
+        self.tel_cells += len(d)
+        if (
+            len(self.tel_buf) >= TELEMETRY_BATCH
+            or now - self.tel_since >= TELEMETRY_AGE
+            or self.tel_cells >= TELEMETRY_CELLS
+        ):
+            self.flush_telemetry()
 
     def flush_telemetry(self) -> None:
         """Send the buffered telemetry as one message (lock held)."""
@@ -286,7 +301,7 @@ class AgentProcess:
             if w is not None:
                 entries[-1]["w"] = [w.get(j, 1.0) for j in ids]
         tel = m.telemetry_batch(self.id, entries, self.tel_params)
-        self.tel_buf, self.tel_params = [], None
+        self.tel_buf, self.tel_params, self.tel_cells = [], None, 0
         self.tel_pub.put(tel)
         self.last_tel = tel
 
@@ -328,15 +343,22 @@ class AgentProcess:
                     continue
                 try:
                     msg = m.decode_join_reply(reply.ok.payload.to_bytes())
-                    if msg.get("nonce") == nonce and msg["ok"]:
-                        spec = Spec.of_reply(msg)
                 except m.ProtocolError as e:
                     self.rejects.reject("world", str(e))
                     continue
                 if msg.get("nonce") != nonce:
                     continue
                 if not msg["ok"]:
-                    raise SystemExit(f"agent: the world refused to let us join: {msg['reason']}")
+                    why = msg.get("reason")
+                    why = why[:300] if type(why) is str and why else "(no reason given)"
+                    raise SystemExit(f"agent: the world refused to let us join: {why}")
+                try:  # the world's answer to our nonce: asking again gets the same one
+                    spec = Spec.of_reply(msg)
+                except m.ProtocolError as e:
+                    raise SystemExit(
+                        f"agent: the world admitted us with what this agent cannot run: {e} "
+                        "(does the world speak this version of docs/protocol.md?)"
+                    ) from None
                 step = msg.get("step")
                 if type(step) is int and 0 <= step < m.MAX_STEP:
                     self.base = (step, time.monotonic())  # "too far ahead" counts from here

@@ -22,12 +22,12 @@ from __future__ import annotations
 import re
 
 PREFIX = "flock"
-RUN_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+RUN_ID_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
 def check_run_id(run_id: str) -> str:
     """A run id is 1-64 characters of letters, digits, '_', '.', '-' (no key separators)."""
-    if not RUN_ID_RE.match(run_id):
+    if not RUN_ID_RE.fullmatch(run_id):  # "^...$" with match took a final newline too
         raise ValueError(f"invalid run id {run_id!r}: use 1-64 letters, digits, '_', '.' or '-'")
     return run_id
 

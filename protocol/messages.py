@@ -64,7 +64,7 @@ def unpack(payload: bytes, expected_type: str | Sequence[str]) -> dict[str, Any]
     if not isinstance(msg, dict):
         raise ProtocolError(f"expected a map, got {type(msg).__name__}")
     v = msg.get("v")
-    if v != VERSION:
+    if v != VERSION or type(v) is not int:  # 3.0 is not 3 (docs/protocol.md: integers)
         raise ProtocolError(
             f"schema version {v!r}, expected {VERSION} (the sender speaks another version of "
             "docs/protocol.md)"

@@ -205,7 +205,7 @@ QOS: dict[str, Qos] = {
     "lifecycle": Qos(_CC.BLOCK, _P.DATA_HIGH),
     "summary": Qos(_CC.BLOCK, _P.DATA_HIGH),
     # for the recorder: it must never slow the world nor the agents; what is dropped is
-    # counted (states_missing, telemetry_missing in its summary)
+    # counted (steps_missing, telemetry_missing in its summary)
     "state": Qos(_CC.DROP, _P.DATA_LOW),
     "telemetry": Qos(_CC.DROP, _P.DATA_LOW),
     # spawn's progress bar, ~10 Hz: the next one replaces a lost one

@@ -212,7 +212,11 @@ class RecorderProcess:
     def _check_step(self, k: int) -> None:
         """Refuse a step further ahead of the newest state than any world can run."""
         if self.top is None:
-            return  # nothing to compare with yet (telemetry before a state is ignored anyway)
+            # nothing to compare with yet: the run's length bounds it instead, or telemetry of
+            # a far step would stay to the end (the first state purges only the steps below it)
+            if k > self.config.steps:
+                raise m.ProtocolError(f"step {k} is beyond the run's {self.config.steps}")
+            return
         top_k, top_t = self.top
         if k > top_k + (time.monotonic() - top_t + 1.0) * m.MAX_STEP_RATE:
             raise m.ProtocolError(f"step {k} is too far ahead of step {top_k}")

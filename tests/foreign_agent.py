@@ -278,6 +278,9 @@ class ForeignAgent:
                 if msg.get("role") != "honest":
                     print(f"foreign agent: role {msg.get('role')!r} not implemented", flush=True)
                     raise SystemExit(6)
+                if msg["params"].get("trust"):  # protocol.md 5: refuse what it does not run
+                    print("foreign agent: the trust extension is not implemented", flush=True)
+                    raise SystemExit(6)
                 world = msg["world"]
                 self.dim = world["dim"]
                 self.law = Law(msg["params"], world["ts"], self.dim)

@@ -103,6 +103,23 @@ def test_kill_9_of_a_random_agent_at_a_random_step(procs: Procs, router: str) ->
 # -- the recorder --------------------------------------------------------------------------
 
 
+def test_the_recorder_keeps_no_telemetry_beyond_the_run_before_its_first_state(
+    tmp_path: Path,
+) -> None:
+    """Before the first state there is no newest step to bound a step by: telemetry of step
+    10^9 was kept to the end (the first state purges only the steps below it), so a flood of
+    it grew the recorder without bound.  The run's own length bounds it now."""
+    from protocol import messages as msg
+    from protocol.keys import Keys
+
+    args = recorder_args(["--run-id", "R", "--record-dir", str(tmp_path), "--steps", "300"])
+    rec = RecorderProcess(args, logging.getLogger("t"))
+    key = Keys("R").telemetry(3)
+    for step in (10**9, 301, 300, 1):
+        rec.receive("telemetry", (key, msg.telemetry(step, 3, [0], [10.0], [10.0], None)))
+    assert rec.rejects.count == 2 and sorted(rec.tel) == [1, 300]
+
+
 def test_recording_path_never_clobbers(tmp_path: Path) -> None:
     log = logging.getLogger("t")
     rec = tmp_path / "runs"

@@ -1,8 +1,12 @@
 """The world's membership rules (world/membership.py), without processes: joins, tokens,
-departures, the router's outages and misses (docs/protocol.md, sections 5, 6, 7 and 12)."""
+departures, the router's outages and misses (docs/protocol.md, sections 5, 6, 7 and 12); and
+both ends of the join and of a step's wait, with stand-ins for the Zenoh session."""
 
 from __future__ import annotations
 
+import pytest
+
+from protocol.keys import Keys
 from world.membership import Membership
 
 
@@ -36,6 +40,11 @@ def test_a_taken_or_dropped_id_is_refused_and_the_end_refuses_all() -> None:
     again = m.join(3, "n3", None, 0.0)
     assert not again.ok and again.reason == "id 3 was dropped from this run"
     assert m.join(None, "x", None, 0.0).id == 0  # auto skips nothing but live and dropped
+    auto = m.join(None, "y", None, 0.0)  # id 1, then dropped while its join is retried
+    m.token_up(auto.id)
+    m.drop(auto.id)
+    retry = m.join(None, "y", None, 1.0)
+    assert not retry.ok and retry.reason == f"id {auto.id} was dropped from this run"
     m.ended = True
     assert m.join(None, "late", None, 0.0).reason == "the run is over"
 
@@ -104,3 +113,98 @@ def test_the_router_going_suspends_instead_of_removing() -> None:
     assert m.still_gone(0, gen0)
     m.token_up(0)
     assert not m.still_gone(0, gen0)  # a newer token is up
+
+
+def test_the_world_waits_for_the_agents_still_expected_when_one_vanished_after_answering() -> None:
+    """Agent 0 answers and then vanishes: the step still waits for agent 2, instead of
+    ending on a count that included agent 0's command (and counting 2 as missing)."""
+    import logging
+    from types import SimpleNamespace
+
+    from protocol import messages as msg
+    from world.process import WorldProcess, parse_args
+
+    world = WorldProcess(parse_args(["--run-id", "t", "--n", "3"]), logging.getLogger("t"))
+    world.k, world.expect = 4, {0, 1, 2}
+
+    def command(i: int) -> None:
+        payload = SimpleNamespace(to_bytes=lambda: msg.command(4, i, [0.0, 0.0]))
+        world.on_command(SimpleNamespace(key_expr=Keys("t").command(i), payload=payload))
+
+    command(0)
+    with world.lock:
+        world._vanish(0)
+    command(1)
+    assert not world.all_in.is_set()  # 2 of 2 counted before; agent 2 has not answered
+    command(2)
+    assert world.all_in.is_set()
+    assert world.expect == {1, 2} and sorted(world.cmds) == [0, 1, 2]
+
+
+def test_an_agent_says_why_a_join_reply_for_its_nonce_is_unusable() -> None:
+    """A refusal without a reason was a KeyError traceback; an admission with parameters the
+    agent cannot run was rejected and asked for again until "no world answered" (the world
+    gives the same answer to the same nonce)."""
+    import logging
+    from types import SimpleNamespace
+
+    import msgpack
+
+    from agent.process import AgentProcess, parse_args
+    from protocol import messages as msg
+    from protocol.config import AgentParams, WorldParams
+
+    def join_with(answer: dict) -> str:
+        agent = AgentProcess(parse_args(["--run-id", "t", "--id", "2", "--join-timeout", "3"]),
+                             logging.getLogger("t"))  # fmt: skip
+        asked: list[str] = []
+
+        def get(key: str, payload: bytes, timeout: float) -> list:
+            asked.append(key)
+            nonce = msgpack.unpackb(payload)["nonce"]
+            body = msgpack.packb({"v": msg.VERSION, "type": "join_reply", "nonce": nonce,
+                                  **answer})  # fmt: skip
+            return [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(
+                to_bytes=lambda: body)))]  # fmt: skip
+
+        with pytest.raises(SystemExit) as e:
+            agent.join(SimpleNamespace(get=get))
+        assert asked == [Keys("t").join(2)]  # once: no retry of an answer that stands
+        return str(e.value)
+
+    assert join_with({"ok": False}) == (
+        "agent: the world refused to let us join: (no reason given)"
+    )
+    assert join_with({"ok": False, "reason": "id 2 is taken"}).endswith(": id 2 is taken")
+    params = {**AgentParams().to_dict(), "k_new": 1.0}  # a parameter of a later version
+    spec = msg.agent_spec(params, WorldParams().to_dict(), "honest", {}, 0)
+    why = join_with({"ok": True, "id": 2, "step": 0, **spec})
+    assert "cannot run" in why and "k_new" in why and "version" in why
+
+
+def test_an_agent_that_remembers_thousands_of_neighbours_sends_telemetry_a_recorder_takes() -> None:
+    """50 steps of 5,000 remembered neighbours with trust made one message over the 4 MiB a
+    receiver refuses; the agent now sends once its entries hold TELEMETRY_CELLS pairs."""
+    import logging
+    from types import SimpleNamespace
+
+    from agent.process import AgentProcess, parse_args
+    from protocol import messages as msg
+    from protocol.config import AgentParams
+
+    agent = AgentProcess(parse_args(["--run-id", "t", "--id", "0"]), logging.getLogger("t"))
+    agent.id = 0
+    sent: list[bytes] = []
+    agent.tel_pub = SimpleNamespace(put=sent.append)
+    many = {j: 10.0 + j / 7 for j in range(1, 5001)}
+    agent.law = SimpleNamespace(d=many, dhat=many, w={j: 0.5 for j in many}, params=AgentParams())
+    for k in range(120):
+        agent.buffer_telemetry(k + 1, 0.0)  # no time passes: only the size flushes
+        agent.steps_done += 1
+    agent.flush_telemetry()
+    steps = []
+    for payload in sent:
+        assert len(payload) <= msg.MAX_BYTES
+        steps += [e["step"] for e in msg.decode_telemetry_any(payload, 0)]
+    assert steps == list(range(1, 121))  # every step, once, in order
+    assert len(sent) >= 10

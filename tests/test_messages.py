@@ -66,6 +66,8 @@ CASES = {
     "nan in a beta-agent": {**BASE, "bx": [[math.nan, 1.5]], "bv": [[0.0, 0.5]]},
     "xr without vr": {**BASE, "xr": [3.0, 4.0]},
     "short xr": {**BASE, "xr": [3.0], "vr": [0.5, 0.0]},
+    "float version": {**BASE, "v": float(m.VERSION)},  # integers are msgpack integers
+    "other version": {**BASE, "v": m.VERSION - 1},
 }
 
 
@@ -242,3 +244,12 @@ def test_a_state_batch_is_its_states_in_order_checked_as_one() -> None:
     over = msgpack.packb({"v": m.VERSION, "type": "state_batch", "entries": [{}] * 1001})
     with pytest.raises(m.ProtocolError, match="entries must be a list of 1 to 1000 states"):
         m.decode_state_any(over, DIM)
+
+
+def test_a_run_id_is_its_characters_and_nothing_after_them() -> None:
+    from protocol.keys import check_run_id
+
+    assert check_run_id("run-1.a_b") == "run-1.a_b"
+    for bad in ("a/b", "abc\n", "", "x" * 65, "a*", "a b"):  # "abc\n" passed "^...$"
+        with pytest.raises(ValueError, match="invalid run id"):
+            check_run_id(bad)

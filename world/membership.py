@@ -60,11 +60,11 @@ class Membership:
             return JoinAnswer(False, want, "the run is over")
         if want is not None and want in self.claimed and self.claimed[want] != nonce:
             return JoinAnswer(False, want, f"id {want} is already taken by a live agent")
-        if want is not None and want in self.dropped:
-            return JoinAnswer(False, want, f"id {want} was dropped from this run")
         i = want
-        if i is None:
+        if i is None:  # an auto join's retry gets its id again, unless that was dropped
             i = next((c for c, n in self.claimed.items() if n == nonce), None)
+        if i is not None and i in self.dropped:
+            return JoinAnswer(False, i, f"id {i} was dropped from this run")
         if i is None:
             i = 0
             while i in self.claimed or i in self.dropped:

@@ -96,8 +96,8 @@ def step_metrics(
     ``dhat[i, j]`` its dhat_ji (NaN where never seen); ``d_min``, ``d_max`` per agent.
 
     - violations: ordered pairs (i, j) with j in N_i and d_ji outside [d_min_i, d_max_i]
-      (paper Fig. 5, dashed); pairs where j has no d_ji yet are not counted.
-    - sep_error: mean over j in N_i of |e_ij|, e_ij = dhat_ji - d_ij (paper Fig. 6).
+      (paper Fig. 7, dashed); pairs where j has no d_ji yet are not counted.
+    - sep_error: mean over j in N_i of |e_ij|, e_ij = dhat_ji - d_ij (paper Fig. 8).
     """
     n = x.shape[0]
     adj = graph(s)

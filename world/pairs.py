@@ -61,7 +61,7 @@ class SensedPairs:
         return self.i[e], self.j[e]
 
     def error(self) -> np.ndarray:
-        """|e_ij| = |dhat_ji - d_ij| of the pairs i remembers (paper Fig. 6)."""
+        """|e_ij| = |dhat_ji - d_ij| of the pairs i remembers (paper Fig. 8)."""
         e = np.abs(self.dhat - self.d)
         return e[~np.isnan(e)]
 

@@ -261,7 +261,7 @@ class WorldProcess:
 
     def on_presence(self, sample: zenoh.Sample) -> None:
         i = Keys.last_id(sample.key_expr)
-        if i is None:
+        if i is None or i >= m.MAX_AGENTS:  # no agent can have it: not kept (a token flood)
             return
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -302,7 +302,7 @@ class WorldProcess:
             self.gone.set()
         if i in self.expect:
             self.expect.discard(i)
-            if len(self.cmds.keys() & self.expect) >= len(self.expect):
+            if self.expect <= self.cmds.keys():
                 self.all_in.set()
 
     def connected(self) -> bool:
@@ -362,7 +362,9 @@ class WorldProcess:
             if k != self.k or i not in self.expect or i in self.cmds:
                 return  # late, unknown or duplicate
             self.cmds[i] = msg["u"]
-            if len(self.cmds) >= len(self.expect):
+            # an agent that answered and then vanished left expect but not cmds: compare the
+            # sets once the counts say they may be equal (once a step, not once a command)
+            if len(self.cmds) >= len(self.expect) and self.expect <= self.cmds.keys():
                 self.all_in.set()
 
     # -- the run --------------------------------------------------------------------------
@@ -635,7 +637,7 @@ class WorldProcess:
         ages = np.repeat(
             np.array(list(self.ages), dtype=float), np.array(list(self.ages.values()), dtype=int)
         )
-        k_last = self.motion.steps - 1
+        k_last = max(self.motion.steps - 1, 0)  # 0 for a run stopped before its first step
         summary = {
             "steps": k_last,
             "settled": self.motion.settled,
@@ -655,7 +657,7 @@ class WorldProcess:
             summary["age_p99_steps"] = float(np.percentile(ages, 99))
         with self.lock:
             self.ended = self.members.ended = True
-        self.end_pub.put(m.lifecycle("end", step=max(k_last, 0), reason=reason, stats=summary))
+        self.end_pub.put(m.lifecycle("end", step=k_last, reason=reason, stats=summary))
         self.say_goodbye(k_last, reason)
         traced = self.write_trace() if self.trace is not None else True
         self.log.info(
