@@ -7,7 +7,7 @@ moves under the same physics.  The one difference is its desired separation: ins
 negotiating d_ij (eq:d_c, eq:dij_feedback) it sets d_ij := s(t) for every neighbour j, where
 s(t) is its kind's separation schedule (``runconfig/kinds/``: one file per kind, each chosen
 out of the honest agents' bounds [d_i,min, d_i,max]).  It still runs the observation filter
-(eq:filter), so its dhat_ji are those of a real observer; it never moves d_ij towards them.
+(eq. filter), so its dhat_ji are those of a real observer; it never moves d_ij towards them.
 
 Which agents are adversaries is part of the run's configuration (``runconfig.roles``), never
 something an agent says about itself.
@@ -58,7 +58,7 @@ class Adversary(Agent):
         return super().step(obs)
 
     def update_memory(self, ids: list[int], dists: list[float]) -> None:
-        """The observation filter eq:filter only: dhat_ji += (ts / tau)(D - dhat_ji)."""
+        """The observation filter eq. filter only: dhat_ji += (ts / tau)(D - dhat_ji)."""
         a = self.ts / self.params.tau
         for j, dj in zip(ids, dists, strict=True):
             if dj != 0.0:  # a neighbour at D = 0 is skipped (docs/model.md)

@@ -4,19 +4,21 @@ trust w_ij in [0, 1], driven only by i's own observation, memory and parameters.
 ``docs/model.md``, section "Trust (beyond the paper)", states the model; in short, at step k,
 before the command (model step 6) and with the observation of steps k - 1 and k:
 
-- **evidence** e_ij in [0, 1]. With ``trust_residual`` on (the default), from the *motion
-  residual*: j's observed acceleration a_j = (v_j(k) - v_j(k-1)) / ts is compared with every
-  acceleration an honest neighbour following i's own law could have had at step k - 1, seen
-  from i: the sum over the agents l that i saw at k - 1 (and i itself) within r_i of j of
-  c_l (x_j - x_l) + k_a rho_h(sigma(D_jl) / sigma(r_i)) (v_l - v_j), where c_l ranges over
-  [cohesion1(d_lo, D_jl), cohesion1(d_hi, D_jl)] (i's bounds widened by delta stand in for
-  j's unknown d_jl: cohesion1 increases with d), with or without j's pinned navigation. The
-  residual res_ij is the distance from a_j to that set (:func:`residual1`, a box-constrained
-  least squares solved by a fixed number of coordinate-descent sweeps); e = clip(res / a_0 - 1,
-  0, 1).  A neighbour at the speed limit v_w (the world's v_max) had its velocity clipped:
-  then v_j(k-1) + ts u_j = lam v_j(k) with lam >= 1, and the set gains that ray.
-  With ``trust_residual`` off, from the *distance*: e = 1 while dhat_ji is outside
-  [d_lo, d_hi], else 0.
+- **evidence** e_ij in [0, 1], the larger of two, each with its own switch. With
+  ``trust_residual`` on (the default), from the *motion residual*: j's observed acceleration a_j
+  = (v_j(k) - v_j(k-1)) / ts is compared with every acceleration an honest neighbour following
+  i's own law could have had at step k - 1, seen from i: the sum over the agents l that i saw at
+  k - 1 (and i itself) within r_i of j of c_l (x_j - x_l) + k_a rho_h(sigma(D_jl) / sigma(r_i))
+  (v_l - v_j), where c_l ranges over [cohesion1(d_lo, D_jl), cohesion1(d_hi, D_jl)] (i's own
+  bounds, :func:`bounds_of`, stand in for j's unknown d_jl: cohesion1 increases with d), with or
+  without j's pinned navigation. The residual res_ij is the distance from a_j to that set
+  (:func:`residual1`, a box-constrained least squares solved by a fixed number of
+  coordinate-descent sweeps); e = clip(res / a_0 - 1, 0, 1). A neighbour at the speed limit v_w
+  (the world's v_max) had its velocity clipped: then v_j(k-1) + ts u_j = lam v_j(k) with lam >=
+  1, and the set gains that ray. With ``trust_distance`` on (the default), from the *distance*:
+  e = clip((d_min_i - delta - dhat_ji) / delta, 0, 1), none while j keeps at least d_min_i -
+  delta (:func:`distance_evidence1`, docs/model.md T0b). Where j was not seen at k - 1 (or may
+  have felt an obstacle, T4) the residual is not computed and only the distance counts.
 - **trust** (eq. T1 of docs/model.md): w <- clip(w + ts ((1 - e)(1 - w) / T_r - e w / T_d), 0, 1);
   w = 1 on first sight; unchanged while there is no evidence to compute (j unseen at k - 1).
 - **command** (eq. T2): each neighbour's cohesion and alignment are scaled by w_ij, and

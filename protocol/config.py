@@ -49,14 +49,14 @@ class AgentParams:
     x_r: tuple[float, ...] = param((0.0, 0.0), "x_r", "m", "navigation target position")
     v_r: tuple[float, ...] = param((0.0, 0.0), "v_r", "m/s", "navigation target velocity")
     tau: float = param(
-        0.5, "tau", "s", "time constant of the neighbour-separation filter (eq:filter)"
+        0.5, "tau", "s", "time constant of the neighbour-separation filter (eq. filter)"
     )
     p: float = param(4.0, "p", "-", "flatness of the bump function (eq:bump), p > 1")
     k_d: float = param(
         10.0, "k_d", "1/s", "negotiation gain (eq:Vd_PF, eq:dij_feedback); 0.2 per 0.02 s step"
     )
     negotiate: bool = param(
-        True, "-", "-", "run the negotiation (eq:filter, eq:d_c); off: d_ij fixed"
+        True, "-", "-", "run the negotiation (eq. filter, eq:d_c); off: d_ij fixed"
     )
     bump: bool = param(True, "V_i^b", "-", "weight the negotiation by the bump; off: V_b = 1")
     # obstacles (Olfati-Saber 2006, Algorithm 3; agent/obstacles.py): zero without obstacles

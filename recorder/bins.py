@@ -1,4 +1,4 @@
-"""Per-pair heatmaps accumulated in time bins (paper Fig. 6's layout), shared by the recorder's
+"""Per-pair heatmaps accumulated in time bins (paper Fig. 8's layout), shared by the recorder's
 separation-error heatmap (``recorder/rrd.py``) and the trust heatmap (``recorder/trust_rrd.py``).
 """
 

@@ -577,7 +577,7 @@ class RunRecorder:
     def heatmap(self) -> tuple[np.ndarray, list[tuple[int, int]]]:
         """(rows x time bins) mean |e_ij| per bin, NaN where j not in N_i; and the pairs.
 
-        e_ij = dhat_ji - d_ij (paper Fig. 6).  Rows are the ordered pairs (i, j) that were ever
+        e_ij = dhat_ji - d_ij (paper Fig. 8).  Rows are the ordered pairs (i, j) that were ever
         in N_i, ordered by the time bin they were first seen in, then by (i, j).  Flushes the
         buffered steps first.
         """

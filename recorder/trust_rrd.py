@@ -1,5 +1,5 @@
 """The trust extension in a recording (``agent/trust.py``): every pair's w_ij as a series and
-as a heatmap of pairs x time (the idea of paper Fig. 6, for trust), written by
+as a heatmap of pairs x time (the idea of paper Fig. 8, for trust), written by
 :class:`recorder.rrd.RunRecorder` when the run has trust on.
 
 ==========================  ========================================================

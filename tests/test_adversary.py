@@ -133,7 +133,7 @@ def test_adversary_runs_the_honest_law_with_its_own_separation(kind: str) -> Non
         assert np.allclose(u, ref.step(obs(step)))
         d, dhat = adv.memory_rows(3)
         assert d[1] == d[2] == s and np.isnan(d[0])
-        assert np.all(np.isfinite(dhat[1:]))  # it observes (eq:filter) ...
+        assert np.all(np.isfinite(dhat[1:]))  # it observes (eq. filter) ...
     assert adv.kind == kind  # ... but never negotiates: d_ij is always its own s(t)
 
 

@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs=2,
         type=float,
         metavar=("D_MIN", "D_MAX"),
-        help="d_i,min and d_i,max of the bump figure (default: 5 15, the paper's Fig. 3)",
+        help="d_i,min and d_i,max of the bump figure (default: 5 15, the paper's Fig. 2)",
     )
     parser.add_argument("--p", type=float, help="p of the bump figure (default 4)")
     args = parser.parse_args(argv)
@@ -183,7 +183,7 @@ def separation_error(rec: Recording) -> tuple[np.ndarray, list[tuple[int, int]]]
     """(pairs x steps) e_ij = dhat_ji - d_ij for j in N_i (NaN otherwise), and the pairs.
 
     Rows are the ordered pairs ever in N_i, ordered by the step they were first seen in
-    (the paper's Fig. 6 orders its connections the same way, without naming i and j).
+    (the paper's Fig. 8 orders its connections the same way, without naming i and j).
     """
     r = np.array([rec.config.agents[i].r if i < rec.config.n else np.nan for i in range(rec.n)])
     K, n = rec.steps, rec.n
@@ -238,7 +238,7 @@ def write_figures(
 
 
 def _fig_flock(plt: Any, rec: Recording, path: Path) -> Path:
-    """Initial and final flock (paper Figs. 1, 4)."""
+    """Initial and final flock (paper Figs. 1, 4, 6)."""
     fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4), layout="constrained")  # no overlap
     for ax, a, title in ((axes[0], 0, "initial state"), (axes[1], rec.steps - 1, "final state")):
         _draw_flock(ax, rec, a, role_color)
@@ -247,7 +247,7 @@ def _fig_flock(plt: Any, rec: Recording, path: Path) -> Path:
 
 
 def _fig_connectivity(plt: Any, rec: Recording, path: Path) -> Path:
-    """Connectivity and edge length (paper Figs. 2, 5)."""
+    """Connectivity and edge length (paper Figs. 5, 7)."""
     t = rec.t
     fig, ax = plt.subplots(figsize=(5.0, 3.0))
     ax.plot(t, rec.metric("edges"), color="tab:blue", label="edges")
@@ -282,7 +282,7 @@ def _fig_connectivity(plt: Any, rec: Recording, path: Path) -> Path:
 
 
 def _fig_violations(plt: Any, rec: Recording, path: Path) -> Path:
-    """Connections with a potential violation (paper Fig. 5, dashed)."""
+    """Connections with a potential violation (paper Fig. 7, dashed)."""
     fig, ax = plt.subplots(figsize=(5.0, 2.4))
     ax.plot(rec.t, rec.metric("edges"), color="tab:blue", label="edges")
     ax.plot(rec.t, rec.metric("violations"), "--", color="tab:blue", label="potential violations")
@@ -294,7 +294,7 @@ def _fig_violations(plt: Any, rec: Recording, path: Path) -> Path:
 
 
 def _fig_heatmap(plt: Any, rec: Recording, path: Path) -> Path:
-    """Separation-error heatmap (paper Fig. 6); a large flock recorded sparse: the number of
+    """Separation-error heatmap (paper Fig. 8); a large flock recorded sparse: the number of
     sensed pairs per bin of |e_ij| over time (``world.pairs.error_histogram``)."""
     t = rec.t
     fig, ax = plt.subplots(figsize=(5.0, 3.0))
@@ -337,7 +337,7 @@ def _fig_heatmap(plt: Any, rec: Recording, path: Path) -> Path:
 
 
 def _fig_bump(plt: Any, bounds: tuple[float, float], p: float, path: Path) -> Path:
-    """The bump function and its gradient (paper Figs. 3, 3b)."""
+    """The bump function and its gradient (paper Figs. 2, 3)."""
     d_min, d_max = bounds
     span = d_max - d_min
     s = np.linspace(d_min - 0.1 * span, d_max + 0.1 * span, 1001)
