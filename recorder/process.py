@@ -282,6 +282,8 @@ class RecorderProcess:
         keeps the last time it was: no step is judged overdue on a partly read inbox."""
         while not self.drain(DRAIN_MAX):
             self.write_ready()
+            if self.stop.is_set():  # a signal, or a run not ours: not after a backlog that
+                return  # may never end while the world runs
         self.clock = time.monotonic()  # the inbox was empty: all that came is read
         self.write_ready()
 
@@ -354,6 +356,8 @@ class RecorderProcess:
         return self.clock if self.clock is not None else time.monotonic()
 
     def write_ready(self, final: bool = False) -> None:
+        if self.mismatch:  # another run's configuration: nothing of it is written
+            return
         while True:
             k = self.next_k
             if self.ready(k, final):

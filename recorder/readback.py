@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 import tempfile
 import warnings
@@ -85,8 +86,9 @@ class Recording:
 
     @property
     def roles(self) -> list[str]:
-        """Per agent slot: ``honest``, an adversary kind, or ``unknown`` beyond the config."""
-        return [self.config.role(i) if i < self.config.n else "unknown" for i in range(self.n)]
+        """Per agent slot: ``honest`` or an adversary kind; honest beyond the configuration's
+        n, as the world makes an agent that joins with such an id (docs/model.md)."""
+        return [self.config.role(i) if i < self.config.n else "honest" for i in range(self.n)]
 
     def metric(self, name: str) -> np.ndarray:
         return self.metrics[:, METRIC_NAMES.index(name)]
@@ -246,6 +248,23 @@ def _run_properties(
     return scalar, config
 
 
+def _check_room(path: Path, steps: int, slots: int, arrays: int) -> None:
+    """Refuse, in one line, (steps, slots, slots) memory arrays that cannot fit: an agent
+    that joined with id 1,500 makes 1,501 slots, and numpy's fill would meet the kernel's
+    out-of-memory killer rather than raise."""
+    need = 8.0 * steps * slots * slots * arrays
+    try:
+        avail = float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError):
+        return
+    if need > 0.8 * avail:
+        raise RecordingError(
+            f"{path}: its d_ij and dhat_ji as (steps, ids, ids) arrays would take "
+            f"{need / 2**30:.1f} GiB ({steps} steps, ids up to {slots - 1}), and "
+            f"{avail / 2**30:.1f} GiB are free: review it on a larger machine"
+        )
+
+
 def _state(
     path: Path, config: RunConfig, batches: list[Any]
 ) -> tuple[list[int], list[np.ndarray], dict[str, np.ndarray]]:
@@ -281,6 +300,7 @@ def _state(
             pairs.append(SensedPairs.of(pi, pj, pd, ph, pw))
         arrays = {"x": x, "v": v, "pins": pins, "d": None, "dhat": None, "pairs": pairs}
         return ks, ids, {**arrays, "trust": None}  # a large flock's trust is in its pairs (w)
+    _check_room(path, K, nmax, 3 if state.get("trust") else 2)
     d = np.full((K, nmax, nmax), math.nan)
     dhat = np.full((K, nmax, nmax), math.nan)
     trust = np.full((K, nmax, nmax), math.nan) if state.get("trust") else None

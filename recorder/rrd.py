@@ -293,6 +293,7 @@ class RunRecorder:
         self._hist = np.full((nbins, ERROR_BINS), 0, dtype=np.int64) if self.large else None
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
+        self._last_sent_k = -1  # the step of the last row sent to the file
         self.trust = (  # w_ij of the trust extension (recorder/trust_rrd.py), when on
             trust_rrd.TrustTrack(self.slots, config.steps, HEATMAP_COLUMNS)
             if trust_rrd.has_trust(config) and not self.large  # (n, n): dense flocks only
@@ -326,8 +327,9 @@ class RunRecorder:
     # -- per-agent parameters ------------------------------------------------------------
 
     def role(self, agent_id: int) -> str:
-        """Role of ``agent_id`` from the run's configuration (never from the agent)."""
-        return self.config.role(agent_id) if 0 <= agent_id < self.config.n else "unknown"
+        """Role of ``agent_id`` from the run's configuration (never from the agent): honest
+        beyond its n, as the world makes an agent that joins with such an id."""
+        return self.config.role(agent_id) if 0 <= agent_id < self.config.n else "honest"
 
     # -- header --------------------------------------------------------------------------
 
@@ -615,7 +617,7 @@ class RunRecorder:
             if self.trust is not None:
                 self.trust.accumulate(self._buf)
             self._heatmap_dirty = True
-            last = self._buf[-1].k
+            last = self._last_sent_k = self._buf[-1].k
             self._buf = []
             self._buf_cells = 0
             if self._heatmap_dirty and last - self._last_heatmap_k >= self.heatmap_steps:
@@ -835,8 +837,8 @@ class RunRecorder:
         ``closed`` property last (the file is complete), then Rerun's footer if any."""
         if self._closed:
             return
-        last = self._buf[-1].k if self._buf else self._last_heatmap_k
         self.flush()
+        last = self._last_sent_k  # the last step in the file: its heatmap is the final one
         if self._heatmap_dirty and last >= 0:
             self._log_heatmap(last)
         self._flush_sinks()

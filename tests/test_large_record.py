@@ -151,6 +151,9 @@ def test_dense_record_every_matches_the_reference(tmp_path: Path) -> None:
     assert rec.k.tolist() == ks
     np.testing.assert_allclose(rec.x, full.x[ks], atol=1e-9)
     np.testing.assert_allclose(rec.d, full.d[ks], atol=1e-9)
+    # review counts steps as spawn does (20), not the states recorded (it said 7)
+    (line,) = [ln for ln in review.summary_table(rec).splitlines() if ln.startswith("steps ")]
+    assert line.split(None, 1)[1] == "20 (8 states, k = 0..20)"
 
 
 def test_default_record_every() -> None:

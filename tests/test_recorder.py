@@ -390,3 +390,37 @@ def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:
     )
     with pytest.raises(ConfigError, match="--serve-host must be an IP address"):
         RecorderProcess(args, logging.getLogger("h"))
+
+
+def test_the_final_heatmap_is_in_the_file_when_the_last_flush_came_before_close(
+    tmp_path: Path,
+) -> None:
+    """close() logged the final heatmap only if rows were still buffered, or if one had been
+    logged before: a short run whose last step happened to be flushed on its own (every
+    flush here) had none in the file."""
+    from rerun.chunk import RrdReader
+
+    cfg = config(steps=100)
+    path = tmp_path / "h.rrd"
+    recorder = RunRecorder(cfg, path, run_id="h", flush_seconds=0.0)
+    run(cfg, on_step=recorder.on_step)
+    recorder.close()
+    entities = {ch.entity_path for ch in RrdReader(path).stream()}
+    assert "/separation/error" in entities
+
+
+def test_a_recording_too_large_to_review_here_is_one_line_and_joiners_are_honest(
+    tmp_path: Path,
+) -> None:
+    """A joiner with id 9,999 makes 10,000 slots: (steps, 10^4, 10^4) arrays of d and dhat
+    that numpy would fill until the kernel killed review. It is refused, saying why; and an
+    agent beyond the configuration's n is honest (as the world makes it), not "unknown"."""
+    from recorder import readback
+
+    with pytest.raises(RecordingError, match=r"GiB \(300 steps, ids up to 9999\)"):
+        readback._check_room(tmp_path / "big.rrd", 300, 10_000, 2)
+    readback._check_room(tmp_path / "small.rrd", 300, 30, 2)  # fits: nothing said
+    cfg = config(steps=5)
+    rec = load(record_run(cfg, tmp_path / "r.rrd", "r")[1])
+    joined = dataclasses.replace(rec, x=np.full((rec.steps, cfg.n + 3, 2), np.nan))
+    assert joined.roles == [*rec.roles, "honest", "honest", "honest"]

@@ -137,8 +137,13 @@ def summary_table(rec: Recording) -> str:
         ("scenario", f"{s['scenario']} (seed {s['seed']})"),
         ("agents (n)", str(s["n"]) + "".join(f", {c} {r}" for r, c in adv.items())),
         (
-            "steps",  # as spawn counts them: the states recorded are one more (k = 0..K)
-            (f"{s['steps'] - 1} (states of k = {rec.k[0]}..{rec.k[-1]})" if s["steps"] else "0")
+            "steps",  # as spawn counts them, k = 0..K is K steps: the span of the states
+            # recorded, which are fewer with --record-every or a late recorder
+            (
+                f"{rec.k[-1] - rec.k[0]} ({s['steps']} states, k = {rec.k[0]}..{rec.k[-1]})"
+                if s["steps"]
+                else "0"
+            )
             + ("  (truncated file: read up to its last flush)" if s["truncated"] else ""),
         ),
         ("duration", f"{s['duration']:.2f} s"),
@@ -424,8 +429,11 @@ def _fig_paths(plt: Any, rec: Recording, path: Path) -> Path:
     x = rec.x
     for i in range(x.shape[1]):
         ax.plot(x[:, i, 0], x[:, i, 1], linewidth=0.7, color="tab:blue", alpha=0.6, zorder=2)
-    every = max(1, int(round(4.0 / cfg.world.ts)))  # the flock every 4 s for 16 s, and at the end
-    snaps = sorted({*range(0, min(rec.steps, 4 * every + 1), every), rec.steps - 1})
+    # the flock every 4 s for 16 s, and at the end: the first state at or after each time (by
+    # time, not by row: --record-every keeps every K-th step, a late recorder starts later)
+    at_t = [4.0 * j for j in range(5) if rec.t[0] + 4.0 * j <= rec.t[-1]]
+    first = np.searchsorted(rec.t, [rec.t[0] + t - 1e-9 for t in at_t])
+    snaps = sorted({*(int(a) for a in first), rec.steps - 1})
     for a in snaps:
         ax.scatter(x[a, :, 0], x[a, :, 1], s=12, color="tab:blue", zorder=3)
         at = (np.nanmean(x[a, :, 0]), np.nanmin(x[a, :, 1]))
