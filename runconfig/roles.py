@@ -31,17 +31,17 @@ def assign(
     """Make the last ``count`` ids (n - count .. n - 1) adversaries of ``kind``; rest honest.
 
     ``params`` are the kind's parameters (defaults for any missing).  ``count = 0`` gives an
-    all-honest run.
+    all-honest run, whatever the configuration's roles were (a scenario's ``[adversaries]``).
     """
     if isinstance(count, bool) or int(count) != count:
         raise ConfigError(f"adversaries must be an integer, got {count!r}")
     count = int(count)
     if not 0 <= count <= config.n:
         raise ConfigError(f"adversaries must be in [0, n = {config.n}], got {count}")
-    behaviour = kind_params(kind, params)
     first = config.n - count
+    behaviour = kind_params(kind, params).to_dict() if count else {}  # 0: any kind, none used
     roles = tuple(HONEST if i < first else kind for i in range(config.n))
-    adv = tuple({} if i < first else behaviour.to_dict() for i in range(config.n))
+    adv = tuple({} if i < first else behaviour for i in range(config.n))
     return replace(config, roles=roles, adversary=adv)
 
 

@@ -135,14 +135,16 @@ def build_tasks(
     """Resolve every (cell, seed) into a run (validated; adversaries by runconfig.roles.assign)."""
     tasks = []
     for cell in cells:
-        sw = {"negotiate": cell.negotiate, "bump": cell.bump}
-        if cell.trust:
-            sw["trust"] = True
+        # every switch as the cell says, whatever the scenario file had (its trust = true or
+        # its [adversaries] table would have run in the cells labelled off and 0)
+        sw = {"negotiate": cell.negotiate, "bump": cell.bump, "trust": cell.trust}
         sc = scenario.override(base, sw)
         for seed in seeds:
             config = scenario.resolve(replace(sc, seed=seed))
-            if cell.adversaries:
-                config = assign(config, cell.adversaries, cell.kind, kind_params.get(cell.kind))
-            rec = str(record_dir / f"{cell.slug}-s{seed}") if record_dir else None
-            tasks.append(Task(cell, seed, config, config_key(config), rec))
+            config = assign(config, cell.adversaries, cell.kind, kind_params.get(cell.kind))
+            key = config_key(config)
+            # the key's start names the configuration too: a grid of other --steps (or any
+            # other flag) in the same --out records beside this one, not over it
+            rec = str(record_dir / f"{cell.slug}-s{seed}-{key[:8]}") if record_dir else None
+            tasks.append(Task(cell, seed, config, key, rec))
     return tasks

@@ -42,6 +42,15 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _header(path: Path) -> tuple[str, ...] | None:
+    """The column names of a results CSV; None if it does not exist or is empty."""
+    if not path.is_file():
+        return None
+    with path.open(newline="") as f:
+        first = next(csv.reader(f), None)
+    return None if first is None else tuple(first)
+
+
 def _drop_partial_row(path: Path) -> bool:
     """A study cut while it wrote a row (a crash, a full disk) leaves a last line without its
     newline: the next row would be glued to it, and its run's key counted done.  Cut it off
@@ -69,9 +78,10 @@ class ResultsFile:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = _drop_partial_row(path)
-        rows = read_rows(path)
-        if rows and tuple(rows[0].keys()) != COLUMNS:
+        header = _header(path)  # the header, even of a file that holds no row yet
+        if header is not None and header != COLUMNS:
             raise ConfigError(f"{path}: written by another version of trials.py (columns differ)")
+        rows = read_rows(path)
         self.done = {r["key"] for r in rows}
         new = not path.is_file() or path.stat().st_size == 0
         self._f = path.open("a", newline="")

@@ -113,7 +113,8 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
     if record is not None:
         extra = {"role": role_array(config)}
         write_npz(record + ".npz", export_arrays(config, rec.t, x, v, pins, d, dhat, extra))
-    return metrics_from_arrays(config, rec.t, x, v, pins, d, dhat)
+    trust = None if rec.trust is None else rec.trust[:, :n, :n]  # the trust extension's w_ij
+    return metrics_from_arrays(config, rec.t, x, v, pins, d, dhat, trust)
 
 
 def run_batch_single(config: RunConfig, record: str | None = None) -> dict[str, Any]:

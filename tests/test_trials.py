@@ -205,6 +205,36 @@ def test_bad_flags_are_refused(capsys: pytest.CaptureFixture, tmp_path: Path) ->
     assert trials.main(["--seeds", "0", "--steps", "5", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "written by another version of trials.py" in err and "Traceback" not in err
+    # its header alone (a study stopped before its first row): rows went in under it
+    (out / "results.csv").write_text("key,seed\n")
+    assert trials.main(["--seeds", "0", "--steps", "5", "--out", str(out)]) == 2
+    assert "written by another version of trials.py" in capsys.readouterr().err
+    assert (out / "results.csv").read_text() == "key,seed\n"
+    # an adversary kind's parameter, and no adversary in any cell: it was ignored
+    flags = ["--adversaries", "0", "--kinds", "far", "--adv-separation", "2"]
+    assert trials.main([*flags, "--out", str(tmp_path / "a")]) == 2
+    assert "--adv-separation: an adversary kind's" in capsys.readouterr().err
+    # above 256 agents the batch engine keeps no (n, n) arrays: an AttributeError traceback
+    big = ["--scenario", "large", "--n", "300", "--steps", "2", "--seeds", "0"]
+    assert trials.main([*big, "--out", str(tmp_path / "big")]) == 2
+    assert "give --engine reference without --record" in capsys.readouterr().err
+    assert not (tmp_path / "big").exists()
+
+
+def test_each_cell_runs_as_labelled_whatever_the_scenario_file_says() -> None:
+    """A scenario with trust on and an [adversaries] table ran them in the cells labelled
+    trust off and 0 adversaries (and made the two trust cells one, by their equal keys)."""
+    from runconfig import scenario
+    from study.grid import build_tasks, grid
+
+    base = scenario.override(scenario.load("heterogeneous"), {"trust": True, "steps": 5})
+    base.adversaries = {"count": 2, "kind": "close"}
+    cells = grid(["close"], [0, 1], [True], [True], [False, True])
+    tasks = build_tasks(base, cells, [0], {})
+    assert len({t.key for t in tasks}) == len(tasks) == 4
+    for t in tasks:
+        assert t.config.roles.count("close") == t.cell.adversaries, t.cell
+        assert all(a.trust == t.cell.trust for a in t.config.agents), t.cell
 
 
 def test_a_row_cut_while_written_is_run_again_not_glued_to(

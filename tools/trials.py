@@ -48,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from protocol.config import ConfigError  # noqa: E402
 from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
+from recorder.inprocess import Interrupted  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
 from runconfig.outputs import OutputError, output_dir  # noqa: E402
@@ -58,6 +59,7 @@ from study.report import markdown, plot, write_summary_csv  # noqa: E402
 from study.results import read_rows  # noqa: E402
 from study.runs import run_grid  # noqa: E402
 from study.trust_report import plot_trust  # noqa: E402
+from world.pairs import DENSE_PAIRS_MAX_N, sparse  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--record",
         action="store_true",
-        help="keep each trial's recording (OUT/runs/*.rrd) and export (*.npz, with role)",
+        help="keep each trial's recording (OUT/runs/CELL-sSEED-KEY.rrd, KEY the start of its "
+        "results.csv key) and export (*.npz, with role)",
     )
     cli.add_adversary_args(p, selection=False)
     return p
@@ -153,6 +156,12 @@ def main(argv: list[str] | None = None) -> int:
         bad = cli.unused_kind_flags(kinds, args)
         if bad:
             raise ConfigError(f"{', '.join(bad)} apply to none of the kinds {', '.join(kinds)}")
+        given = cli.unused_kind_flags([], args)  # every kind flag given
+        if given and not any(counts):
+            raise ConfigError(
+                f"{', '.join(given)}: an adversary kind's, and --adversaries has no count above "
+                "0: give one (e.g. --adversaries 0,1), or leave them out"
+            )
         kparams = {k: cli.kind_args(k, args) for k in kinds}
         if args.jobs is None:
             args.jobs = 1 if args.processes else (os.cpu_count() or 1)
@@ -168,6 +177,15 @@ def main(argv: list[str] | None = None) -> int:
             kparams,
             out / "runs" if args.record else None,
         )
+        big = max((t.config.n for t in tasks), default=0)
+        dense_only = args.processes or args.record or (args.engine or "batch") == "batch"
+        if sparse(big) and dense_only:  # study.honest reads every step's (n, n) arrays
+            raise ConfigError(
+                f"n = {big}: the honest metrics need each step's (n, n) d_ij and sensing, "
+                f"which the batch engine, --processes and --record keep up to "
+                f"{DENSE_PAIRS_MAX_N} agents only: give --engine reference without --record "
+                f"(slower), or n <= {DENSE_PAIRS_MAX_N}"
+            )
         output_dir(out, "--out")  # last: no folder is made for a grid refused
     except (ConfigError, OutputError) as e:
         print(f"trials: {e}", file=sys.stderr)
@@ -204,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:  # a results.csv of another version
         print(f"trials: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Interrupted):  # Interrupted: a recorded run in this process
         keys = {t.key for t in tasks}
         done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
         print(
