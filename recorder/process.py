@@ -397,8 +397,11 @@ class RecorderProcess:
             self.memory[i] = (msg["nb"], msg["d"], msg["dhat"], msg.get("w"))
             self.trust_seen = self.trust_seen or "w" in msg
         if prev is not None:
-            missing = (set(ids) & set(prev["ids"])) - set(tel)
+            before, now = set(prev["ids"]), set(ids)
+            missing = (now & before) - set(tel)
             self.counts["telemetry_missing"] += len(missing)
+            for gone in before - now:  # left: an agent that takes its id later starts afresh
+                self.memory.pop(gone, None)
         ids_t = tuple(ids)
         first = self.pending[0] if self.pending else None
         if first is not None and (ids_t != first.ids or self.trust_seen != first.trust):

@@ -120,6 +120,35 @@ def test_the_recorder_keeps_no_telemetry_beyond_the_run_before_its_first_state(
     assert rec.rejects.count == 2 and sorted(rec.tel) == [1, 300]
 
 
+def test_the_recorder_forgets_an_agent_that_left(tmp_path: Path) -> None:
+    """An agent's remembered d_ij stayed after it left: another agent that took its id later
+    was recorded with the old one's memory until its own telemetry came."""
+    from protocol import messages as msg
+    from protocol.keys import Keys
+
+    args = recorder_args(["--run-id", "R", "--record-dir", str(tmp_path), "--n", "3",
+                          "--steps", "10"])  # fmt: skip
+    rec = RecorderProcess(args, logging.getLogger("t"))
+    keys = Keys("R")
+    pos = {0: [0.0, 0.0], 1: [8.0, 0.0], 2: [0.0, 8.0]}
+
+    def step(k: int, ids: list[int]) -> None:
+        for i in ids:
+            tel = msg.telemetry(k, i, [j for j in ids if j != i], [9.0] * (len(ids) - 1),
+                                [9.5] * (len(ids) - 1), None)  # fmt: skip
+            rec.receive("telemetry", (keys.telemetry(i), tel))
+        state = msg.state(k, k * TS, ids, [pos[i] for i in ids], [[0.0, 0.0]] * len(ids), [],
+                          {})  # fmt: skip
+        rec.receive("state", (keys.state, state))
+        rec.write_ready()
+
+    step(0, [0, 1, 2])
+    step(1, [0, 1, 2])
+    assert 2 in rec.memory
+    step(2, [0, 1])  # agent 2 left
+    assert 2 not in rec.memory and rec.next_k == 3
+
+
 def test_recording_path_never_clobbers(tmp_path: Path) -> None:
     log = logging.getLogger("t")
     rec = tmp_path / "runs"
