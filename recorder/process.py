@@ -52,6 +52,8 @@ COALESCE = 0.01  # s the main thread waits between two passes over the inbox
 # burst at n = 30, 49 arenas of 1 MiB where 30 held the same live bytes (2026-12-19).
 DRAIN_MAX = 256
 INBOX = 20_000  # messages queued for the main thread at most; beyond, the newest are dropped
+# ... and bytes: 20,000 telemetry batches of 100 agents would be 1.9 GB (95 KB each)
+INBOX_BYTES = 256 * 2**20
 FOOTERS = {"auto": None, "on": True, "off": False}  # --footer: RunRecorder's footer=
 # the steps written in one pass over the inbox are measured together: numpy's cost per call is
 # shared by the batch (at n = 7, 10 steps cost about 0.4 of 10 steps one at a time, 50 about
@@ -169,7 +171,8 @@ class RecorderProcess:
         # summary's `dropped`) rather than growing without limit; lost states are skipped
         self.inbox: queue.Queue[tuple[str, tuple[str, bytes]]] = queue.Queue(maxsize=args.inbox)
         self.dropped = 0
-        self._drop_lock = threading.Lock()
+        self._drop_lock = threading.Lock()  # for dropped and inbox_bytes
+        self.inbox_bytes = 0  # payload bytes in the inbox
         self.first_k: int | None = None  # the first step this recorder saw (it may join late)
         self.top: tuple[int, float] | None = None  # newest state step seen and when
         self.states: dict[int, dict[str, Any]] = {}
@@ -198,16 +201,28 @@ class RecorderProcess:
 
     # -- callbacks: queue the bytes; the main thread checks, decodes and does the work ----
     def _queue(self, kind: str, item: tuple[str, bytes]) -> None:
-        try:
-            self.inbox.put_nowait((kind, item))
-        except queue.Full:
-            with self._drop_lock:
-                self.dropped += 1
-                first = self.dropped == 1
-            if first:
-                self.log.warning(
-                    "inbox full (%d): dropping the newest messages", self.inbox.maxsize
-                )
+        size = len(item[1])
+        with self._drop_lock:
+            room = self.inbox_bytes + size <= INBOX_BYTES
+            if room:
+                self.inbox_bytes += size
+        if room:
+            try:
+                self.inbox.put_nowait((kind, item))
+                return
+            except queue.Full:
+                pass
+        with self._drop_lock:
+            if room:
+                self.inbox_bytes -= size
+            self.dropped += 1
+            first = self.dropped == 1
+        if first:
+            self.log.warning(
+                "inbox full (%d messages or %d MiB): dropping the newest messages",
+                self.inbox.maxsize,
+                INBOX_BYTES >> 20,
+            )
 
     def _check_step(self, k: int) -> None:
         """Refuse a step further ahead of the newest state than any world can run."""
@@ -270,6 +285,8 @@ class RecorderProcess:
                 kind, item = self.inbox.get_nowait()
             except queue.Empty:
                 return True
+            with self._drop_lock:
+                self.inbox_bytes -= len(item[1])
             self.receive(kind, item)
             got += 1
         return False

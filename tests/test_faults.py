@@ -463,14 +463,27 @@ def state(k: int, ids: list[int]) -> dict:
     return {"step": k, "t": k * TS, "ids": ids, "x": xs, "vel": xs, "pins": [], "stats": {}}
 
 
-def test_the_recorder_inbox_is_bounded_and_drops_the_newest(tmp_path: Path) -> None:
+def test_the_recorder_inbox_is_bounded_and_drops_the_newest(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     proc = unit_recorder(tmp_path, "--inbox", "10")
     for k in range(100):
-        proc._queue("state", state(k, [0, 1]))
+        proc._queue("state", (proc.keys.state, b"%d" % k))
     assert proc.inbox.qsize() == 10 and proc.dropped == 90
-    kept = [proc.inbox.get_nowait()[1]["step"] for _ in range(10)]
+    kept = [int(proc.inbox.get_nowait()[1][1]) for _ in range(10)]
     assert kept == list(range(10))  # the oldest are kept: the newest were dropped
     assert proc.summary("done")["dropped"] == 90
+    # and by bytes: large messages fill it before its count does
+    import recorder.process as rp
+
+    monkeypatch.setattr(rp, "INBOX_BYTES", 3000)
+    proc = unit_recorder(tmp_path, "--inbox", "10")
+    for _ in range(5):
+        proc._queue("telemetry", (proc.keys.telemetry(0), b"x" * 1000))
+    assert proc.inbox.qsize() == 3 and proc.dropped == 2 and proc.inbox_bytes == 3000
+    assert proc.drain() and proc.inbox_bytes == 0  # read (and refused): the room is back
+    proc._queue("telemetry", (proc.keys.telemetry(0), b"x" * 1000))
+    assert proc.inbox.qsize() == 1 and proc.dropped == 2
 
 
 def test_the_recorder_skips_a_lost_state_instead_of_waiting_forever(tmp_path: Path) -> None:
