@@ -102,8 +102,11 @@ def load(path: str | Path) -> Recording:
     if not path.is_file():
         raise RecordingError(f"{path}: not a file")
     size = path.stat().st_size
-    with path.open("rb") as f:
-        head = f.read(4)
+    try:
+        with path.open("rb") as f:
+            head = f.read(4)
+    except OSError as e:  # unreadable (permissions)
+        raise RecordingError(f"{path}: cannot read it ({e.strerror})") from None
     if size == 0:
         raise RecordingError(f"{path}: empty file")
     if head != b"RRF2":
@@ -243,7 +246,7 @@ def _run_properties(
     scalar = {k: v[0] if isinstance(v, list) and len(v) == 1 else v for k, v in props.items()}
     try:
         config = RunConfig.from_dict(json.loads(scalar["config"]))
-    except (json.JSONDecodeError, ConfigError, TypeError) as e:
+    except (json.JSONDecodeError, ConfigError, TypeError, ValueError, AttributeError) as e:
         raise RecordingError(f"{path}: its run configuration does not parse: {e}") from None
     return scalar, config
 
