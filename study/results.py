@@ -36,19 +36,18 @@ COLUMNS = KEY_COLS + METRIC_COLS
 
 def read_rows(path: Path) -> list[dict[str, str]]:
     """Rows of a results CSV (empty if it does not exist)."""
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+    return _read(path)[1]
 
 
-def _header(path: Path) -> tuple[str, ...] | None:
-    """The column names of a results CSV; None if it does not exist or is empty."""
+def _read(path: Path) -> tuple[tuple[str, ...] | None, list[dict[str, str]]]:
+    """(column names, rows) of a results CSV: names None if it does not exist or is empty
+    (a file of a header alone has its names and no row)."""
     if not path.is_file():
-        return None
+        return None, []
     with path.open(newline="") as f:
-        first = next(csv.reader(f), None)
-    return None if first is None else tuple(first)
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    return (None if reader.fieldnames is None else tuple(reader.fieldnames)), rows
 
 
 def _drop_partial_row(path: Path) -> bool:
@@ -78,10 +77,9 @@ class ResultsFile:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = _drop_partial_row(path)
-        header = _header(path)  # the header, even of a file that holds no row yet
+        header, rows = _read(path)  # the header, even of a file that holds no row yet
         if header is not None and header != COLUMNS:
             raise ConfigError(f"{path}: written by another version of trials.py (columns differ)")
-        rows = read_rows(path)
         self.done = {r["key"] for r in rows}
         new = not path.is_file() or path.stat().st_size == 0
         self._f = path.open("a", newline="")
