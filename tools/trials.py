@@ -153,15 +153,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{', '.join(stray)}: the trust extension's, and --trust is off in every cell: "
                 "give --trust on (or on,off) too, or leave them out"
             )
-        bad = cli.unused_kind_flags(kinds, args)
-        if bad:
-            raise ConfigError(f"{', '.join(bad)} apply to none of the kinds {', '.join(kinds)}")
-        given = cli.unused_kind_flags([], args)  # every kind flag given
-        if given and not any(counts):
+        active = kinds if any(counts) else []  # as cli.overrides: no kind runs with count 0
+        bad = cli.unused_kind_flags(active, args)
+        if bad and not active:
             raise ConfigError(
-                f"{', '.join(given)}: an adversary kind's, and --adversaries has no count above "
+                f"{', '.join(bad)}: an adversary kind's, and --adversaries has no count above "
                 "0: give one (e.g. --adversaries 0,1), or leave them out"
             )
+        if bad:
+            raise ConfigError(f"{', '.join(bad)} apply to none of the kinds {', '.join(kinds)}")
         kparams = {k: cli.kind_args(k, args) for k in kinds}
         if args.jobs is None:
             args.jobs = 1 if args.processes else (os.cpu_count() or 1)
@@ -169,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
         if args.processes and args.engine is not None:
             raise ConfigError("--engine chooses the in-process engine: not with --processes")
+        runner = (
+            "processes"
+            if args.processes
+            else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
+        )
         out = Path(args.out)
         tasks = build_tasks(
             cli.scenario_from_args(args),
@@ -178,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
             out / "runs" if args.record else None,
         )
         big = max((t.config.n for t in tasks), default=0)
-        dense_only = args.processes or args.record or (args.engine or "batch") == "batch"
-        if sparse(big) and dense_only:  # study.honest reads every step's (n, n) arrays
+        # study.honest reads every step's (n, n) arrays: only the reference keeps them for more
+        if sparse(big) and (args.record or runner != "inprocess"):
             raise ConfigError(
                 f"n = {big}: the honest metrics need each step's (n, n) d_ij and sensing, "
                 f"which the batch engine, --processes and --record keep up to "
@@ -190,11 +195,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OutputError) as e:
         print(f"trials: {e}", file=sys.stderr)
         return 2
-    runner = (
-        "processes"
-        if args.processes
-        else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
-    )
     if args.record:  # a run already in results.csv is not run again, so not recorded either
         done = {r.get("key") for r in read_rows(out / "results.csv")}
         unrecorded = [
