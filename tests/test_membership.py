@@ -141,6 +141,32 @@ def test_the_world_waits_for_the_agents_still_expected_when_one_vanished_after_a
     assert world.expect == {1, 2} and sorted(world.cmds) == [0, 1, 2]
 
 
+def test_a_join_retried_with_another_range_is_told_the_range_it_is_sensed_with() -> None:
+    """A retry (same nonce) is the same answer again: the world keeps sensing with the first
+    join's r, so the reply gives that r, not the retry's."""
+    import logging
+    from types import SimpleNamespace
+
+    from protocol import messages as msg
+    from world.process import WorldProcess, parse_args
+
+    world = WorldProcess(parse_args(["--run-id", "t", "--n", "3"]), logging.getLogger("t"))
+    key = Keys("t").join(2)
+
+    def ask(r: float) -> dict:
+        replies: list[bytes] = []
+        payload = SimpleNamespace(to_bytes=lambda: msg.join(2, r, "same"))
+        query = SimpleNamespace(key_expr=key, payload=payload,
+                                reply=lambda _k, body, **_q: replies.append(body))  # fmt: skip
+        world.on_join(query)
+        return msg.decode_join_reply(replies[0])
+
+    first, again = ask(12.5), ask(30.0)
+    assert first["ok"] and again["ok"] and first["id"] == again["id"] == 2
+    assert first["params"]["r"] == again["params"]["r"] == 12.5
+    assert world.members.r_of == {2: 12.5}
+
+
 def test_an_agent_says_why_a_join_reply_for_its_nonce_is_unusable() -> None:
     """A refusal without a reason was a KeyError traceback; an admission with parameters the
     agent cannot run was rejected and asked for again until "no world answered" (the world

@@ -237,7 +237,8 @@ class WorldProcess:
             k = max(self.k, 0)
             if ans.new:
                 self.log.info("agent %d joined (step %d)", ans.id, k)
-        agent = self.agent_spec(ans.id, msg.get("r")) if ans.ok else None
+            r = self.members.r_of.get(ans.id)  # a retry gets the first join's r: sensed with it
+        agent = self.agent_spec(ans.id, r) if ans.ok else None
         reply = m.join_reply(ans.ok, ans.id, nonce, k, ans.reason, agent)
         query.reply(key, reply, **qos("join"))
         if not ans.ok:
