@@ -58,24 +58,31 @@ def onoff(b: bool) -> str:
     return "on" if b else "off"
 
 
+MAX_VALUES = 1_000_000  # values in one list: a grid of more would not finish
+
+
 def parse_ints(text: str, what: str) -> list[int]:
-    """``0-9``, ``0,2,5-7``: a sorted list of distinct non-negative integers."""
+    """``0-9``, ``0,2,5-7``: a sorted list of distinct non-negative integers (at most
+    ``MAX_VALUES``, refused before a range is built)."""
     out: set[int] = set()
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
         try:
-            if "-" in part[1:]:
-                lo, hi = part.split("-", 1)
-                a, b = int(lo), int(hi)
-                if a > b:
-                    raise ValueError
-                out.update(range(a, b + 1))
-            else:
-                out.add(int(part))
+            lo, hi = part.split("-", 1) if "-" in part[1:] else (part, part)
+            values = range(int(lo), int(hi) + 1)
         except ValueError:
-            raise ConfigError(f"--{what}: cannot read {part!r} (use e.g. 0-9 or 0,2,5)") from None
+            values = range(0)
+        if not values:
+            raise ConfigError(f"--{what}: cannot read {part!r} (use e.g. 0-9 or 0,2,5)")
+        if len(values) <= MAX_VALUES:  # a range's length is known before it is built
+            out.update(values)
+        if len(values) > MAX_VALUES or len(out) > MAX_VALUES:
+            raise ConfigError(
+                f"--{what}: {text!r} has more than {MAX_VALUES:,} values, which no grid of "
+                "runs would finish"
+            )
     if not out or min(out) < 0:
         raise ConfigError(f"--{what}: expected non-negative integers, got {text!r}")
     return sorted(out)

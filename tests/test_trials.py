@@ -37,6 +37,11 @@ def test_parsing_and_grid() -> None:
     assert gr.parse_switch("on,off", "bump") == [True, False]
     with pytest.raises(ConfigError, match="seeds"):
         gr.parse_ints("3-1", "seeds")
+    with pytest.raises(ConfigError, match="more than 1,000,000 values"):  # refused unbuilt
+        gr.parse_ints("0-1000000000000", "seeds")
+    with pytest.raises(ConfigError, match="more than 1,000,000 values"):
+        gr.parse_ints("0-499999,500000-1000000", "seeds")
+    assert len(gr.parse_ints("5,0-999999", "seeds")) == gr.MAX_VALUES
     with pytest.raises(ConfigError, match="bump"):
         gr.parse_switch("maybe", "bump")
     with pytest.raises(ConfigError, match="kinds"):
