@@ -30,7 +30,7 @@ from agent.trust import W0
 from agent.trust import gate as trust_gate
 from engine.environment import BatchEnvironment
 from engine.runner import RunResult, StepState
-from engine.trust_batch import BatchTrust, weighted_terms
+from engine.trust_batch import RESIDUAL_CELL_BYTES, RESIDUAL_CELLS, BatchTrust, weighted_terms
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
 from runconfig.kinds import HONEST, kind_params
@@ -537,17 +537,33 @@ def check_batch(configs: Sequence[RunConfig]) -> None:
 
 
 def needed_bytes(
-    flocks: int, n: int, dim: int, steps: int, record: bool, record_every: int = 1
+    flocks: int,
+    n: int,
+    dim: int,
+    steps: int,
+    record: bool,
+    record_every: int = 1,
+    trust: bool = False,
 ) -> int:
     """Estimated peak memory of :func:`run_batch`, bytes: the state, the candidate pairs and
     the memory (about 20 neighbours per agent at most), plus the recorded arrays (every
-    ``record_every``-th step; (n, n) d, dhat up to DENSE_PAIRS_MAX_N agents, else sparse)."""
+    ``record_every``-th step; (n, n) d, dhat up to DENSE_PAIRS_MAX_N agents, else sparse).
+    ``trust``: with the trust extension, whose w_ij is one more column of the memory and of
+    the recorded arrays, and which keeps the previous step's state and pairs (eq. T1)."""
     rows = flocks * n
     cand = flocks * n * (n - 1) if n <= physics.DENSE_MAX_N else rows * 40
     work = rows * dim * 8 * 8 + cand * (dim + 6) * 8 * 3
-    mem = flocks * n * n * 17 if flocks * n * n <= DENSE_MEMORY_MAX else rows * 40 * 24
+    cols = 3 if trust else 2  # d, dhat (and w): float64 each
+    dense_mem = flocks * n * n <= DENSE_MEMORY_MAX
+    mem = flocks * n * n * (8 * cols + 1) if dense_mem else rows * 40 * (8 * cols + 8)
+    if trust:
+        work += rows * dim * 16 + cand * 16  # x, v and the pairs (i, j) of the step before
+        deg = min(n - 1, 40)  # each pair's residual has a column block of 2 deg + 2
+        cells = min(RESIDUAL_CELLS, flocks * n * deg * (2 * deg + 2))  # a chunk at a time
+        work += cells * RESIDUAL_CELL_BYTES
     kept = steps // max(1, record_every) + 2
-    per_pair = n * 40 * 24 if sparse(n) else n * n * 16  # ~20 sensed pairs an agent at most
+    # ~20 sensed pairs an agent at most
+    per_pair = n * 40 * (8 * cols + 8) if sparse(n) else n * n * 8 * cols
     rec = flocks * kept * (per_pair + n * dim * 16 + n) if record else 0
     return int(work + mem + rec + flocks * (steps + 1) * len(METRIC_NAMES) * 8)
 
@@ -607,7 +623,8 @@ def run_batch(
     every = int(record_every)
     if every < 1:
         raise ConfigError(f"record_every must be >= 1, got {record_every}")
-    need = needed_bytes(B, n, dim, steps, record, every)
+    trust = any(a.trust for c in configs for a in c.agents)
+    need = needed_bytes(B, n, dim, steps, record, every, trust)
     if memory_limit is not None and need > memory_limit:
         raise BatchTooLarge(
             f"a batch of {B} flock(s) of n = {n}, {steps} steps{' recorded' if record else ''} "
@@ -617,13 +634,9 @@ def run_batch(
     batch = Batch(configs, index=index)
     step: Batch | Any = batch
     if kernel != "numpy":
-        try:
-            from engine.compiled import choose  # numba: imported only when asked for
-        except ImportError as e:  # numba missing: "auto" is the numpy step
-            if kernel == "compiled":
-                raise ConfigError(f"the compiled kernel needs numba ({e})") from e
-        else:
-            step = choose(batch, kernel, Pairs, threads) or batch
+        from engine.compiled import choose  # numba (a dependency): imported when asked for
+
+        step = choose(batch, kernel, Pairs, threads) or batch
     ks = [k for k in range(steps + 1) if recorded(k, steps, every)] if record else []
     shape, big = len(ks), sparse(n)
     xs, vs = np.zeros((B, shape, n, dim)), np.zeros((B, shape, n, dim))

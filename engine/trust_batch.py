@@ -19,6 +19,12 @@ import numpy as np
 from agent import law, trust
 from protocol.geometry import norm
 
+# the residuals' (pairs, columns) cells computed at once: each pair has a column block as long
+# as its most-seeing agent's neighbours, so one call over every pair of a dense batch took
+# memory cubic in n (361 MB at 40 flocks of n = 30); in chunks, at most about 60 MB
+RESIDUAL_CELLS = 1 << 18
+RESIDUAL_CELL_BYTES = 240  # the chunk's arrays per cell (measured: 50-60 MB for a full one)
+
 
 class BatchTrust:
     """Trust state of a batch: rows with trust on, their parameters, and step k - 1."""
@@ -128,7 +134,13 @@ class BatchTrust:
             pidx = pidx[~near]
         if pidx.size == 0:
             return
-        res = self.residuals(v, xp, vp, pi, pj, i[pidx], j[pidx])
+        # each row's result is its own (padding columns never move): chunks give the same bits
+        width = 2 * int(np.bincount(pi).max(initial=0)) + 2 if pi.size else 2
+        chunk = max(1, RESIDUAL_CELLS // width)
+        res = np.empty(pidx.size)
+        for a in range(0, pidx.size, chunk):
+            p = pidx[a : a + chunk]
+            res[a : a + chunk] = self.residuals(v, xp, vp, pi, pj, i[p], j[p])
         e_all[pidx] = np.maximum(e_all[pidx], trust.evidence(res, self.tol[i[pidx]]))
 
     def residuals(

@@ -171,6 +171,41 @@ def test_batch_equals_the_reference_with_trust_on(kind: str | None, count: int, 
     assert np.nanmin(a) >= 0.0 and np.nanmax(a) <= 1.0
 
 
+def test_the_batch_residuals_in_chunks_keep_their_bits_and_the_estimate_covers_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """One residual call over every pair of a dense batch took memory cubic in n (361 MB at
+    40 flocks of n = 30): the pairs now go in chunks of RESIDUAL_CELLS cells, which changes
+    no bit, and needed_bytes counts the trust arrays and a chunk."""
+    import tracemalloc
+
+    from engine import trust_batch
+
+    cfgs = [config(s, "close", 1, 6, trust=True, n=30) for s in range(4)]
+    whole = batch.run_batch(cfgs, kernel="numpy")
+    tracemalloc.start()
+    try:
+        monkeypatch.setattr(trust_batch, "RESIDUAL_CELLS", 4096)  # about 70 pairs a chunk
+        chunked = batch.run_batch(cfgs, kernel="numpy")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    for a, b in zip(whole, chunked, strict=True):
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.v, b.v)
+        assert np.array_equal(a.extra["trust"], b.extra["trust"], equal_nan=True)
+    monkeypatch.undo()
+    c0 = cfgs[0]
+    est = batch.needed_bytes(len(cfgs), c0.n, c0.dim, c0.steps, True, 1, trust=True)
+    assert est > batch.needed_bytes(len(cfgs), c0.n, c0.dim, c0.steps, True, 1)
+    tracemalloc.start()
+    try:
+        batch.run_batch(cfgs, kernel="numpy")
+        assert tracemalloc.get_traced_memory()[1] < est
+    finally:
+        tracemalloc.stop()
+    assert peak < est
+
+
 def test_the_distance_only_mechanism_in_the_batch_equals_the_reference() -> None:
     cfg = config(2, "close", 1, 300, trust=True, trust_residual=False)
     ref, got = runner.run(cfg), batch.run(cfg)
