@@ -175,19 +175,20 @@ def given(args: argparse.Namespace) -> bool:
 
 
 def flags(values: dict[str, Any]) -> list[str]:
-    """Command-line flags that reproduce ``overrides()`` (to pass a scenario to a process)."""
+    """Command-line flags that reproduce ``overrides()`` (to pass a scenario to a process),
+    each ``--flag=value`` in one word: a value such as ``-5.0,0.0`` is then not read as a flag."""
     out: list[str] = []
     names = {name: fl for fl, (_, _, uses) in kind_flags().items() for _, name, _, _ in uses}
     for key, val in values.items():
         if key == "adversaries":
             table = dict(val)
-            out += ["--adversaries", str(table.pop("count")), "--adversary-kind", table.pop("kind")]
+            out += [f"--adversaries={table.pop('count')}", f"--adversary-kind={table.pop('kind')}"]
             for name, v in table.items():
-                out += [names[name], repr(float(v))]
+                out.append(f"{names[name]}={float(v)!r}")
         elif isinstance(val, tuple | list):
-            out += [flag(key), ",".join(repr(float(c)) for c in val)]
+            out.append(f"{flag(key)}={','.join(repr(float(c)) for c in val)}")
         else:
-            out += [flag(key), str(val)]
+            out.append(f"{flag(key)}={val}")
     return out
 
 

@@ -7,11 +7,14 @@ overrides, and what ``--config JSON`` reads back; it travels once on the wire, i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from protocol.config import AgentParams, ConfigError, WorldParams
 from protocol.environment import Environment
+
+MAX_SEED = 2**63  # seeds are below: the wire (msgpack) and Rerun's properties take int64
 
 
 @dataclass(frozen=True)
@@ -55,8 +58,18 @@ class RunConfig:
         self.world.validate()
         if self.steps < 0:
             raise ConfigError(f"steps must be >= 0, got {self.steps}")
+        if not 0 <= self.seed < MAX_SEED:
+            raise ConfigError(f"seed must be >= 0 and < 2^63, got {self.seed}")
+        if not (math.isfinite(self.spread) and self.spread > 0):  # late joiners are placed in it
+            raise ConfigError(f"spread must be finite and > 0, got {self.spread}")
         if len(self.x0) != self.n or len(self.v0) != self.n:
             raise ConfigError("x0 and v0 must have one row per agent")
+        for what, rows in (("x0", self.x0), ("v0", self.v0)):
+            for i, r in enumerate(rows):
+                if len(r) != self.dim or not all(math.isfinite(c) for c in r):
+                    raise ConfigError(
+                        f"{what} of agent {i} must be {self.dim} finite numbers, got {list(r)}"
+                    )
         for i, a in enumerate(self.agents):
             a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
         if self.roles and len(self.roles) != self.n:
@@ -104,7 +117,9 @@ class RunConfig:
             )
         except KeyError as e:
             raise ConfigError(f"run configuration is incomplete: no {e} in it") from None
-        except TypeError as e:
+        except (TypeError, AttributeError, ValueError) as e:
+            if isinstance(e, ConfigError):
+                raise
             raise ConfigError(f"run configuration is malformed: {e}") from None
 
 

@@ -20,7 +20,7 @@ from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
 from protocol.environment import Environment
 from runconfig import classes, roles
 from runconfig.draws import draw_params, place_all, rngs
-from runconfig.run import RunConfig
+from runconfig.run import MAX_SEED, RunConfig
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TOP_FIELDS = ("n", "dim", "duration", "spread", "seed", "steps")
@@ -178,8 +178,8 @@ def _check_top(sc: Scenario) -> None:
         raise ConfigError(f"scenario: spread must be finite and > 0, got {sc.spread}")
     if sc.steps is not None and sc.steps < 0:
         raise ConfigError(f"scenario: steps must be >= 0, got {sc.steps}")
-    if sc.seed < 0:
-        raise ConfigError(f"scenario: seed must be >= 0, got {sc.seed}")
+    if not 0 <= sc.seed < MAX_SEED:
+        raise ConfigError(f"scenario: seed must be >= 0 and < 2^63, got {sc.seed}")
 
 
 def resolve(sc: Scenario) -> RunConfig:

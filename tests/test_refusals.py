@@ -149,8 +149,11 @@ def test_spawn_refuses_the_worlds_limits_itself(
     """The world refused them at its start, after spawn had started every process."""
     spawn = tool("spawn")
     for flags, message in (
-        (["--deadline", "0"], "--deadline must be > 0, got 0.0"),
-        (["--deadline", "nan"], "--deadline must be > 0, got nan"),
+        (["--deadline", "0"], "--deadline must be > 0 and at most 86400 s, got 0.0"),
+        (["--deadline", "nan"], "--deadline must be > 0 and at most 86400 s, got nan"),
+        # inf was an OverflowError in the world's wait, after every process had started
+        (["--deadline", "inf"], "--deadline must be > 0 and at most 86400 s, got inf"),
+        (["--seed", str(2**64)], "scenario: seed must be >= 0 and < 2^63"),  # the world hung
         (["--max-misses", "0"], "--max-misses must be >= 1, got 0"),
         # lockstep's limits were silently ignored by a realtime world
         (["--realtime", "--deadline", "2"], "--deadline is lockstep's: a --realtime world"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -163,6 +164,43 @@ def test_cli_override_of_world_and_agent_parameters() -> None:
     cfg = scenario.resolve(cli.scenario_from_args(args))
     assert cfg.world.ts == 0.01 and cfg.steps == 9000
     assert all(a.k_c == 2e5 and a.negotiate for a in cfg.agents)
+
+
+def test_the_flags_passed_to_a_process_reproduce_negative_values() -> None:
+    """spawn passes the overrides to its processes as flags: a value that starts with "-"
+    (a target at negative x) was taken for a flag, and the world and agents exited at once."""
+    from agent.process import parse_args as agent_args
+    from world.process import parse_args as world_args
+
+    argv = ["--scenario", "heterogeneous", "--x-r=-5,0", "--v-r=-0.5,-1e-3", "--k-nx=0.25",
+            "--adversaries", "1", "--adversary-kind", "far", "--seed", "3"]  # fmt: skip
+    given = cli.overrides(parse(argv))
+    passed = cli.flags(given)
+    assert all(f.startswith("--") and "=" in f for f in passed)  # one word each
+    for child in (world_args, agent_args):
+        args = child(["--run-id", "t", "--scenario", "heterogeneous", *passed])
+        assert cli.overrides(args) == given
+    cfg = scenario.resolve(cli.scenario_from_args(world_args(["--run-id", "t", *passed])))
+    assert cfg.agents[0].x_r == (-5.0, 0.0) and cfg.agents[0].v_r == (-0.5, -1e-3)
+
+
+def test_a_run_configuration_that_no_run_could_use_is_refused() -> None:
+    """--config JSON: these ran (NaN positions, a NaN spread for late joiners, a negative
+    seed) or were tracebacks (a row of the wrong dimension, a world that is not a table)."""
+    good = scenario.resolve(scenario.load("heterogeneous")).to_dict()
+    bad = {
+        "x0 of agent 1 must be 2 finite numbers": {
+            "x0": [good["x0"][0], [float("nan"), 0.0], *good["x0"][2:]]
+        },
+        "v0 of agent 0 must be 2 finite numbers": {"v0": [[0.0, 0.0, 0.0], *good["v0"][1:]]},
+        "spread must be finite and > 0": {"spread": float("nan")},
+        "seed must be >= 0 and < 2^63": {"seed": -3},
+        "run configuration is malformed": {"world": [1]},
+    }
+    for message, change in bad.items():
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            RunConfig.from_dict({**good, **change}).validate()
+    RunConfig.from_dict(good).validate()
 
 
 def test_unknown_keys_refused(tmp_path: Path) -> None:

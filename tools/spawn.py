@@ -503,9 +503,9 @@ class Spawner:
         self.log_path = free_path(self.record_dir / f"{run_id}.rrd", ".log").with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
         if args.config:
-            self.scen_flags = ["--config", str(Path(args.config).resolve())]
-        else:
-            self.scen_flags = ["--scenario", args.scenario, *cli.flags(cli.overrides(args))]
+            self.scen_flags = [f"--config={Path(args.config).resolve()}"]
+        else:  # --flag=value: a value that starts with "-" is not read as a flag
+            self.scen_flags = [f"--scenario={args.scenario}", *cli.flags(cli.overrides(args))]
 
     def _until(self, after_signal: float) -> float:
         """Seconds left until ``after_signal`` s after the stop signal (0 when past)."""
@@ -583,14 +583,16 @@ class Spawner:
 
     def creds(self, user: str) -> list[str]:
         """The flags that make a child authenticate as ``user`` (none unless --secure)."""
-        return ["--zenoh-config", str(self.secure.config(user))] if self.secure else []
+        return [f"--zenoh-config={self.secure.config(user)}"] if self.secure else []
 
     def _init_secure(self) -> list[str]:
         from protocol import security
 
-        out = self.record_dir / f"{self.run_id}-secure"
+        # named as the log (<id>-2.log: <id>-2-secure), and never an earlier run's folder, whose
+        # agents may still join with its credentials
+        out = free_path(self.record_dir / f"{self.log_path.stem}-secure")
         self.secure = security.init(out, self.run_id, self.config.n, tls=self.args.tls)
-        return ["--secure", str(self.secure.dir)]
+        return [f"--secure={self.secure.dir}"]
 
     # -- end of secure mode --
 
@@ -598,11 +600,11 @@ class Spawner:
         args = self.args
         transport: list[str] = []
         if args.zenoh_config:
-            transport += ["--zenoh-config", args.zenoh_config]
+            transport.append(f"--zenoh-config={args.zenoh_config}")
         endpoint = args.connect or self._start_router(transport)
         if endpoint is None:
             return 1
-        self._start_processes([*transport, "--connect", endpoint])
+        self._start_processes([*transport, f"--connect={endpoint}"])
         n = self.config.n
         if args.no_agents:  # they come from elsewhere: say how
             creds = f" --zenoh-config {self.secure.config('agent-I')}" if self.secure else ""
@@ -645,7 +647,7 @@ class Spawner:
         router_flags = self._init_secure() if self.args.secure else transport
         scheme = self.secure.scheme if self.secure else "tcp"
         endpoint = f"{scheme}/127.0.0.1:{free_port()}"
-        flags = ["--listen", endpoint, *router_flags]
+        flags = [f"--listen={endpoint}", *router_flags]
         self._python("router", "protocol.router", flags, own_group=True)
         if not wait_port(endpoint, 15.0, lambda: self.alive("router")):
             print(f"spawn: the router did not start; see {self.log_path}", file=sys.stderr)
@@ -657,7 +659,7 @@ class Spawner:
         """The world and the recorder, then the agents (forked from this process, before it
         opens any Zenoh session): the world imports while the agents are forked."""
         args = self.args
-        common = ["--run-id", self.run_id, *transport, *self.scen_flags]
+        common = [f"--run-id={self.run_id}", *transport, *self.scen_flags]
         self._start_world_recorder(common)
         if not args.no_agents:
             # at n = 1,000 on 2 cores the world took over the agents' default 30 s to come up:
@@ -671,7 +673,7 @@ class Spawner:
         if not args.no_record:
             # the free name, as the recorder would choose: spawn then knows the file's path
             self.rec_path = free_path(self.log_path.with_suffix(".rrd"))
-            extra = ["--out", str(self.rec_path)]
+            extra = [f"--out={self.rec_path}"]
             extra += self.live.argv()
             self._python("recorder", "recorder", [*common, *extra, *self.creds("recorder")])
         wflags = [] if args.deadline is None else ["--deadline", str(args.deadline)]
@@ -679,7 +681,7 @@ class Spawner:
         if args.realtime:
             wflags.append("--realtime")
         if args.trace:
-            wflags += ["--trace", str(Path(args.trace).resolve())]
+            wflags += [f"--trace={Path(args.trace).resolve()}"]
         if not args.no_record:
             wflags.append("--wait-recorder")
         self._python("world", "world", [*common, *wflags, *self.creds("world")])

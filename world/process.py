@@ -56,6 +56,7 @@ FIRST_DEADLINE = 10.0
 # ones of its own code; higher in all six), the recorder's CPU per step from 0.23 to 0.16-0.19
 # of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
 DEADLINE = 1.0  # s: lockstep, how long the world waits for a step's commands (--deadline)
+MAX_DEADLINE = 86400.0  # s: a far longer wait overflows the clock (inf: an OverflowError)
 MAX_MISSES = 5  # missed steps in a row before an agent is dropped (--max-misses)
 STATE_BATCH = 10  # states in one message at most
 STATE_BATCH_BYTES = 16_384  # ... nor more bytes than this (a larger state goes alone)
@@ -132,8 +133,8 @@ def lockstep_problem(
     if realtime and (deadline is not None or max_misses is not None):
         flag = "--deadline" if deadline is not None else "--max-misses"
         return f"{flag} is lockstep's: a --realtime world steps on the clock, it waits for nobody"
-    if deadline is not None and not deadline > 0:  # NaN too
-        return f"--deadline must be > 0, got {deadline}"
+    if deadline is not None and not 0 < deadline <= MAX_DEADLINE:  # NaN too
+        return f"--deadline must be > 0 and at most {MAX_DEADLINE:g} s, got {deadline}"
     if max_misses is not None and max_misses < 1:
         return f"--max-misses must be >= 1, got {max_misses}"
     return None
