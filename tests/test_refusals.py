@@ -222,3 +222,30 @@ def test_a_flock_the_wire_cannot_carry_is_refused_before_it_is_placed(tmp_path: 
     refused([py, "-m", "world", "--run-id", "w", "--n", "20000"], tmp_path,
             "world: --n 20000: a run of processes has at most 10,000 agents")  # fmt: skip
     assert time.monotonic() - t0 < 30
+
+
+def test_spawn_counts_the_trust_heatmap_in_a_recordings_memory(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With trust on the recorder keeps a second (bins, n, n) heatmap, of w_ij: the check
+    before an in-process recording counted only the separation's."""
+    import argparse
+
+    from protocol.config import ConfigError
+    from recorder.rrd import HEATMAP_COLUMNS
+    from runconfig import scenario
+
+    spawn = tool("spawn")
+    args = argparse.Namespace(no_record=False, quiet=True, kernel=None)
+    over = {"n": 200, "spread": 60.0, "steps": 2000}
+    plain = scenario.resolve(scenario.override(scenario.load("heterogeneous"), over))
+    trusting = scenario.resolve(
+        scenario.override(scenario.load("heterogeneous"), {**over, "trust": True})
+    )
+    one = (HEATMAP_COLUMNS * 12 + 64) * 200 * 200  # bytes of the separation heatmap, d, dhat
+    monkeypatch.setattr(
+        spawn, "available_bytes", lambda: int(1.5 * one / spawn.RECORD_MAX_BYTES_SHARE)
+    )
+    assert spawn.batch_options(args, plain)["memory_limit"] is not None
+    with pytest.raises(ConfigError, match="the trust heatmap"):
+        spawn.batch_options(args, trusting)

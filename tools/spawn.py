@@ -365,17 +365,20 @@ def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -
     recording whose (n, n) buffers (the recorder's heatmap and every step's d, dhat) would not
     fit in memory (a flock above DENSE_PAIRS_MAX_N agents has none: world.pairs)."""
     from recorder.rrd import HEATMAP_COLUMNS
+    from recorder.trust_rrd import has_trust
     from world.pairs import sparse
 
     avail = available_bytes()
     n = config.n
     if not args.no_record and avail is not None and not sparse(n):
-        need = (min(HEATMAP_COLUMNS, config.steps + 1) * 12 + 64) * n * n
+        heatmaps = 2 if has_trust(config) else 1  # the trust w_ij heatmap is a second one
+        need = (min(HEATMAP_COLUMNS, config.steps + 1) * 12 * heatmaps + 64) * n * n
         if need > RECORD_MAX_BYTES_SHARE * avail:
             raise ConfigError(
                 f"recording n = {n} keeps (n, n) arrays per step (the separation heatmap, d, "
-                f"dhat): about {need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available; "
-                "run with --no-record (the summary is still printed)"
+                f"dhat{', the trust heatmap' if heatmaps > 1 else ''}): about "
+                f"{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available; run with "
+                "--no-record (the summary is still printed)"
             )
 
     def progress(p: Any) -> None:
