@@ -106,15 +106,15 @@ def add_adversary_args(parser: argparse.ArgumentParser, selection: bool = True) 
         g.add_argument(
             "--adversaries",
             type=int,
-            default=0,
             metavar="N",
-            help="make the last N agents adversaries (default: %(default)s)",
+            help="make the last N agents adversaries (default: the scenario's [adversaries] "
+            "count, else 0; 0 turns a scenario's adversaries off)",
         )
         g.add_argument(
             "--adversary-kind",
             choices=list(KINDS),
-            default=DEFAULT_KIND,
-            help="kind of the adversaries (default: %(default)s)",
+            help=f"kind of the adversaries (default: the scenario's, else {DEFAULT_KIND}; "
+            "another kind than the scenario's drops its kind's parameters)",
         )
     for fl, (dest, unit, uses) in kind_flags().items():
         text = "; ".join(f"{kind}: {doc}, default {default:g}" for kind, _, default, doc in uses)
@@ -150,22 +150,40 @@ def unused_kind_flags(kinds: list[str], args: argparse.Namespace) -> list[str]:
 # ---- from flags to a run --------------------------------------------------------------------
 
 
-def overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The scenario overrides given on the command line (adversaries as a scenario table)."""
+def overrides(args: argparse.Namespace, base: Any = None) -> dict[str, Any]:
+    """The scenario overrides given on the command line (adversaries as a scenario table).
+
+    ``base``: the scenario file's ``[adversaries]`` table, which the adversary flags change
+    key by key: ``--adversaries`` its count (0: none), ``--adversary-kind`` its kind (another
+    kind drops the table's parameters, which were the old kind's), ``--adv-*`` a parameter.
+    Without any of them the table stands as it is (no ``adversaries`` override)."""
     out: dict[str, Any] = {k: getattr(args, k) for k in TOP if getattr(args, k, None) is not None}
     for key, val in vars(args).items():
         if key.startswith("p_") and val is not None:
             out[key[2:]] = val
     if not getattr(args, "_adversary_flags", False):
         return out  # the tool handles adversaries itself
-    kind = getattr(args, "adversary_kind", None) or DEFAULT_KIND
-    count = getattr(args, "adversaries", 0) or 0
+    if getattr(args, "adversary", None):
+        return out  # python -m agent --adversary KIND: the --adv-* flags are this process's
+    count, kind = getattr(args, "adversaries", None), getattr(args, "adversary_kind", None)
+    params = {dest for dest, *_ in kind_flags().values() if getattr(args, dest, None) is not None}
+    if count is None and kind is None and not params:
+        return out
+    table = dict(base) if isinstance(base, dict) else {}
+    old_kind = table.pop("kind", DEFAULT_KIND)
+    old_count = table.pop("count", 0)
+    kind = kind or old_kind
+    count = old_count if count is None else count
+    if kind != old_kind:
+        table = {}  # the old kind's parameters
     bad = unused_kind_flags([kind] if count else [], args)
     if bad:
         why = f"kind {kind}" if count else "no --adversaries"
         raise ConfigError(f"{', '.join(bad)} do(es) not apply with {why}")
     if count:
-        out["adversaries"] = {"count": count, "kind": kind, **kind_args(kind, args)}
+        out["adversaries"] = {"count": count, "kind": kind, **table, **kind_args(kind, args)}
+    elif base:
+        out["adversaries"] = {"count": 0}  # the scenario's adversaries, turned off
     return out
 
 
@@ -180,9 +198,11 @@ def flags(values: dict[str, Any]) -> list[str]:
     out: list[str] = []
     names = {name: fl for fl, (_, _, uses) in kind_flags().items() for _, name, _, _ in uses}
     for key, val in values.items():
-        if key == "adversaries":
+        if key == "adversaries":  # the whole table: it stands for the file's (see overrides)
             table = dict(val)
-            out += [f"--adversaries={table.pop('count')}", f"--adversary-kind={table.pop('kind')}"]
+            out.append(f"--adversaries={table.pop('count')}")
+            if "kind" in table:
+                out.append(f"--adversary-kind={table.pop('kind')}")
             for name, v in table.items():
                 out.append(f"{names[name]}={float(v)!r}")
         elif isinstance(val, tuple | list):
@@ -190,6 +210,15 @@ def flags(values: dict[str, Any]) -> list[str]:
         else:
             out.append(f"{flag(key)}={val}")
     return out
+
+
+def scenario_flags(args: argparse.Namespace) -> list[str]:
+    """The flags that give another process this command line's scenario: ``--scenario`` and
+    :func:`flags` of the overrides (the adversaries merged with the file's table), each
+    ``--flag=value`` in one word (a value that starts with "-" is not read as a flag)."""
+    name = args.scenario or DEFAULT_SCENARIO
+    given = overrides(args, scenario.load(name).adversaries)
+    return [f"--scenario={name}", *flags(given)]
 
 
 def resolve_for_wire(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig]:
@@ -215,7 +244,8 @@ def resolve_for_wire(args: argparse.Namespace) -> tuple[scenario.Scenario, RunCo
 
 def scenario_from_args(args: argparse.Namespace) -> scenario.Scenario:
     """Load ``--scenario`` (the default one when none is given) and apply every override."""
-    return scenario.override(scenario.load(args.scenario or DEFAULT_SCENARIO), overrides(args))
+    sc = scenario.load(args.scenario or DEFAULT_SCENARIO)
+    return scenario.override(sc, overrides(args, sc.adversaries))
 
 
 def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig]:

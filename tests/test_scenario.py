@@ -203,6 +203,45 @@ def test_a_run_configuration_that_no_run_could_use_is_refused() -> None:
     RunConfig.from_dict(good).validate()
 
 
+def test_adversary_flags_change_a_scenario_files_table_key_by_key(tmp_path: Path) -> None:
+    """--adversaries 0 left a file's adversaries in, --adversary-kind was ignored, and
+    --adversaries 1 replaced the file's kind and parameters with the default kind's."""
+    from agent.process import parse_args as agent_args
+    from world.process import parse_args as world_args
+
+    path = tmp_path / "adv.toml"
+    path.write_text('n = 5\n[adversaries]\ncount = 2\nkind = "far"\nseparation = 30.0\n')
+
+    def run(*argv: str) -> RunConfig:
+        return scenario.resolve(cli.scenario_from_args(parse(["--scenario", str(path), *argv])))
+
+    def roles(cfg: RunConfig) -> list[tuple[str, dict]]:
+        return [(cfg.role(i), cfg.adversary_params(i)) for i in range(cfg.n)]
+
+    honest = ("honest", {})
+    assert roles(run()) == [honest] * 3 + [("far", {"separation": 30.0})] * 2
+    assert roles(run("--adversaries", "0")) == [honest] * 5
+    assert roles(run("--adversaries", "1")) == [honest] * 4 + [("far", {"separation": 30.0})]
+    assert (
+        roles(run("--adv-separation", "25")) == [honest] * 3 + [("far", {"separation": 25.0})] * 2
+    )
+    close = roles(run("--adversary-kind", "close"))  # the far table's separation is not close's
+    assert [r for r, _ in close] == ["honest"] * 3 + ["close"] * 2 and close[4][1] != {
+        "separation": 30.0
+    }
+    with pytest.raises(ConfigError, match="--adv-rate do"):
+        run("--adv-rate", "1")  # drift's, and the file's kind is far
+    # the flags spawn gives its processes resolve the same run there
+    for argv in ([], ["--adversaries", "0"], ["--adversaries", "1"], ["--adversary-kind", "close"]):
+        passed = cli.scenario_flags(parse(["--scenario", str(path), *argv]))
+        there = scenario.resolve(cli.scenario_from_args(world_args(["--run-id", "t", *passed])))
+        assert there == run(*argv)
+    # an agent's own --adversary KIND takes the --adv-* flags: not the run's
+    assert not cli.given(
+        agent_args(["--run-id", "t", "--adversary", "far", "--adv-separation", "9"])
+    )
+
+
 def test_unknown_keys_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown field"):
         scenario.override(scenario.load("heterogeneous"), {"speed": 3})

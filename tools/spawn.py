@@ -507,8 +507,8 @@ class Spawner:
         self.rec_path: Path | None = None  # the recorder's file, once it is started
         if args.config:
             self.scen_flags = [f"--config={Path(args.config).resolve()}"]
-        else:  # --flag=value: a value that starts with "-" is not read as a flag
-            self.scen_flags = [f"--scenario={args.scenario}", *cli.flags(cli.overrides(args))]
+        else:
+            self.scen_flags = cli.scenario_flags(args)
 
     def _until(self, after_signal: float) -> float:
         """Seconds left until ``after_signal`` s after the stop signal (0 when past)."""
