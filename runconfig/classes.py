@@ -4,7 +4,9 @@ A scenario's ``[[classes]]`` tables each give a ``count`` and values of agent pa
 (``protocol.config.AgentParams``: for example a sensing range ``r``, limits ``u_max_i`` and
 ``v_max_i``); the classes take the ids in order (the first ``count`` ids the first class, and
 so on; ids beyond every class keep the scenario's draws).  A class's values replace the
-agent's, after its ``[draw]`` rules and clips: all draws are made as without classes.
+agent's, after its ``[draw]`` rules and clips: all draws are made as without classes.  A
+command-line override of a parameter (``--r 5``) is every agent's: it replaces the classes'
+values of it too (``runconfig.scenario.override``).
 """
 
 from __future__ import annotations

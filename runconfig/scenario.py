@@ -83,6 +83,11 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"scenario: unknown key(s) {sorted(unknown)}")
+    for section in ("agent", "world", "draw", "adversaries"):
+        if not isinstance(data.get(section, {}), dict):
+            raise ConfigError(f"scenario: {section} must be a table ([{section}])")
+    if not isinstance(data.get("name", ""), str):
+        raise ConfigError(f"scenario: name must be a string, got {data['name']!r}")
     for section, allowed in (
         ("agent", AGENT_FIELDS),
         ("world", WORLD_FIELDS),
@@ -98,12 +103,19 @@ def from_dict(data: dict[str, Any], default_name: str = "custom") -> Scenario:
         if not isinstance(rule, dict) or set(rule) - {"uniform", "clip"} or "uniform" not in rule:
             raise ConfigError(f"scenario [draw] {name}: expected {{ uniform = [lo, hi] }}")
         lo_hi = rule["uniform"]
-        if len(lo_hi) != 2 or not all(isinstance(v, int | float) for v in lo_hi):
-            raise ConfigError(f"scenario [draw] {name}: uniform needs two numbers")
+        if not (
+            isinstance(lo_hi, list)
+            and len(lo_hi) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in lo_hi)
+            and all(math.isfinite(v) for v in lo_hi)
+        ):
+            raise ConfigError(f"scenario [draw] {name}: uniform needs two finite numbers")
         if lo_hi[0] > lo_hi[1]:
             raise ConfigError(f"scenario [draw] {name}: uniform lower bound above upper bound")
         clip = rule.get("clip")
-        if clip is not None and (len(clip) != 2 or not all(c in AGENT_FIELDS for c in clip)):
+        if clip is not None and not (
+            isinstance(clip, list) and len(clip) == 2 and all(c in AGENT_FIELDS for c in clip)
+        ):
             raise ConfigError(f"scenario [draw] {name}: clip names two agent parameters")
     sc = Scenario(
         name=str(data.get("name", default_name)),
@@ -141,6 +153,8 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
             continue
         if key in ("n", "dim", "seed", "steps"):
             try:
+                if isinstance(val, bool):  # TOML's true is not 1 agent
+                    raise ValueError
                 iv = int(val)
                 if iv != float(val):
                     raise ValueError
@@ -150,12 +164,18 @@ def override(sc: Scenario, values: dict[str, Any]) -> Scenario:
         elif key in ("duration", "spread"):
             if key == "spread":
                 sc.spread_for_n = None  # an explicit side is taken as it is
+            else:
+                sc.steps = None  # a duration given now replaces a file's steps (a later steps wins)
             try:
+                if isinstance(val, bool):
+                    raise ValueError
                 setattr(sc, key, float(val))
             except (TypeError, ValueError):
                 raise ConfigError(f"scenario: {key} must be a number, got {val!r}") from None
         elif key in AGENT_FIELDS:
             sc.agent[key] = val  # a drawn field is still drawn (same stream), then replaced
+            # the same for every agent: a robot class's value of it too
+            sc.classes = [{k: v for k, v in t.items() if k != key} for t in sc.classes]
         elif key in WORLD_FIELDS:
             sc.world[key] = val
         elif key == "adversaries":
@@ -187,7 +207,11 @@ def resolve(sc: Scenario) -> RunConfig:
     _check_top(sc)
     world = WorldParams.from_dict({**sc.world, "dim": sc.dim})
     world.validate()
-    steps = sc.steps if sc.steps is not None else int(round(sc.duration / world.ts))
+    steps = sc.steps
+    if steps is None:
+        if not math.isfinite(sc.duration / world.ts):
+            raise ConfigError(f"scenario: duration {sc.duration} s is not a number of ts steps")
+        steps = int(round(sc.duration / world.ts))
     base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
     rng_pos, rng_par = rngs(sc.seed)
     spread = sc.spread

@@ -242,6 +242,27 @@ def test_adversary_flags_change_a_scenario_files_table_key_by_key(tmp_path: Path
     )
 
 
+def test_a_flag_replaces_a_robot_class_value_and_a_duration_a_files_steps(tmp_path: Path) -> None:
+    """--r 5 on mixed-robots left each class's r (the help says: the same for every agent),
+    and --duration 1 ran a file's steps = 100."""
+    plain = scenario.resolve(cli.scenario_from_args(parse(["--scenario", "mixed-robots"])))
+    assert len({a.r for a in plain.agents}) == 3
+    flagged = scenario.resolve(
+        cli.scenario_from_args(parse(["--scenario", "mixed-robots", "--r", "5", "--v-max-i", "1"]))
+    )
+    assert {(a.r, a.v_max_i) for a in flagged.agents} == {(5.0, 1.0)}
+    assert [a.u_max_i for a in flagged.agents] == [a.u_max_i for a in plain.agents]
+    path = tmp_path / "steps.toml"
+    path.write_text("steps = 100\n")
+    assert scenario.resolve(cli.scenario_from_args(parse(["--scenario", str(path)]))).steps == 100
+    short = ["--scenario", str(path), "--duration", "1"]
+    assert scenario.resolve(cli.scenario_from_args(parse(short))).steps == 50
+    both = [*short, "--steps", "7"]  # --steps still wins
+    assert scenario.resolve(cli.scenario_from_args(parse(both))).steps == 7
+    with pytest.raises(ConfigError, match="not a number of ts steps"):
+        scenario.resolve(cli.scenario_from_args(parse(["--duration", "1e300", "--ts", "1e-10"])))
+
+
 def test_unknown_keys_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown field"):
         scenario.override(scenario.load("heterogeneous"), {"speed": 3})
@@ -253,6 +274,15 @@ def test_unknown_keys_refused(tmp_path: Path) -> None:
         "rule.toml": "[draw]\nd0 = { normal = [1.0, 2.0] }\n",
         "order.toml": "[draw]\nd0 = { uniform = [3.0, 2.0] }\n",
         "clip.toml": '[draw]\nd0 = { uniform = [1.0, 2.0], clip = ["lo", "hi"] }\n',
+        # these were tracebacks (TypeError, numpy's OverflowError) or taken as 1 agent
+        "agent5.toml": "agent = 5\n",
+        "draw5.toml": "draw = 5\n",
+        "adv5.toml": "adversaries = 5\n",
+        "uniform5.toml": "[draw]\nd0 = { uniform = 5 }\n",
+        "clip5.toml": "[draw]\nd0 = { uniform = [1.0, 2.0], clip = 5 }\n",
+        "nan.toml": "[draw]\nd0 = { uniform = [nan, 2.0] }\n",
+        "true.toml": "n = true\n",
+        "name.toml": "name = [1, 2]\n",
     }
     for fname, text in bad.items():
         path = tmp_path / fname
