@@ -265,9 +265,14 @@ def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig
                 "--trust on too, or leave them out"
             )
         return sc, config
-    given_flags = overrides(args)
+    given_flags = [flag(k) for k in overrides(args)]
+    given_flags += [
+        flag(name)
+        for name in ("adversaries", "adversary_kind")
+        if getattr(args, name, None) is not None and flag(name) not in given_flags
+    ]
     if given_flags or args.scenario not in (None, DEFAULT_SCENARIO):
-        drop = [flag(k) for k in given_flags] or ["--scenario"]
+        drop = given_flags or ["--scenario"]
         raise ConfigError(f"--config takes the whole run: drop {', '.join(drop)}")
     try:
         config = RunConfig.from_dict(json.loads(Path(path).read_text()))

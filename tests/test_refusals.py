@@ -79,6 +79,11 @@ def test_spawn_refuses_outputs_before_starting_anything(
         ([*rec, "--in-process", "--record-every", "0"], "--record-every must be >= 1, got 0"),
         ([*rec, "--in-process", "--realtime", "--tls"], "--realtime, --tls: for a run of process"),
         ([*rec, "--in-process", "--deadline", "2"], "--deadline: for a run of processes"),
+        # silently ignored before
+        ([*rec, "--in-process", "--no-record", "--record-every", "3"], "nothing is kept"),
+        ([*rec, "--run-id", ""], "invalid run id ''"),
+        ([*rec, "--config", "c.json", "--adversaries", "0"], "drop --steps, --adversaries"),
+        ([*rec, "--config", "c.json", "--adversary-kind", "far"], "drop --steps, --adversary-kind"),
     ]
     for flags, message in cases:
         assert spawn.main(flags) == 2, flags

@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         _, config = (cli.resolve_args if args.in_process else cli.resolve_for_wire)(args)
-        run_id = check_run_id(args.run_id or f"{config.name}-{config.seed}-{int(time.time())}")
+        default = f"{config.name}-{config.seed}-{int(time.time())}"
+        run_id = check_run_id(default if args.run_id is None else args.run_id)  # "": refused
         live = LiveStream.from_args(args)
         if args.no_record and live.on:
             flag = "--serve" if live.serve else "--connect-viewer"
@@ -203,6 +204,8 @@ def check_outputs(args: argparse.Namespace) -> None:
             raise ValueError(f"{', '.join(given)}: for a run of processes, not --in-process")
         if args.record_every is not None and args.record_every < 1:
             raise ValueError(f"--record-every must be >= 1, got {args.record_every}")
+        if args.record_every is not None and args.no_record and not args.export:
+            raise ValueError("--record-every: with --no-record and no --export, nothing is kept")
         if args.export:
             output_file(args.export, "--export")
         if not args.no_record:
