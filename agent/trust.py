@@ -9,22 +9,28 @@ before the command (model step 6) and with the observation of steps k - 1 and k:
   = (v_j(k) - v_j(k-1)) / ts is compared with every acceleration an honest neighbour following
   i's own law could have had at step k - 1, seen from i: the sum over the agents l that i saw at
   k - 1 (and i itself) within r_i of j of c_l (x_j - x_l) + k_a rho_h(sigma(D_jl) / sigma(r_i))
-  (v_l - v_j), where c_l ranges over [cohesion1(d_lo, D_jl), cohesion1(d_hi, D_jl)] (i's own
-  bounds, :func:`bounds_of`, stand in for j's unknown d_jl: cohesion1 increases with d), with or
-  without j's pinned navigation. The residual res_ij is the distance from a_j to that set
-  (:func:`residual1`, a box-constrained least squares solved by a fixed number of
-  coordinate-descent sweeps); e = clip(res / a_0 - 1, 0, 1). A neighbour at the speed limit v_w
-  (the world's v_max) had its velocity clipped: then v_j(k-1) + ts u_j = lam v_j(k) with lam >=
-  1, and the set gains that ray. With ``trust_distance`` on (the default), from the *distance*:
-  e = clip((d_min_i - delta - dhat_ji) / delta, 0, 1), none while j keeps at least d_min_i -
-  delta (:func:`distance_evidence1`, docs/model.md T0b). Where j was not seen at k - 1 (or may
-  have felt an obstacle, T4) the residual is not computed and only the distance counts.
+  (v_l - v_j), where c_l ranges over [min(cohesion1(d_lo, D_jl), f_s), max(cohesion1(d_hi,
+  D_jl), f_s)] (i's own bounds, :func:`bounds_of`, stand in for j's unknown d_jl: cohesion1
+  increases with d; f_s = :func:`safety1`, the repulsion j keeps to a neighbour it distrusts),
+  with or without j's pinned navigation. The residual res_ij is the distance from a_j to that
+  set (:func:`residual1`, a box-constrained least squares solved approximately, by SWEEPS = 3
+  coordinate-descent sweeps: an upper bound, docs/model.md "What it guarantees"); e = clip(res
+  / a_0 - 1, 0, 1). A neighbour at the speed limit v_w (``trust_speed``, a parameter of its own,
+  not read from the world's v_max) had its velocity clipped: then v_j(k-1) + ts u_j = lam v_j(k)
+  with lam >= 1, and the set gains that ray. With ``trust_distance`` on (the default), from the
+  *distance*: e = clip((d_min_i - delta - dhat_ji) / delta, 0, 1), none while j keeps at least
+  d_min_i - delta (:func:`distance_evidence1`, docs/model.md T0b; dhat_ji moves only with the
+  negotiation: with ``negotiate`` off it stays d0_i and this evidence never fires). Where j was
+  not seen at k - 1 (or may have felt an obstacle, T4) the residual is not computed and only
+  the distance counts.
 - **trust** (eq. T1 of docs/model.md): w <- clip(w + ts ((1 - e)(1 - w) / T_r - e w / T_d), 0, 1);
-  w = 1 on first sight; unchanged while there is no evidence to compute (j unseen at k - 1).
-- **command** (eq. T2): each neighbour's cohesion and alignment are scaled by w_ij, and
-  (1 - w_ij) times a repulsion-only cohesion at the safety distance d_s is added (zero for
-  D >= d_s), so distrust never removes the repulsion that prevents collisions.
-- **negotiation** (eq. T3): d_ij -= ts k_d V_b w_ij (d_ij - dhat_ji): untrusted neighbours
+  w = 1 on first sight, kept by neighbour id and never forgotten; unchanged while there is no
+  evidence to compute (no residual and the distance evidence off).
+- **command** (eq. T2): with omega_ij = max(0, 2 w_ij - 1) (:func:`gate1`), each neighbour's
+  cohesion and alignment are scaled by omega_ij, and (1 - omega_ij) times a repulsion-only
+  cohesion at the safety distance d_s is added (zero for D >= d_s), so distrust never removes
+  the repulsion that prevents collisions.
+- **negotiation** (eq. T3): d_ij -= ts k_d V_b omega_ij (d_ij - dhat_ji): untrusted neighbours
   leave the negotiation; d_ij stays a convex combination, inside [d_min_i, d_max_i].
 
 Each formula has a scalar form (``...1``, Python floats, what :class:`TrustAgent` runs) and an
@@ -189,8 +195,9 @@ def safety(dist: np.ndarray, d_s: np.ndarray | float, k_c: np.ndarray | float) -
 class TrustAgent(Agent):
     """:class:`agent.law.Agent` with a trust w_ij per neighbour (the module's doc).
 
-    Keeps, besides d_ij and dhat_ji, ``w`` (w_ij by neighbour id) and the previous step's
-    observation (its own state and its neighbours'), which the residual needs.
+    Keeps, besides d_ij and dhat_ji, ``w`` (w_ij by neighbour id, never forgotten: an id seen
+    again, or taken by a newcomer, has the w it had) and the previous step's observation (its
+    own state and its neighbours'), which the residual needs.
     """
 
     def __init__(self, agent_id: int, params: AgentParams, ts: float) -> None:
@@ -202,16 +209,27 @@ class TrustAgent(Agent):
 
     def step(self, obs: Observation) -> list[float]:
         """Trust update (eq. T1) from this and the previous observation, then the command
-        (eq. T2) and the negotiation (eq. T3) with the new weights."""
+        (eq. T2) and the negotiation (eq. T3) with the new weights.
+
+        All or nothing for the trust state: when the step raises (an ArithmeticError on
+        nonsense input, which ``agent.process`` catches and rejects the step for), ``w`` and
+        the remembered step k - 1 are left as they were before it, so the next step runs as
+        if this one had never come (d_ij and dhat_ji as :class:`agent.law.Agent` leaves them).
+        """
         x = [float(c) for c in obs.x]
         v = [float(c) for c in obs.v]
         xs = [[float(c) for c in r] for r in _rows(obs.xs)]
         vs = [[float(c) for c in r] for r in _rows(obs.vs)]
-        self.update_trust(obs.step, obs.ids, x, v, xs, vs)
-        snap = {j: (xj, vj) for j, xj, vj in zip(obs.ids, xs, vs, strict=True)}
-        snap[self.id] = (x, v)
-        self._prev = (obs.step, snap, nearest1(x, _rows(obs.bx)) if obs.bx else math.inf)
-        return super().step(obs)
+        w_before, prev_before = self.w, self._prev
+        try:
+            self.update_trust(obs.step, obs.ids, x, v, xs, vs)
+            snap = {j: (xj, vj) for j, xj, vj in zip(obs.ids, xs, vs, strict=True)}
+            snap[self.id] = (x, v)
+            self._prev = (obs.step, snap, nearest1(x, _rows(obs.bx)) if obs.bx else math.inf)
+            return super().step(obs)
+        except Exception:
+            self.w, self._prev = w_before, prev_before  # update_trust made a new dict
+            raise
 
     def update_trust(
         self,
@@ -222,16 +240,21 @@ class TrustAgent(Agent):
         xs: list[list[float]],
         vs: list[list[float]],
     ) -> None:
-        """eq. T1 for every neighbour with evidence this step (new neighbours: w = 1)."""
+        """eq. T1 for every neighbour with evidence this step (new neighbours: w = 1).
+
+        Computed into a new dict, which replaces ``w`` only once every neighbour's is done: a
+        residual that raises leaves ``w`` as it was (no w_ij for a neighbour without dhat_ji).
+        """
         p = self.params
         a_r, a_d = self.ts / p.trust_recover, self.ts / p.trust_decay
         prev, b_near = None, math.inf
         if self._prev is not None and self._prev[0] == k - 1:
             _, prev, b_near = self._prev
+        w_new = dict(self.w)
         for j, vj in zip(ids, vs, strict=True):
-            w = self.w.get(j)
+            w = w_new.get(j)
             if w is None:
-                self.w[j] = W0
+                w_new[j] = W0
                 continue
             e = -1.0  # no evidence computed
             if p.trust_distance:
@@ -244,7 +267,8 @@ class TrustAgent(Agent):
             ):
                 e = max(e, evidence1(self.residual(j, vj, prev), p.trust_tol))
             if e >= 0.0:
-                self.w[j] = trust_update1(w, e, a_r, a_d)
+                w_new[j] = trust_update1(w, e, a_r, a_d)
+        self.w = w_new
 
     def residual(
         self, j: int, vj: list[float], prev: dict[int, tuple[list[float], list[float]]]
@@ -301,7 +325,8 @@ class TrustAgent(Agent):
         vs: list[list[float]],
         u: list[float],
     ) -> list[float]:
-        """eq. T2: w_ij (cohesion + alignment) + (1 - w_ij) safety repulsion, per neighbour."""
+        """eq. T2: omega_ij (cohesion + alignment) + (1 - omega_ij) safety repulsion, per
+        neighbour, with omega_ij = :func:`gate1` (w_ij) = max(0, 2 w_ij - 1)."""
         p = self.params
         d_of, dhat_of, d0, w_of = self.d, self.dhat, p.d0, self.w
         k_c, k_a, eps, h, sigma_r, d_s = p.k_c, p.k_a, p.eps, p.h, self._sigma_r, p.trust_safe
@@ -331,7 +356,8 @@ class TrustAgent(Agent):
         return dists
 
     def negotiate(self, ids: list[int], dists: list[float]) -> None:
-        """eq. T3: the filter, then d_ij -= ts k_d V_b w_ij (d_ij - dhat_ji)."""
+        """eq. T3: the filter, then d_ij -= ts k_d V_b omega_ij (d_ij - dhat_ji), with the
+        omega_ij = :func:`gate1` (w_ij) of this step's command."""
         p = self.params
         a = self.ts / p.tau
         g = self.ts * p.k_d

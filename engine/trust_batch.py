@@ -3,10 +3,11 @@
 :class:`BatchTrust` holds what the trust of every pair needs besides the pair memory's ``w``:
 the previous step's positions, velocities and sensed pairs (what each agent saw at k - 1).
 ``engine.batch.Batch`` calls :meth:`BatchTrust.update` before the command, then weights the
-command's pair terms (:func:`weighted_terms`) and the negotiation by w_ij.  Every formula is
-the array form of the scalar one in ``agent/trust.py``, evaluated in the same order (the
-neighbours l of the residual in ascending id, coordinate-descent sweeps rank by rank), so a
-flock's w_ij is the reference's to ~1e-12.
+command's pair terms (:func:`weighted_terms`) and the negotiation by omega_ij = max(0, 2 w_ij
+- 1) (``agent.trust.gate``, eq. T2), as ``TrustAgent`` does.  Every formula is the array form
+of the scalar one in ``agent/trust.py``, evaluated in the same order (the neighbours l of the
+residual in ascending id, coordinate-descent sweeps rank by rank), so a flock's w_ij is the
+reference's to ~1e-12.
 """
 
 from __future__ import annotations
@@ -246,6 +247,7 @@ def _box_lsq(target: np.ndarray, E: np.ndarray, LO: np.ndarray, HI: np.ndarray) 
 def weighted_terms(
     terms: np.ndarray, w: np.ndarray, dist: np.ndarray, rel: np.ndarray, d_s: np.ndarray, k_c: Any
 ) -> np.ndarray:
-    """eq. T2 on the pair terms of ``agent.law.interaction_terms``: w terms + (1 - w) safety."""
+    """eq. T2 on the pair terms of ``agent.law.interaction_terms``: omega terms + (1 - omega)
+    safety, where the caller passes ``w`` = omega_ij = ``agent.trust.gate`` (w_ij), not w_ij."""
     fs = trust.safety(dist, d_s, k_c)
     return w[:, None] * terms + (1.0 - w)[:, None] * (fs[:, None] * rel)

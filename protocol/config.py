@@ -83,7 +83,11 @@ class AgentParams:
         True, "-", "-", "trust evidence from the motion residual (j's acceleration vs i's law)"
     )
     trust_distance: bool = param(
-        True, "-", "-", "trust evidence from the distance (dhat_ji below d_min_i - delta)"
+        True,
+        "-",
+        "-",
+        "trust evidence from the distance (dhat_ji below d_min_i - delta; never with negotiate "
+        "off)",
     )
     trust_tol: float = param(
         4.0, "a_0", "m/s^2", "residual tolerance: no evidence below a_0, full evidence at 2 a_0"
@@ -99,7 +103,11 @@ class AgentParams:
         2.5, "d_s", "m", "safety distance: an untrusted neighbour is still repelled below it"
     )
     trust_speed: float = param(
-        5.0, "v_w", "m/s", "the neighbours' speed limit (the world's v_max) the residual allows for"
+        5.0,
+        "v_w",
+        "m/s",
+        "the neighbours' speed limit the residual allows for (its own value: set it to the "
+        "world's v_max)",
     )
 
     def validate(self, ts: float, dim: int, who: str = "agent") -> None:
@@ -139,8 +147,12 @@ class AgentParams:
                 "trust_margin",
             ):
                 _positive(self, name, who)
-            if self.trust_safe < 0:
-                raise ConfigError(f"{who}: trust_safe must be >= 0, got {self.trust_safe}")
+            if not 0 <= self.trust_safe < self.d_min:
+                raise ConfigError(
+                    f"{who}: trust_safe must be >= 0 and below d_min ({self.d_min}), got "
+                    f"{self.trust_safe} (d_s at or above d_min widens the honest set past the "
+                    "bounds, and hides a close adversary)"
+                )
             for name in ("trust_decay", "trust_recover"):
                 if ts / getattr(self, name) > 1:
                     raise ConfigError(f"{who}: ts / {name} > 1 makes the trust update overshoot")

@@ -98,6 +98,29 @@ def test_a_distrusted_neighbour_is_ignored_but_still_repelled_below_d_s() -> Non
     assert a.d[1] == d_before  # and it takes no part in the negotiation
 
 
+def test_a_step_that_raises_leaves_the_trust_state_as_it_was() -> None:
+    """A step the law fails on (agent.process rejects it) changes no w_ij and not the
+    remembered step k - 1; the agent then runs on as the paper's Agent does.  Before the fix
+    a new neighbour kept w = 1 without a dhat, and every later step raised a KeyError."""
+    p = replace(AgentParams(), trust=True)
+    a, plain = trust.TrustAgent(9, p, TS), Agent(9, AgentParams(), TS)
+    o0 = obs(0, [0.0, 0.0], {1: [5.0, 0.0], 2: [5.0, 1e-30]})  # j = 1, l = 2 1e-30 m apart
+    assert a.step(o0) == plain.step(o0)
+    w0, prev0 = dict(a.w), a._prev
+    with pytest.raises(ArithmeticError):  # the residual of j = 1: cohesion at D_jl = 1e-30
+        a.step(obs(1, [0.0, 0.0], {0: [-6.0, 0.0], 1: [5.0, 0.0], 2: [5.0, 1e-30]}))
+    assert a.w == w0 and a._prev is prev0 and 0 not in a.w  # new neighbour 0: no w either
+    o2 = obs(2, [0.0, 0.0], {0: [-6.0, 0.0], 1: [5.0, 0.0]})
+    assert a.step(o2) == plain.step(o2)  # as if step 1 never came: the paper's command
+    assert a.d == plain.d and a.dhat == plain.dhat and set(a.w) == {0, 1, 2}
+    # a failing command (a new neighbour at D = 1e-30 from i) rolls back the trust update too
+    a.w[1] = 0.7
+    w2, prev2 = dict(a.w), a._prev
+    with pytest.raises(ArithmeticError):
+        a.step(obs(3, [0.0, 0.0], {1: [5.0, 0.0], 3: [1e-30, 0.0]}))
+    assert a.w == w2 and a._prev is prev2
+
+
 def test_with_full_trust_the_command_is_the_papers() -> None:
     nb = {1: [4.0, 1.0], 2: [-6.0, 3.0], 5: [0.5, 9.0]}
     plain = Agent(0, AgentParams(), TS)
@@ -121,6 +144,7 @@ def test_invalid_trust_parameters_are_refused() -> None:
         {"trust_recover": 0.0},
         {"trust_tol": -1.0},
         {"trust_safe": -1.0},
+        {"trust_safe": AgentParams().d_min},  # at d_min: the honest set past the bounds
     ):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             replace(AgentParams(), trust=True, **bad).validate(TS, 2)
