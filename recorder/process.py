@@ -573,6 +573,8 @@ class RecorderProcess:
                 self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
                 reason = "world vanished"
                 break
+        for sub in self._keep[:3]:  # no more states, telemetry nor lifecycle: a world still
+            sub.undeclare()  # sending faster than we read would keep the drain below going
         if self.mismatch:
             return self._refuse_run()
         self.drain()  # what came before the end is checked too (its rejects are counted)
