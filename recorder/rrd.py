@@ -294,6 +294,7 @@ class RunRecorder:
         self._heatmap_dirty = False
         self._last_heatmap_k = -1
         self._last_sent_k = -1  # the step of the last row sent to the file
+        self._sent_parts = 0  # parts of _buf's batch already sent (an interrupted _send)
         self.trust = (  # w_ij of the trust extension (recorder/trust_rrd.py), when on
             trust_rrd.TrustTrack(self.slots, config.steps, HEATMAP_COLUMNS)
             if trust_rrd.has_trust(config) and not self.large  # (n, n): dense flocks only
@@ -481,6 +482,8 @@ class RunRecorder:
         if k % self.trail_stride == 0 and not self.large:
             self._trail.append((ids_t, x))
             row.trail = self._trail_strips(ids_t)
+        if self._sent_parts:  # a batch whose sending was interrupted: finish it as it was
+            self.flush()
         self._buf.append(row)
         self._buf_cells += len(pairs.i) if self.large else m * m
         self.steps_logged += 1
@@ -630,17 +633,26 @@ class RunRecorder:
     def _send(self, rows: list[_Row]) -> None:
         """Send a batch of steps, one ``send_columns`` (or a few) per entity; the raw state
         last, so a step whose state is in the file has all its other rows too, even when the
-        file is cut in the middle of a flush."""
+        file is cut in the middle of a flush.  Interrupted (Ctrl-C in an in-process run), the
+        same batch sent again at the close starts at the first part not sent: no entity gets
+        a step's rows twice."""
         b = _Batch(rows)
-        self._send_metrics(b)
-        self._send_d(b)
-        self._send_agents(b)
-        self._send_pins(b)
-        self._send_edges(b)
-        self._send_trails(b)
+        parts = [
+            self._send_metrics,
+            self._send_d,
+            self._send_agents,
+            self._send_pins,
+            self._send_edges,
+            self._send_trails,
+        ]
         if self.trust is not None:
-            self.trust.send(self.rec, b.rows, b.index())
-        self._send_state(b)
+            trust = self.trust
+            parts.append(lambda b: trust.send(self.rec, b.rows, b.index()))
+        parts.append(self._send_state)
+        for part in parts[self._sent_parts :]:
+            part(b)
+            self._sent_parts += 1
+        self._sent_parts = 0
 
     def _points(self) -> Any:
         return rr.Points3D if self.dim == 3 else rr.Points2D

@@ -424,3 +424,49 @@ def test_a_recording_too_large_to_review_here_is_one_line_and_joiners_are_honest
     rec = load(record_run(cfg, tmp_path / "r.rrd", "r")[1])
     joined = dataclasses.replace(rec, x=np.full((rec.steps, cfg.n + 3, 2), np.nan))
     assert joined.roles == [*rec.roles, "honest", "honest", "honest"]
+
+
+def test_a_flush_interrupted_by_ctrl_c_sends_no_entity_a_step_twice(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C in an in-process run can land inside a flush: the close sent the whole batch
+    again, so the entities sent before the interrupt had those steps twice."""
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    from recorder.readback import _read_chunks
+
+    cfg = config(steps=60)
+    path = tmp_path / "i.rrd"
+    recorder = RunRecorder(cfg, path, run_id="i", flush_steps=25, flush_seconds=1e9)
+    real, calls = RunRecorder._send_edges, []
+
+    def edges_then_ctrl_c(self: RunRecorder, b: object) -> None:
+        calls.append(1)
+        if len(calls) == 2:  # the second flush, after metrics, d, agents and pins went out
+            raise KeyboardInterrupt
+        real(self, b)
+
+    monkeypatch.setattr(RunRecorder, "_send_edges", edges_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, on_step=recorder.on_step)
+    recorder.close()  # as the in-process runner's finally does
+    monkeypatch.undo()
+    plain = config(steps=49)  # steps 0-49 uninterrupted: the same two batches of 25
+    with RunRecorder(plain, tmp_path / "p.rrd", run_id="p", flush_steps=25) as whole:
+        run(plain, on_step=whole.on_step)
+
+    def rows(at: Path) -> Counter[tuple[str, int]]:
+        out: Counter[tuple[str, int]] = Counter()
+        for entity, batch in _read_chunks(at):
+            if "step" in batch.schema.names:
+                for k in batch.column("step").to_numpy(zero_copy_only=False):
+                    out[(entity, int(k))] += 1
+        return out
+
+    assert len(calls) == 3  # the interrupted batch's edges were sent at the close
+    got, want = rows(path), rows(tmp_path / "p.rrd")
+    assert {k for _, k in got} == set(range(50))  # nothing lost
+    assert got == want, sorted((got - want).items())[:5]  # and nothing twice
+    assert "/separation/error" in {ch.entity_path for ch in RrdReader(path).stream()}
