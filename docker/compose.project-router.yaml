@@ -1,8 +1,9 @@
 # Override of docker/compose.yaml for where the official eclipse/zenoh image cannot be pulled
 # (no registry reachable): the router service runs the project's own router, `python -m
-# protocol.router`, from the project image, on the same generated configuration
-# (/secure/router.json5: the settings of docker/zenoh-router.json5, the users and the run's
-# ACL).  It also logs every refusal (`denied: ...`, `refused a connection: ...`).
+# protocol.router`, from the project image, on the same generated configuration and the same
+# two mounted files (/secure/router.json5: the router's network settings, the users and the
+# run's ACL; /secure/users.txt).  It also logs the refusals (`denied: ...`, `refused a
+# connection: ...`; README, "Security", says which).
 #
 #   docker compose -f docker/compose.yaml -f docker/compose.project-router.yaml up --scale agent=7
 #

@@ -13,9 +13,13 @@
 #
 # Secure by default: the `secrets` service first writes fresh credentials, the run's access
 # control list and one Zenoh config per process into docker/secure/ (python -m
-# protocol.security init); the router authenticates every process and applies the ACL, and
-# every process logs in with its own file (--zenoh-config /secure/<user>.json5).  Replicated
-# agents (--id auto) share the user `agent`.  See the README's Security section.
+# protocol.security init --force: it replaces the previous up's); the router authenticates
+# every process and applies the ACL, and every process logs in with its own file
+# (--zenoh-config /secure/<user>.json5).  Each container gets only the files it reads, each
+# bind-mounted on its own (all containers run as the same FLOCK_UID, so a mounted file is a
+# readable file): the router router.json5 and users.txt, the world world.json5, the recorder
+# recorder.json5, the agents agent.json5 (replicated agents, --id auto, share the user
+# `agent`).  See the README's Security section.
 #
 # The world waits for AGENTS agents (--expect) and for the recorder (--wait-recorder), runs
 # the scenario in lockstep and exits; the agents and the recorder exit after it, the recording
@@ -41,8 +45,6 @@ x-process: &process
     dockerfile: docker/Dockerfile
   init: true # tini as PID 1 forwards SIGTERM to the process and reaps it
   user: "${FLOCK_UID:-10001}:${FLOCK_GID:-10001}"
-  volumes:
-    - ./secure:/secure:ro # this process's credentials, written by the secrets service
   restart: "no"
   stop_signal: SIGTERM
   stop_grace_period: 15s
@@ -77,17 +79,20 @@ services:
       - --auto-agents
       - --listen
       - tcp/0.0.0.0:7447
+      - --force
     volumes:
-      - ./secure:/secure
+      - ./secure:/secure # the only container that sees the whole folder
     healthcheck:
       disable: true
 
   router:
     image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
-    # router.json5: the settings of docker/zenoh-router.json5, the users and the run's ACL
+    # router.json5, written by the secrets service: the router's network settings (those of
+    # python -m protocol.router, listening on tcp/0.0.0.0:7447), the users and the run's ACL
     command: ["-c", "/secure/router.json5"]
     volumes:
-      - ./secure:/secure:ro
+      - ./secure/router.json5:/secure/router.json5:ro
+      - ./secure/users.txt:/secure/users.txt:ro # router.json5's dictionary_file
     depends_on:
       secrets:
         condition: service_completed_successfully
@@ -124,7 +129,7 @@ services:
       - ${SEED:-0}
     volumes:
       - ../runs:/runs
-      - ./secure:/secure:ro
+      - ./secure/recorder.json5:/secure/recorder.json5:ro
     stop_grace_period: 60s # let it write the last steps and close the file
     depends_on:
       router:
@@ -148,6 +153,8 @@ services:
       - ${AGENTS:-7}
       - --seed
       - ${SEED:-0}
+    volumes:
+      - ./secure/agent.json5:/secure/agent.json5:ro
     deploy:
       replicas: 7 # so a plain `up` runs the scenario's 7; --scale agent=N overrides
     depends_on:
@@ -173,6 +180,8 @@ services:
       - ${AGENTS:-7}
       - --seed
       - ${SEED:-0}
+    volumes:
+      - ./secure/world.json5:/secure/world.json5:ro
     depends_on:
       router:
         condition: service_healthy

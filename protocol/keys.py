@@ -46,6 +46,7 @@ class Keys:
         self.summary = f"{self.root}/summary"
         self.join_all = f"{self.root}/join/*"  # the world's queryable
         self.join_auto = f"{self.root}/join/auto"  # --id auto: the lowest free id
+        self.beacon_all = f"{self.root}/beacon/*"  # the world's puts (the ACL grants it)
         self.command_all = f"{self.root}/command/*"
         self.telemetry_all = f"{self.root}/telemetry/*"
         self.agent_presence_all = f"{self.root}/presence/agent/*"

@@ -5,8 +5,13 @@ Every other process of a run is a client of it.  It runs until SIGINT or SIGTERM
 Secure mode (see :mod:`protocol.security`): ``--secure DIR`` loads ``DIR/router.json5``
 (written by ``python -m protocol.security init DIR ...``: the user/password dictionary, the
 run's access control and, if made with ``--tls``, mutual TLS), or give the parts with
-``--users FILE`` and ``--acl FILE``.  With access control on, every refused message and
-refused connection is logged (one line per new kind, then at 10, 100, ... times).
+``--users FILE`` and ``--acl FILE``.  With access control on, every message the ACL refuses
+and every connection refused for failed authentication is logged (one line per new kind, then
+at 10, 100, ... times).  Not logged: a second session of a live Zenoh id (Zenoh refuses it
+before authentication, as one link too many), nor a session that logs in with a pinned id
+whose owner is not connected (it is admitted: README, "What is not protected").  A
+``RUST_LOG`` in the environment replaces the log directives this needs
+(``protocol.security.LOG_DIRECTIVES``), and then nothing is logged unless it includes them.
 """
 
 from __future__ import annotations

@@ -184,6 +184,26 @@ def bind_mounts(svc: dict[str, Any]) -> list[tuple[Path, str, str]]:
     return out
 
 
+def secure_mounts(svc: dict[str, Any]) -> dict[str, str]:
+    """The service's bind mounts of the secrets folder: container path -> mode.  Each must be
+    the file of the same name in docker/secure/ (or the whole folder, at /secure)."""
+    out = {}
+    for src, dst, mode in bind_mounts(svc):
+        if dst == SECURE or dst.startswith(SECURE + "/"):
+            assert src == DOCKER / "secure" / dst[len(SECURE) + 1 :], (src, dst)
+            out[dst] = mode
+    return out
+
+
+def run_secrets(svc: dict[str, Any], out: Path) -> subprocess.CompletedProcess[str]:
+    """The secrets service's command, here, writing into ``out`` instead of /secure."""
+    mod, argv = module_of([str(a) for a in svc["command"]])
+    argv = [str(out) if a == SECURE else a for a in argv]
+    return subprocess.run(
+        [sys.executable, "-m", mod, *argv], capture_output=True, text=True, timeout=60, env=env()
+    )
+
+
 def dockerfile_lines() -> list[str]:
     """Instructions of the Dockerfile, continuation lines joined, comments dropped."""
     out, cur = [], ""
@@ -294,10 +314,11 @@ def test_router_service_uses_the_official_image_and_the_mounted_config(
     assert router["image"].startswith("eclipse/zenoh:")
     cmd = [str(a) for a in router["command"]]
     assert cmd[0] == "-c"  # the image's entrypoint runs `zenohd "$@"`
-    # its config is the one the secrets service writes: the settings of zenoh-router.json5,
-    # the users and the run's ACL (see test_secrets_service_writes_the_runs_credentials)
+    # its config is the one the secrets service writes: the router's network settings, the
+    # users and the run's ACL (see test_secrets_service_writes_the_runs_credentials); it gets
+    # that file and the dictionary it names, nothing else of the folder
     assert cmd[1] == f"{SECURE}/router.json5"
-    assert (DOCKER / "secure", SECURE, "ro") in bind_mounts(router)
+    assert secure_mounts(router) == {f"{SECURE}/router.json5": "ro", f"{SECURE}/users.txt": "ro"}
     dep = router["depends_on"]["secrets"]["condition"]
     assert dep == "service_completed_successfully"
     assert "7447" in " ".join(router["healthcheck"]["test"])
@@ -350,33 +371,32 @@ def test_secrets_service_writes_the_runs_credentials(
     compose: dict[str, Any], tmp_path: Path
 ) -> None:
     """The secrets service's command, run here, writes what the router and every process
-    mount: a router config with the settings of docker/zenoh-router.json5, users and the ACL
-    of the same run id and agent count as the processes."""
+    mount: a router config with the network settings of ``python -m protocol.router``
+    (listening on every interface), users and the ACL of the same run id and agent count as
+    the processes; and it runs again on its own output (every `up` runs it)."""
     import zenoh
+
+    from protocol.transport import make_config
 
     svcs = services(compose)
     sec = svcs["secrets"]
-    assert (DOCKER / "secure", SECURE, "rw") in bind_mounts(sec)
+    assert secure_mounts(sec) == {SECURE: "rw"}
     assert sec["restart"] == "no" and sec["healthcheck"] == {"disable": True}
-    cmd = [str(a) for a in sec["command"]]
-    mod, argv = module_of(cmd)
-    assert mod == "protocol.security"
-    argv = [str(tmp_path) if a == SECURE else a for a in argv]
-    res = subprocess.run(
-        [sys.executable, "-m", mod, *argv], capture_output=True, text=True, timeout=60, env=env()
-    )
+    assert module_of([str(a) for a in sec["command"]])[0] == "protocol.security"
+    res = run_secrets(sec, tmp_path)
     assert res.returncode == 0, res.stderr
     conf = zenoh.Config.from_file(str(tmp_path / "router.json5"))
-    base = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    ours = make_config("router", listen=["tcp/0.0.0.0:7447"])
     for key in (
         "mode",
-        "listen/endpoints",
         "scouting/multicast/enabled",
         "scouting/gossip/enabled",
         "transport/shared_memory/enabled",
+        "transport/unicast/max_sessions",
         "transport/link/tx/queue/size/data_low",
     ):
-        assert conf.get_json(key) == base.get_json(key), key
+        assert conf.get_json(key) == ours.get_json(key), key
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
     _, world = command(svcs["world"])
@@ -386,29 +406,77 @@ def test_secrets_service_writes_the_runs_credentials(
     n = int(str(world["--n"]))
     assert {"world", "recorder", "agent"} <= set(users)
     assert f"agent-{n - 1}" in users and f"agent-{n}" not in users
+    # the next `up` runs it on this folder again: it replaces the material (--force)
+    (tmp_path / "agent-99.json5").write_text("{}")  # an earlier, larger run's
+    old = (tmp_path / "users.txt").read_text()
+    res = run_secrets(sec, tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "users.txt").read_text() != old
+    assert not (tmp_path / "agent-99.json5").exists()
 
 
-def test_router_config_is_a_zenoh_router_config_that_opens() -> None:
+def test_each_container_gets_only_the_secure_files_it_reads(
+    compose: dict[str, Any], tmp_path: Path
+) -> None:
+    """Every project container runs as the same FLOCK_UID, so whatever of docker/secure/ is
+    mounted in it, it can read: the world, the recorder and the agents get their own Zenoh
+    config only, the router its config and the dictionary that config names (every file a
+    config names is mounted with it), and no container but the secrets step sees users.txt's
+    passwords or another process's credentials."""
+    svcs = services(compose)
+    assert run_secrets(svcs["secrets"], tmp_path).returncode == 0
+
+    def named_files(config: str) -> set[str]:
+        """The files a generated config names, as the container sees them."""
+        found: set[str] = set()
+
+        def walk(node: Any) -> None:
+            if isinstance(node, dict):
+                [walk(v) for v in node.values()]
+            elif isinstance(node, list):
+                [walk(v) for v in node]
+            elif isinstance(node, str) and node.startswith(str(tmp_path) + "/"):
+                found.add(SECURE + node[len(str(tmp_path)) :])
+
+        walk(json.loads((tmp_path / Path(config).name).read_text()))
+        return found
+
+    want = {
+        "world": {f"{SECURE}/world.json5"},
+        "recorder": {f"{SECURE}/recorder.json5"},
+        "agent": {f"{SECURE}/agent.json5"},
+        "router": {f"{SECURE}/router.json5", f"{SECURE}/users.txt"},
+    }
+    for name, files in want.items():
+        svc = svcs[name]
+        config = (
+            str(svc["command"][1]) if name == "router" else str(command(svc)[1]["--zenoh-config"])
+        )
+        assert secure_mounts(svc) == dict.fromkeys(files, "ro"), name
+        assert {config, *named_files(config)} == files, name
+    with_users = [n for n, svc in svcs.items() if f"{SECURE}/users.txt" in secure_mounts(svc)]
+    assert with_users == ["router"]
+    whole = [n for n, svc in svcs.items() if SECURE in secure_mounts(svc)]
+    assert whole == ["secrets"]
+
+
+def test_router_config_is_a_zenoh_router_config_that_opens(
+    compose: dict[str, Any], tmp_path: Path
+) -> None:
+    """The router.json5 the secrets step writes opens a router (on a free loopback port
+    instead of 0.0.0.0:7447), which an agent of the compose file joins with its config."""
     import zenoh
 
-    from protocol.transport import DATA_LOW_BATCHES, make_config
+    from protocol.transport import make_config
 
-    conf = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
-    get = lambda key: json.loads(conf.get_json(key))  # noqa: E731
-    assert get("mode") == "router"
-    assert get("listen/endpoints") == ["tcp/0.0.0.0:7447"]
-    assert get("scouting/multicast/enabled") is False
-    assert get("scouting/gossip/enabled") is False
-    assert get("transport/shared_memory/enabled") is False
-    assert get("transport/unicast/max_sessions") >= 1000
-    assert get("transport/link/tx/queue/size/data_low") == DATA_LOW_BATCHES
-    # a router really opens with it (on a free loopback port instead of 0.0.0.0:7447) and a
-    # client of the project's own config joins it
+    assert run_secrets(services(compose)["secrets"], tmp_path).returncode == 0
+    conf = zenoh.Config.from_file(str(tmp_path / "router.json5"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     router = zenoh.open(conf)
     try:
-        client = zenoh.open(make_config("client", connect=[endpoint]))
+        agent_conf = str(tmp_path / "agent.json5")
+        client = zenoh.open(make_config("client", connect=[endpoint], config_file=agent_conf))
         try:
             routers = wait_for(lambda: list(client.info.routers_zid()), 10, "the router's zid")
             assert str(routers[0]) == str(router.info.zid())
@@ -428,10 +496,11 @@ def test_every_command_is_an_invocation_of_one_run(compose: dict[str, Any]) -> N
         mod, f = command(svcs[name])
         assert mod == name
         assert f["--connect"] == ROUTER_ENDPOINT, name
-        # secure by default: each logs in with its own credentials from the secrets volume
+        # secure by default: each logs in with its own credentials, mounted from the secrets
+        # folder (test_each_container_gets_only_the_secure_files_it_reads)
         user = "agent" if name == "agent" else name
         assert f["--zenoh-config"] == f"{SECURE}/{user}.json5", name
-        assert (DOCKER / "secure", SECURE, "ro") in bind_mounts(svcs[name]), name
+        assert f["--zenoh-config"] in secure_mounts(svcs[name]), name
         got[name] = f
     run = [{k: v for k, v in f.items() if k not in PROCESS_FLAGS} for f in got.values()]
     assert run[0] == run[1] == run[2], run

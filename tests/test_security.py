@@ -362,3 +362,120 @@ def test_the_zenohd_router_file_has_the_network_settings_of_the_projects_router(
     assert ROUTER_NETWORK["transport/link/tx/queue/size/data_low"] == DATA_LOW_BATCHES == 16
     client = make_config("client", connect=["tcp/127.0.0.1:7447"])
     assert json.loads(client.get_json("transport/link/tx/queue/size/data_low")) == 16
+
+
+# -- the generated material: never stale, private from its creation ------------------------
+def security_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    """``python -m protocol.security ARGV`` in this process: (exit status, stderr)."""
+    try:
+        code = security.main(list(argv))
+    except SystemExit as e:  # argparse's refusals
+        code = int(e.code or 0)
+    return code, capsys.readouterr().err
+
+
+def test_init_refuses_an_earlier_runs_folder_and_force_leaves_nothing_stale(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A second init on a folder of a run refuses (its processes may still log in with that
+    material); --force replaces it, and nothing of the earlier, larger TLS run is left: no
+    agent-5.json5 of a run of 3, no certificates of the old CA."""
+    if not security.have_cryptography():
+        pytest.skip("needs cryptography")
+    out = tmp_path / "sec"
+    big = ("init", str(out), "--run-id", "r", "--n", "6", "--tls")
+    assert security_cli(capsys, *big)[0] == 0
+    (out / "notes.txt").write_text("mine")  # not generated: left alone
+    before = {f: f.read_bytes() for f in out.rglob("*") if f.is_file()}
+    small = ("init", str(out), "--run-id", "r", "--n", "3")
+    code, err = security_cli(capsys, *small)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"security: {out} already holds a run's material" in err and "--force" in err
+    assert {f: f.read_bytes() for f in out.rglob("*") if f.is_file()} == before
+    assert security_cli(capsys, *small, "--force")[0] == 0
+    left = sorted(str(f.relative_to(out)) for f in out.rglob("*"))
+    users = ["world", "recorder", "spawn", "agent-0", "agent-1", "agent-2"]
+    assert left == sorted(
+        ["users.txt", "acl.json5", "router.json5", "notes.txt"] + [f"{u}.json5" for u in users]
+    )
+    assert (out / "users.txt").read_bytes() != before[out / "users.txt"]
+    # the certs subcommand alike, on a folder of PEM files
+    certs = tmp_path / "certs"
+    assert security_cli(capsys, "certs", str(certs), "--agents", "2", "--names", "old")[0] == 0
+    code, err = security_cli(capsys, "certs", str(certs), "--agents", "1")
+    assert code == 2 and "already holds certificates" in err and "--force" in err, err
+    assert security_cli(capsys, "certs", str(certs), "--agents", "1", "--force")[0] == 0
+    names = ["ca", "router", "world", "recorder", "spawn", "agent-0"]
+    want = {"ca.pem", *(f"{n}.pem" for n in names[1:]), *(f"{n}-key.pem" for n in names[1:])}
+    assert {f.name for f in certs.iterdir()} == want
+
+
+def test_secrets_are_created_private_whatever_the_umask(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every file of init (ACL included) is 0600 and every folder 0700 from its creation: with
+    umask 0 and chmod made a no-op (no narrowing after the fact), nothing is readable by
+    others.  The CA's private key is not written at all."""
+    if not security.have_cryptography():
+        pytest.skip("needs cryptography")
+    monkeypatch.setattr(os, "chmod", lambda *a, **k: None)
+    old = os.umask(0)
+    try:
+        sec = security.init(tmp_path / "sec", "r", 2, tls=True)
+        certs = security.make_certs(tmp_path / "only-certs", ["router", "agent-0"])
+    finally:
+        os.umask(old)
+    for d in (sec.dir, sec.dir / "certs", certs):
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700, d
+    public = {"ca.pem", "router.pem", "agent-0.pem", "agent-1.pem", "world.pem"}
+    public |= {"recorder.pem", "spawn.pem"}
+    for f in [*sec.dir.rglob("*"), *certs.iterdir()]:
+        if f.is_file() and f.name not in public:  # certificates are public
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    assert (sec.dir / "acl.json5").is_file()
+    assert not list(tmp_path.rglob("ca-key*")), "the CA's key was left behind"
+
+
+@pytest.mark.skipif(not security.have_cryptography(), reason="needs cryptography")
+def test_certificates_name_the_router_hosts_and_expire_in_a_week(tmp_path: Path) -> None:
+    from cryptography import x509
+
+    sec = security.init(tmp_path, "r", 1, tls=True, router_hosts=["10.1.2.3", "a.example"])
+    cert = x509.load_pem_x509_certificate((sec.dir / "certs" / "router.pem").read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "a.example" in sans.get_values_for_type(x509.DNSName)
+    assert "10.1.2.3" in {str(ip) for ip in sans.get_values_for_type(x509.IPAddress)}
+    life = cert.not_valid_after_utc - cert.not_valid_before_utc
+    assert life.total_seconds() == 7 * 86400 + 5 * 60  # 7 days, from 5 minutes before
+
+
+def test_init_refuses_a_listen_endpoint_its_router_cannot_open(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--tls makes the router TLS-only: a tcp/ endpoint failed only when the router started
+    ("Unsupported protocol: tcp"), and a tls/ one without --tls has no certificate."""
+    out = tmp_path / "sec"
+    base = ("init", str(out), "--run-id", "r", "--n", "2")
+    code, err = security_cli(capsys, *base, "--tls", "--listen", "tcp/0.0.0.0:7447")
+    assert code == 2, err
+    assert "--listen tcp/0.0.0.0:7447: with --tls the router accepts TLS only" in err
+    code, err = security_cli(capsys, *base, "--listen", "tls/0.0.0.0:7447")
+    assert code == 2 and "a TLS endpoint needs --tls" in err, err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="TLS only"):
+        security.init(out, "r", 2, tls=True, listen=["tcp/127.0.0.1:7447"])
+
+
+def test_the_pinned_id_is_the_formula_docs_protocol_gives(tmp_path: Path) -> None:
+    """docs/protocol.md, section 11: a foreign agent given only its user and password
+    computes the id the ACL requires; the shared ``agent`` user has none."""
+    import hashlib
+
+    sec = security.init(tmp_path, "r", 4, auto_agents=True)
+    pw = sec.password("agent-3").encode()
+    want = "a" + hashlib.sha256(b"flock-zid\0agent-3\0" + pw).hexdigest()[:31]
+    assert json.loads(sec.config("agent-3").read_text())["id"] == want
+    assert "id" not in json.loads(sec.config(security.AUTO_AGENT).read_text())
+    acl = json.loads((tmp_path / "acl.json5").read_text())["access_control"]
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["agent-3"]["zids"] == [want] and "zids" not in subjects["agent"]

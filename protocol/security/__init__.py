@@ -3,8 +3,9 @@
 Everything a secure run needs is generated from its run id and agent count into one directory
 (``python -m protocol.security init DIR --run-id R --n 7``): the rules, the files and the
 commands are described in :mod:`protocol.security.cli`.  Parts: ``names`` (users and files),
-``acl`` (what each user may do), ``certs`` (a throwaway CA), ``files`` (writing the material),
-``denials`` (the router's log of refusals), ``cli`` (the command line).
+``acl`` (what each user may do), ``certs`` (a throwaway CA), ``private`` (files of mode 0600),
+``files`` (writing the material), ``denials`` (the router's log of refusals), ``cli`` (the
+command line).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from protocol.security.names import (
     ACL_FILE,
     AUTO_AGENT,
     CA_CERT,
-    CA_KEY,
+    CERTS_DIR,
     RECORDER,
     ROUTER_CN,
     ROUTER_FILE,
@@ -33,7 +34,7 @@ __all__ = [
     "ACL_FILE",
     "AUTO_AGENT",
     "CA_CERT",
-    "CA_KEY",
+    "CERTS_DIR",
     "LOG_DIRECTIVES",
     "RECORDER",
     "ROUTER_CN",

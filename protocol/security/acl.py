@@ -45,11 +45,10 @@ def _widen(key: str) -> str:
 
 def _grants(keys: Keys, user: str) -> list[_Grant]:
     k = keys
-    beacon_all = f"{k.root}/beacon/*"
     ing, egr = "ingress", "egress"
     if user == WORLD:
         return [
-            _Grant(["put"], [beacon_all, k.state, k.progress, k.lifecycle_all], ing),
+            _Grant(["put"], [k.beacon_all, k.state, k.progress, k.lifecycle_all], ing),
             _Grant(["declare_subscriber"], [k.command_all], ing),
             _Grant(["declare_queryable"], [k.join_all], ing),
             _Grant(["reply"], [k.join_all], ing),
@@ -77,22 +76,29 @@ def _grants(keys: Keys, user: str) -> list[_Grant]:
         subs = [k.progress, k.lifecycle_all, k.summary]
         return [_Grant(["declare_subscriber"], subs, ing), _Grant(["put"], subs, egr)]
     if user == AUTO_AGENT:  # any agent key, but it may only ask for the lowest free id
-        return _agent_grants(keys, "*", keys.join_auto)
+        return _agent_grants(keys, None)
     if user.startswith("agent-") and user[6:].isdigit():
-        return _agent_grants(keys, user[6:], keys.join(int(user[6:])))
+        return _agent_grants(keys, int(user[6:]))
     raise ValueError(f"unknown user {user!r}")
 
 
-def _agent_grants(k: Keys, i: str, join: str) -> list[_Grant]:
-    root = k.root
+def _agent_grants(k: Keys, i: int | None) -> list[_Grant]:
+    """Agent ``i``'s grants; None: any agent's keys (the shared ``agent`` user), join/auto."""
+    if i is None:
+        command, telemetry, presence = k.command_all, k.telemetry_all, k.agent_presence_all
+        beacon = k.beacon_all
+    else:
+        command, telemetry, presence = k.command(i), k.telemetry(i), k.agent_presence(i)
+        beacon = k.beacon(i)
+    join = k.join(i)  # join/<i>, or join/auto
     ing, egr = "ingress", "egress"
     return [
-        _Grant(["put"], [f"{root}/command/{i}", f"{root}/telemetry/{i}"], ing),
-        _Grant(["declare_subscriber"], [f"{root}/beacon/{i}"], ing),
-        _Grant(["liveliness_token"], [f"{root}/presence/agent/{i}"], ing),
+        _Grant(["put"], [command, telemetry], ing),
+        _Grant(["declare_subscriber"], [beacon], ing),
+        _Grant(["liveliness_token"], [presence], ing),
         _Grant(["query"], [join], ing),
         _Grant(["declare_liveliness_subscriber", "liveliness_query"], [k.world_presence], ing),
-        _Grant(["put"], [f"{root}/beacon/{i}"], egr),
+        _Grant(["put"], [beacon], egr),
         _Grant(["reply"], [join], egr),
         _Grant(["liveliness_token"], [k.world_presence], egr),
     ]

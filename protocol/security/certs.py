@@ -1,4 +1,9 @@
-"""A throwaway certificate authority and per-process certificates, for mutual TLS."""
+"""A throwaway certificate authority and per-process certificates, for mutual TLS.
+
+The CA's private key lives only in memory while :func:`make_certs` signs: it is never written,
+so the folder holds nothing that could sign another certificate, and a run that needs more
+certificates makes a new CA (``certs DIR --force``, or ``init --tls`` again).
+"""
 
 from __future__ import annotations
 
@@ -7,25 +12,47 @@ import ipaddress
 from pathlib import Path
 from typing import Any
 
-from protocol.security.names import CA_CERT, CA_KEY, ROUTER_CN
+from protocol.security.names import CA_CERT, ROUTER_CN
+from protocol.security.private import private_dir, write_private
+
+DAYS = 7  # how long the certificates are valid (from 5 minutes before they are made)
+
+
+class MaterialExists(Exception):
+    """A folder already holds generated material (another run's): pass ``force`` to replace it."""
+
+
+def cert_files(out: Path) -> list[Path]:
+    """The PEM files in ``out``: what :func:`make_certs` writes (an earlier run's too)."""
+    return sorted(out.glob("*.pem")) if out.is_dir() else []
 
 
 def make_certs(
-    out: Path, names: list[str], days: int = 7, router_hosts: list[str] | None = None
+    out: Path,
+    names: list[str],
+    days: int = DAYS,
+    router_hosts: list[str] | None = None,
+    force: bool = False,
 ) -> Path:
-    """A throwaway CA and one key + certificate per name (CN = name) in ``out``.
+    """A throwaway CA and one key + certificate per name (CN = name) in ``out`` (mode 0700).
 
     The router's certificate is valid for 127.0.0.1, ::1, localhost and ``router_hosts``
-    (names or IP addresses: the host clients name in ``--connect tls/HOST:PORT``).  Needs the
-    ``cryptography`` package.
+    (names or IP addresses: the host clients name in ``--connect tls/HOST:PORT``).  A folder
+    that already holds PEM files is refused (:class:`MaterialExists`) unless ``force``, which first
+    deletes every ``*.pem`` in it, so no certificate or key of an earlier CA is left behind.
+    The CA's key is not kept (module docstring).  Needs the ``cryptography`` package.
     """
     from cryptography.hazmat.primitives import serialization
 
-    out.mkdir(parents=True, exist_ok=True)
+    old = cert_files(out)
+    if old and not force:
+        raise MaterialExists(f"{out} already holds certificates ({old[0].name}, ...)")
+    private_dir(out)
+    for f in old:
+        f.unlink()
     now = datetime.datetime.now(datetime.UTC)
     valid = (now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days))
     ca_key, ca = _ca(valid)
-    _write_key(out / CA_KEY, ca_key)
     (out / CA_CERT).write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     for name in names:
         hosts = (
@@ -40,14 +67,12 @@ def make_certs(
 def _write_key(path: Path, key: Any) -> None:
     from cryptography.hazmat.primitives import serialization
 
-    path.write_bytes(
-        key.private_bytes(
-            serialization.Encoding.PEM,
-            serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption(),
-        )
+    pem = key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
     )
-    path.chmod(0o600)
+    write_private(path, pem)
 
 
 def _ca(valid: tuple[datetime.datetime, datetime.datetime]) -> tuple[Any, Any]:
@@ -130,6 +155,3 @@ def have_cryptography() -> bool:
     except ImportError:
         return False
     return True
-
-
-# -- Zenoh configs --------------------------------------------------------------------------

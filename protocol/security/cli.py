@@ -4,10 +4,10 @@ In secure mode the router authenticates every process and enforces, per process,
 it may publish on and subscribe to (Zenoh's ``access_control``).  Everything is generated from
 the run id and the agent count into one directory::
 
-    python -m protocol.security init DIR --run-id R --n 7 [--tls] [--auto-agents]
-    python -m protocol.security certs DIR --agents 7        # only the TLS material
+    python -m protocol.security init DIR --run-id R --n 7 [--tls] [--auto-agents] [--force]
+    python -m protocol.security certs DIR --agents 7 [--force]   # only the TLS material
 
-which writes
+which writes (DIR of mode 0700, every secret in it 0600)
 
 * ``users.txt``: the router's user/password dictionary (``user:password`` a line), one user
   per process: ``world``, ``recorder``, ``spawn`` (the supervisor, and test observers),
@@ -15,7 +15,15 @@ which writes
 * ``acl.json5``: the access-control rules (default deny), see :func:`acl`;
 * ``router.json5``: the router's Zenoh config (dictionary, ACL, and TLS with ``--tls``);
 * ``<user>.json5``: one Zenoh config per process, its own user and password (and its own
-  client certificate with ``--tls``), to pass with ``--zenoh-config``.
+  client certificate with ``--tls``), to pass with ``--zenoh-config``;
+* with ``--tls``, ``certs/``: the throwaway CA's certificate ``ca.pem`` and a key and
+  certificate per process, valid for 7 days.  The CA's key is never written: nothing can sign
+  another certificate for the run.
+
+A DIR that already holds such material (another run's, whose processes could still log in
+with it) is refused; ``--force`` deletes it first (the generated files only: ``users.txt``,
+``acl.json5``, ``router.json5``, every ``<user>.json5`` and ``certs/*.pem``; with ``certs``,
+every ``*.pem`` in DIR), so nothing of the earlier run is left.
 
 The ACL holds only on the router; a client is policed because, with scouting off, the router
 is its only way to the others.  The subjects match by username (user/password
@@ -47,8 +55,8 @@ import sys
 from pathlib import Path
 
 from protocol.keys import check_run_id
-from protocol.security.certs import have_cryptography, make_certs
-from protocol.security.files import init
+from protocol.security.certs import MaterialExists, have_cryptography, make_certs
+from protocol.security.files import init, listen_problem
 from protocol.security.names import ROUTER_CN, users_of
 
 
@@ -79,14 +87,20 @@ def main(argv: list[str] | None = None) -> int:
         metavar="ENDPOINT",
         help="make router.json5 a whole router config listening here (for zenohd)",
     )
+    force_help = "replace the generated material of an earlier run in DIR (deleted first)"
+    pi.add_argument("--force", action="store_true", help=force_help)
     pc = sub.add_parser("certs", help="only a throwaway CA and per-process certificates")
     pc.add_argument("dir", type=Path)
     pc.add_argument("--agents", type=int, required=True, help="agent-0 .. agent-<N-1>")
     pc.add_argument("--names", nargs="*", default=[], help="more certificate names")
     pc.add_argument("--router-host", action="append", default=[], help=hosts_help)
+    pc.add_argument("--force", action="store_true", help="delete every *.pem in DIR first")
     args = p.parse_args(argv)
     try:
         return _run(p, args)
+    except MaterialExists as e:
+        print(f"security: {e}: --force replaces it", file=sys.stderr)
+        return 2
     except OSError as e:  # the folder: not made, not written
         print(f"security: {args.dir}: cannot write there ({e.strerror or e})", file=sys.stderr)
         return 2
@@ -100,7 +114,7 @@ def _run(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             print("security: certs needs the cryptography package", file=sys.stderr)
             return 2
         names = [ROUTER_CN, *users_of(args.agents), *args.names]
-        make_certs(args.dir, names, router_hosts=args.router_host)
+        make_certs(args.dir, names, router_hosts=args.router_host, force=args.force)
         print(f"CA and {len(names)} certificates in {args.dir}")
         return 0
     if args.acl_by_cert and not args.tls:
@@ -111,6 +125,9 @@ def _run(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         check_run_id(args.run_id)
     except ValueError as e:
         p.error(str(e))
+    problem = listen_problem(args.listen, args.tls)
+    if problem:
+        p.error(problem)
     s = init(
         args.dir,
         args.run_id,
@@ -120,6 +137,7 @@ def _run(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         args.acl_by_cert,
         router_hosts=args.router_host,
         listen=args.listen,
+        force=args.force,
     )
     print(f"secure material of run {args.run_id} in {s.dir} (router config {s.router})")
     return 0

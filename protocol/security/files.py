@@ -9,17 +9,20 @@ from pathlib import Path
 from typing import Any
 
 from protocol.security.acl import acl
-from protocol.security.certs import have_cryptography, make_certs
+from protocol.security.certs import MaterialExists, cert_files, have_cryptography, make_certs
 from protocol.security.names import (
     ACL_FILE,
     CA_CERT,
+    CERTS_DIR,
     ROUTER_CN,
     ROUTER_FILE,
     USERS_FILE,
+    is_user,
     pinned,
     session_zid,
     users_of,
 )
+from protocol.security.private import private_dir, write_private
 from protocol.transport import DATA_LOW_BATCHES
 
 
@@ -95,11 +98,6 @@ def apply(conf: Any, settings: dict[str, Any]) -> Any:
     return conf
 
 
-def _write_private(path: Path, text: str) -> None:
-    path.write_text(text)
-    path.chmod(0o600)
-
-
 @dataclass
 class Secure:
     """The generated material of one run (see :func:`init`)."""
@@ -127,6 +125,29 @@ class Secure:
         raise KeyError(user)
 
 
+def generated(out: Path) -> list[Path]:
+    """The files in ``out`` that :func:`init` writes, of this or any earlier run: the
+    dictionary, the ACL, the router's config, ``<user>.json5`` of every possible user and
+    the certificates in ``certs/``."""
+    if not out.is_dir():
+        return []
+    top = [out / f for f in (USERS_FILE, ACL_FILE, ROUTER_FILE) if (out / f).is_file()]
+    configs = [f for f in out.glob("*.json5") if f.name != ROUTER_FILE and is_user(f.stem)]
+    return sorted({*top, *configs}) + cert_files(out / CERTS_DIR)
+
+
+def listen_problem(listen: list[str], tls: bool) -> str | None:
+    """Why a router made by ``init`` could not listen on ``listen`` (None: it can): a TLS
+    router takes TLS only, and a TLS endpoint needs the certificates of ``--tls``."""
+    for ep in listen:
+        scheme = ep.split("/", 1)[0]
+        if tls and scheme != "tls":
+            return f"--listen {ep}: with --tls the router accepts TLS only: use tls/HOST:PORT"
+        if not tls and scheme == "tls":
+            return f"--listen {ep}: a TLS endpoint needs --tls (the router's certificate)"
+    return None
+
+
 def init(
     out: Path,
     run_id: str,
@@ -136,35 +157,52 @@ def init(
     acl_by_cert: bool = False,
     router_hosts: list[str] | None = None,
     listen: list[str] | None = None,
+    force: bool = False,
 ) -> Secure:
-    """Write every credential, the ACL and the Zenoh config files of a run into ``out``.
+    """Write every credential, the ACL and the Zenoh config files of a run into ``out``
+    (a folder of mode 0700; every file in it 0600, created so).
 
     ``listen``: also make ``router.json5`` a whole router config (router mode, these
     endpoints, scouting and shared memory off, as :func:`protocol.transport.make_config`
     sets them), for a router that takes one file, such as the official ``zenohd`` image.
+
+    A folder that already holds such material (:func:`generated`: another run's, whose
+    processes may still log in with it) is refused (:class:`MaterialExists`) unless ``force``,
+    which first deletes that material, so no stale ``agent-<i>.json5`` or certificate is
+    left.  Other files in ``out`` are left alone.
     """
     if n < 0:
         raise ValueError("n must be >= 0")
+    problem = listen_problem(listen or [], tls)
+    if problem:
+        raise ValueError(problem)
+    if tls and not have_cryptography():
+        raise SystemExit("--tls needs the cryptography package: pip install cryptography")
     out = Path(out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    out.chmod(0o700)
+    old = generated(out)
+    if old and not force:
+        names = ", ".join(str(f.relative_to(out)) for f in old[:3])
+        raise MaterialExists(f"{out} already holds a run's material ({names}, ...)")
+    private_dir(out)
+    for f in old:
+        f.unlink()
+    if (out / CERTS_DIR).is_dir() and not any((out / CERTS_DIR).iterdir()):
+        (out / CERTS_DIR).rmdir()  # an earlier --tls run's, now empty
     users = users_of(n, auto_agents)
     pw = {u: secrets.token_urlsafe(18) for u in users}
-    _write_private(out / USERS_FILE, "".join(f"{u}:{pw[u]}\n" for u in users))
+    write_private(out / USERS_FILE, "".join(f"{u}:{pw[u]}\n" for u in users))
     certs = None
     if tls:
-        if not have_cryptography():
-            raise SystemExit("--tls needs the cryptography package: pip install cryptography")
-        certs = make_certs(out / "certs", [ROUTER_CN, *users], router_hosts=router_hosts)
+        certs = make_certs(out / CERTS_DIR, [ROUTER_CN, *users], router_hosts=router_hosts)
     zids = {u: session_zid(u, pw[u]) for u in users if pinned(u)}
     acl_conf = acl(run_id, n, auto_agents, by_cert=acl_by_cert, zids=zids)
-    (out / ACL_FILE).write_text(json.dumps({"access_control": acl_conf}, indent=1) + "\n")
+    write_private(out / ACL_FILE, json.dumps({"access_control": acl_conf}, indent=1) + "\n")
     router = router_settings(out / USERS_FILE, acl_conf, certs)
     if listen:
         router = {**ROUTER_NETWORK, "listen/endpoints": list(listen), **router}
-    _write_private(out / ROUTER_FILE, json.dumps(nest(router), indent=1) + "\n")
+    write_private(out / ROUTER_FILE, json.dumps(nest(router), indent=1) + "\n")
     for u in users:
-        _write_private(out / f"{u}.json5", json.dumps(nest(client_settings(u, pw[u], certs))))
+        write_private(out / f"{u}.json5", json.dumps(nest(client_settings(u, pw[u], certs))))
     return Secure(out, tls)
 
 

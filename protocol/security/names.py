@@ -7,7 +7,8 @@ import hashlib
 WORLD, RECORDER, SPAWN, AUTO_AGENT = "world", "recorder", "spawn", "agent"
 ROUTER_CN = "router"
 USERS_FILE, ACL_FILE, ROUTER_FILE = "users.txt", "acl.json5", "router.json5"
-CA_CERT, CA_KEY = "ca.pem", "ca-key.pem"
+CA_CERT = "ca.pem"  # the throwaway CA's certificate (its key is never written)
+CERTS_DIR = "certs"  # init --tls: the certificates, in DIR/certs/
 
 
 def session_zid(user: str, password: str) -> str:
@@ -29,6 +30,14 @@ def pinned(user: str) -> bool:
 
 def agent_user(i: int) -> str:
     return f"agent-{i}"
+
+
+def is_user(name: str) -> bool:
+    """Whether ``name`` is a user some run could have (``<name>.json5`` is then its config)."""
+    if name in (WORLD, RECORDER, SPAWN, AUTO_AGENT):
+        return True
+    head, _, tail = name.partition("-")
+    return head == "agent" and tail.isascii() and tail.isdigit()
 
 
 def users_of(n: int, auto_agents: bool = False) -> list[str]:
