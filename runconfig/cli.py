@@ -166,8 +166,8 @@ def overrides(args: argparse.Namespace, base: Any = None) -> dict[str, Any]:
     if getattr(args, "adversary", None):
         return out  # python -m agent --adversary KIND: the --adv-* flags are this process's
     count, kind = getattr(args, "adversaries", None), getattr(args, "adversary_kind", None)
-    params = {dest for dest, *_ in kind_flags().values() if getattr(args, dest, None) is not None}
-    if count is None and kind is None and not params:
+    adv = any(getattr(args, dest, None) is not None for dest, *_ in kind_flags().values())
+    if count is None and kind is None and not adv:
         return out
     table = dict(base) if isinstance(base, dict) else {}
     old_kind = table.pop("kind", DEFAULT_KIND)
