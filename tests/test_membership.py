@@ -234,3 +234,81 @@ def test_an_agent_that_remembers_thousands_of_neighbours_sends_telemetry_a_recor
         steps += [e["step"] for e in msg.decode_telemetry_any(payload, 0)]
     assert steps == list(range(1, 121))  # every step, once, in order
     assert len(sent) >= 10
+
+
+def bare_world(*argv: str):  # noqa: ANN201 - a WorldProcess with agents 0, 1 and no session
+    import logging
+    from types import SimpleNamespace
+
+    from world.process import StateOut, WorldProcess, parse_args
+
+    w = WorldProcess(parse_args(["--run-id", "r", "--n", "2", *argv]), logging.getLogger("t"))
+    cfg = w.config
+    for i in (0, 1):
+        w.members.join(i, f"n{i}", None, 0.0)
+        w.members.token_up(i)
+        w.world.add(i, cfg.x0[i], cfg.v0[i], cfg.agents[i].r)
+    sink = SimpleNamespace(put=lambda _b: None, undeclare=lambda: None)
+    w.beacon_pub = {0: sink, 1: sink}
+    w.states_out, w.progress_pub, w.progress_at = StateOut(sink), sink, 0.0
+    return w
+
+
+def answer(w, k: int, i: int) -> None:  # noqa: ANN001
+    from types import SimpleNamespace
+
+    from protocol import messages as msg
+
+    body = msg.command(k, i, [0.0, 0.0])
+    w.on_command(SimpleNamespace(key_expr=Keys("r").command(i),
+                                 payload=SimpleNamespace(to_bytes=lambda: body)))  # fmt: skip
+
+
+def test_a_step_does_not_wait_for_an_agent_that_vanished_while_the_world_sensed_it() -> None:
+    """The token went between admit() and the step's expect (while the world sensed): the
+    vanish took it out of the step before's expect, and the step waited its whole deadline."""
+    w = bare_world("--steps", "4")
+    expected: dict[int, set[int]] = {}
+
+    def beacons(k: int, ids: list[int], *_: object) -> None:
+        expected[k] = set(w.expect)
+        for i in ids:
+            if i == 0 or k < 2:  # agent 1 answers steps 0 and 1, then is gone
+                answer(w, k, i)
+
+    sense = w.world.sense_step
+
+    def sense_and_vanish():  # noqa: ANN202
+        if w.world.k == 2:  # agent 1's confirm timer fires while the world senses step 2
+            w._confirm_vanish(1, w.members.token_gen.get(1, 0), w.members.link_epoch)
+        return sense()
+
+    w.send_beacons, w.world.sense_step = beacons, sense_and_vanish
+    assert w.loop() == "done"
+    assert expected[1] == {0, 1} and expected[2] == {0} and expected[3] == {0}
+    assert w.stats["missed"] == 0 and w.stats["left"] == [[1, 3]]
+
+
+def test_realtime_counts_no_departure_as_a_miss_and_keeps_a_bounded_age_histogram() -> None:
+    """A departure was a miss in realtime (not in lockstep) and its last command was thrown
+    away; the command ages kept one key per distinct age, so an agent that stopped answering
+    grew the world's memory by one key a step."""
+    from world.process import AGE_MAX
+
+    w = bare_world("--steps", "4", "--realtime", "--ts", "0.001")
+
+    def beacons(k: int, ids: list[int], *_: object) -> None:
+        for i in ids:
+            answer(w, k, i)
+        if k == 2:  # agent 1 answered step 2, then its token went
+            w._confirm_vanish(1, w.members.token_gen.get(1, 0), w.members.link_epoch)
+
+    w.send_beacons = beacons
+    assert w.loop() == "done"
+    assert w.stats["missed"] == 0 and w.stats["left"] == [[1, 3]]
+    assert 1 not in w.latest  # gone with the agent: a later agent 1 flies its own commands
+    w = bare_world("--realtime")
+    w.latest = {0: (0, [0.0, 0.0], 0.0)}  # agent 0 answered step 0 and never again
+    for k in range(3 * AGE_MAX):
+        w.collect_realtime(k, 0.0, {0})
+    assert max(w.ages) == AGE_MAX and len(w.ages) == AGE_MAX + 1

@@ -56,6 +56,7 @@ FIRST_DEADLINE = 10.0
 # ones of its own code; higher in all six), the recorder's CPU per step from 0.23 to 0.16-0.19
 # of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
 DEADLINE = 1.0  # s: lockstep, how long the world waits for a step's commands (--deadline)
+AGE_MAX = 1000  # steps: realtime command ages above are counted as this one (a bounded histogram)
 MAX_DEADLINE = 86400.0  # s: a far longer wait overflows the clock (inf: an OverflowError)
 MAX_MISSES = 5  # missed steps in a row before an agent is dropped (--max-misses)
 STATE_BATCH = 10  # states in one message at most
@@ -293,8 +294,9 @@ class WorldProcess:
                 self._vanish(i)
 
     def _vanish(self, i: int) -> None:
-        """Agent i's token is gone for good: free its id, stop waiting for it (lock held)."""
-        self.latest.pop(i, None)
+        """Agent i's token is gone for good: free its id, stop waiting for it (lock held).
+        Its last realtime command stays until it leaves the flock (admit), as a lockstep
+        command that came before the vanish does."""
         if self.members.vanish(i, i in self.world or i in self.expect):
             if self.ended:  # every agent leaves at the end of the run: nothing to warn about
                 self.log.debug("agent %d left after the end", i)
@@ -448,6 +450,8 @@ class WorldProcess:
             gone, new = self.members.changes(set(w.ids))
             r_of = dict(self.members.r_of)
         for i in gone:
+            with self.lock:
+                self.latest.pop(i, None)  # a later agent with its id flies its own commands
             if i in w:
                 w.remove(i)
                 self.stats["left"].append([i, k])
@@ -513,7 +517,9 @@ class WorldProcess:
                 # beacons first: the agents compute while the world does its bookkeeping
                 with self.lock:
                     self.k = k
-                    self.expect = set(ids)
+                    # not an agent whose token went since admit() (while the world sensed):
+                    # _vanish took it out of the step before's expect, not this one's
+                    self.expect = set(ids) - self.members.to_remove
                     self.cmds = {}
                     self.all_in.clear()
                 self.send_beacons(k, ids, xl, vl, s)
@@ -610,15 +616,18 @@ class WorldProcess:
             self.stop.wait(delay)
         with self.lock:
             latest = dict(self.latest)
+            leaving = set(self.members.to_remove)
         cmds = {}
         for i in asked:
             got = latest.get(i)
             if got is None:
-                self.stats["missed"] += 1
+                if i not in leaving:  # gone since the step began: nobody's miss (as lockstep)
+                    self.stats["missed"] += 1
                 continue
             step, u, _ = got
-            self.ages[k - step] = self.ages.get(k - step, 0) + 1
-            if step < k:
+            age = min(k - step, AGE_MAX)  # bounded keys: an agent that never answers again
+            self.ages[age] = self.ages.get(age, 0) + 1
+            if step < k and i not in leaving:
                 self.stats["missed"] += 1
             cmds[i] = u
         return cmds
