@@ -22,6 +22,9 @@ VERSION = 3  # 3: the beacon carries obstacles (beta-agents) and the moving refe
 MAX_AGENTS = 10_000  # ids are 0 <= id < MAX_AGENTS; a message never lists more neighbours
 MAX_STEP = 1 << 40  # steps beyond this are refused as nonsense
 MAX_BYTES = 4 << 20  # a larger payload is refused before decoding
+# commands and joins are a few dozen bytes: 4 MiB of one-byte empty maps decodes into ~290 MiB
+# of objects in 0.4 s, which would hold up the world's callbacks; these are refused above this
+SMALL_BYTES = 4096
 # no world steps faster than this many steps per second: a receiver refuses a step further
 # ahead of the last real one it saw than this rate allows (plus a second), so a single forged
 # far-future step cannot make it wait for, or ignore, everything after
@@ -53,10 +56,13 @@ def encode(msg: dict[str, Any]) -> bytes:
     return _pack()(msg)
 
 
-def unpack(payload: bytes, expected_type: str | Sequence[str]) -> dict[str, Any]:
-    """Decode msgpack bytes into a map and check ``v`` and ``type``; no other check."""
-    if len(payload) > MAX_BYTES:
-        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_BYTES}")
+def unpack(
+    payload: bytes, expected_type: str | Sequence[str], max_bytes: int = MAX_BYTES
+) -> dict[str, Any]:
+    """Decode msgpack bytes into a map and check ``v`` and ``type``; no other check.  A
+    payload over ``max_bytes`` is refused before it is decoded."""
+    if len(payload) > max_bytes:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {max_bytes}")
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several types for garbage
@@ -370,7 +376,7 @@ def command(step: int, i: int, u: list[float]) -> bytes:
 
 def decode_command(payload: bytes, key_id: int | None, dim: int) -> dict[str, Any]:
     """Validate a command; its id must match the key it came on (``key_id``, None if none)."""
-    msg = unpack(payload, "command")
+    msg = unpack(payload, "command", SMALL_BYTES)
     _sender(msg, key_id)
     _int(msg, "step", 0, MAX_STEP)
     msg["u"] = vector(msg.get("u"), "u", dim)
@@ -589,7 +595,7 @@ def join(i: int | None, r: float | None, nonce: str) -> bytes:
 
 
 def decode_join(payload: bytes) -> dict[str, Any]:
-    msg = unpack(payload, "join")
+    msg = unpack(payload, "join", SMALL_BYTES)
     if msg.get("id") is not None:
         _int(msg, "id", 0, MAX_AGENTS)
     if msg.get("r") is not None and _num(msg.get("r"), "r") <= 0:
@@ -602,7 +608,7 @@ def decode_join(payload: bytes) -> dict[str, Any]:
 def nonce_of(payload: bytes) -> str:
     """The nonce of a join that failed validation, if one can be read (else "")."""
     try:
-        msg = msgpack.unpackb(payload, raw=False) if len(payload) <= MAX_BYTES else None
+        msg = msgpack.unpackb(payload, raw=False) if len(payload) <= SMALL_BYTES else None
     except Exception:
         return ""
     nonce = msg.get("nonce") if isinstance(msg, dict) else None

@@ -253,3 +253,22 @@ def test_a_run_id_is_its_characters_and_nothing_after_them() -> None:
     for bad in ("a/b", "abc\n", "", "x" * 65, "a*", "a b"):  # "abc\n" passed "^...$"
         with pytest.raises(ValueError, match="invalid run id"):
             check_run_id(bad)
+
+
+def test_commands_and_joins_over_a_few_kib_are_refused_before_decoding() -> None:
+    """4 MiB of one-byte empty maps on a command key decoded into ~290 MiB of objects before
+    the world could refuse them, holding up its command callback for 0.4 s each."""
+    import tracemalloc
+
+    bomb = b"\xdc" + (60_000).to_bytes(2, "big") + b"\x80" * 60_000  # an array of empty maps
+    for decode in (lambda p: m.decode_command(p, 3, 2), m.decode_join):
+        tracemalloc.start()
+        try:
+            with pytest.raises(m.ProtocolError, match=f"exceeds {m.SMALL_BYTES}"):
+                decode(bomb)
+            assert tracemalloc.get_traced_memory()[1] < 1 << 20  # nothing was built
+        finally:
+            tracemalloc.stop()
+    assert m.nonce_of(bomb) == ""
+    assert m.decode_command(m.command(5, 3, [1.0, -2.0]), 3, 2)["u"] == [1.0, -2.0]
+    assert m.decode_join(m.join(3, 12.5, "n" * 64))["nonce"] == "n" * 64
