@@ -674,7 +674,14 @@ def decode_join_reply(payload: bytes) -> dict[str, Any]:
 
 
 class RejectLog:
-    """Counts rejected messages and logs the first reason from each sender."""
+    """Counts rejected messages and logs the first reason from each sender.
+
+    At most ``MAX_SENDERS`` senders are told apart: a wildcard subscription takes any key
+    under it (``command/<junk>``), and one entry (and one log line) per junk key would grow
+    without bound; the rest are counted under ``OTHER``, logged once."""
+
+    MAX_SENDERS = 10_000
+    OTHER = "(other senders)"
 
     def __init__(self, logger: logging.Logger) -> None:
         self.logger = logger
@@ -685,6 +692,8 @@ class RejectLog:
     def reject(self, sender: str, reason: str) -> None:
         with self._lock:
             self.count += 1
+            if sender not in self.by_sender and len(self.by_sender) >= self.MAX_SENDERS:
+                sender = self.OTHER
             n = self.by_sender.get(sender, 0)
             self.by_sender[sender] = n + 1
         if n == 0:

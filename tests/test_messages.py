@@ -272,3 +272,15 @@ def test_commands_and_joins_over_a_few_kib_are_refused_before_decoding() -> None
     assert m.nonce_of(bomb) == ""
     assert m.decode_command(m.command(5, 3, [1.0, -2.0]), 3, 2)["u"] == [1.0, -2.0]
     assert m.decode_join(m.join(3, 12.5, "n" * 64))["nonce"] == "n" * 64
+
+
+def test_the_reject_log_tells_apart_a_bounded_number_of_senders() -> None:
+    """Every junk key under a wildcard (command/<junk>) was kept, with a log line each."""
+    import logging
+
+    log = m.RejectLog(logging.getLogger("t"))
+    for j in range(log.MAX_SENDERS + 5_000):
+        log.reject(f"flock/r/command/junk{j}", "not a command")
+    assert log.count == log.MAX_SENDERS + 5_000
+    assert len(log.by_sender) == log.MAX_SENDERS + 1
+    assert log.by_sender[log.OTHER] == 5_000

@@ -169,6 +169,9 @@ def test_spawn_refuses_the_worlds_limits_itself(
     assert not (tmp_path / "runs").exists()
     refused([sys.executable, "-m", "world", "--run-id", "w", "--realtime", "--deadline", "2"],
             tmp_path, "--deadline is lockstep's")  # fmt: skip
+    # NaN or inf waited forever for a lost router, a negative value gave up at once
+    refused([sys.executable, "-m", "world", "--run-id", "w", "--router-timeout", "nan"],
+            tmp_path, "must be a number of seconds > 0")  # fmt: skip
 
 
 def test_security_init_refuses_what_no_run_could_use(tmp_path: Path, blocker: Path) -> None:

@@ -97,7 +97,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--router-timeout",
-        type=float,
+        type=seconds,
         default=30.0,
         help="seconds to wait, paused, for a lost router to come back (default %(default)s)",
     )
@@ -404,7 +404,10 @@ class WorldProcess:
             mode,
         )
         if not self.wait_start(expect):
-            return 1 if not self.stop.is_set() else 0
+            if self.stop.is_set():  # agents that joined already: told, not left to time out
+                self.say_goodbye(0, "interrupted")
+                return 0
+            return 1
         self.life_pub.put(
             m.lifecycle("start", run=keys.run_id, mode=mode, config=self.config.to_dict())
         )
