@@ -132,7 +132,8 @@ def obstacle_from_dict(d: dict[str, Any], dim: int, who: str = "obstacle") -> Ob
     if kind == "segment":
         _known(d, {"kind", "a", "b", "radius"}, who)
         a, b = _vec(d, "a", dim, who), _vec(d, "b", dim, who)
-        if a == b:
+        ab = np.subtract(b, a)
+        if float(ab @ ab) == 0.0:  # equal, or so close that |b - a|^2 underflows (NaN metrics)
             raise ConfigError(f"{who}: a and b must differ (a point is a sphere)")
         return Segment(a, b, _pos(d, "radius", who))
     raise ConfigError(f"{who}: kind must be sphere, wall or segment, got {kind!r}")

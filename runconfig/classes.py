@@ -53,15 +53,16 @@ def class_of(classes: list[dict[str, Any]], agent_id: int) -> dict[str, Any] | N
     return None
 
 
+def apply_one(classes: list[dict[str, Any]], agent_id: int, a: AgentParams) -> AgentParams:
+    """Agent ``agent_id``'s parameters ``a`` with its class's values in place of its own (an
+    id beyond n too: a late joiner with that id is of that class)."""
+    table = class_of(classes, agent_id)
+    if table is None:
+        return a
+    vals = {k: coerce(AgentParams, k, v) for k, v in table.items() if k not in ("count", "name")}
+    return replace(a, **vals)
+
+
 def apply(classes: list[dict[str, Any]], agents: list[AgentParams]) -> list[AgentParams]:
     """Every agent's parameters with its class's values in place of its own."""
-    out = []
-    for i, a in enumerate(agents):
-        table = class_of(classes, i)
-        if table is not None:
-            vals = {
-                k: coerce(AgentParams, k, v) for k, v in table.items() if k not in ("count", "name")
-            }
-            a = replace(a, **vals)
-        out.append(a)
-    return out
+    return [apply_one(classes, i, a) for i, a in enumerate(agents)]

@@ -15,6 +15,7 @@ import numpy as np
 
 from protocol.config import AgentParams, ConfigError, coerce, with_dim
 from protocol.geometry import norm
+from runconfig import classes
 from runconfig.run import RunConfig
 
 if TYPE_CHECKING:  # only for the annotations: scenario imports this module
@@ -96,9 +97,11 @@ def draw_params(sc: Scenario, base: AgentParams, rng: np.random.Generator) -> Ag
 
 
 def extra_params(sc: Scenario, agent_id: int) -> AgentParams:
-    """Parameters of an agent beyond the scenario's n (joining late), drawn from the seed."""
+    """Parameters of an agent beyond the scenario's n (joining late), drawn from the seed,
+    with its robot class's values when its id is in one (``runconfig.classes``)."""
     base = with_dim(AgentParams.from_dict(sc.agent), sc.dim)
-    return draw_params(sc, base, np.random.default_rng([sc.seed, 3, agent_id]))
+    drawn = draw_params(sc, base, np.random.default_rng([sc.seed, 3, agent_id]))
+    return classes.apply_one(sc.classes, agent_id, drawn)
 
 
 def params_for(sc: Scenario, config: RunConfig, agent_id: int) -> AgentParams:

@@ -72,10 +72,29 @@ class RunConfig:
                     )
         for i, a in enumerate(self.agents):
             a.validate(self.world.ts, self.world.dim, who=f"agent {i}")
+        self._check_clear()
         if self.roles and len(self.roles) != self.n:
             raise ConfigError("roles must have one entry per agent")
         if self.adversary and len(self.adversary) != self.n:
             raise ConfigError("adversary must have one entry per agent")
+
+    def _check_clear(self) -> None:
+        """Refuse a run whose agents start inside an obstacle (a scenario's box overlaps one,
+        or a ``--config`` says so): the obstacle term would push such an agent further in."""
+        if not self.environment.obstacles:
+            return
+        import numpy as np
+
+        from protocol.environment import signed_distance
+
+        x0 = np.array(self.x0, dtype=float)
+        for k, ob in enumerate(self.environment.obstacles):
+            inside = np.flatnonzero(signed_distance(ob, x0) < 0.0)
+            if inside.size:
+                raise ConfigError(
+                    f"agent {int(inside[0])} starts inside obstacle {k} ({ob.kind}); move the "
+                    "obstacle out of the initial box (side spread, centred at 0)"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -19,7 +19,7 @@ from typing import Any
 from protocol.config import AgentParams, ConfigError, WorldParams, with_dim
 from protocol.environment import Environment
 from runconfig import classes, roles
-from runconfig.draws import draw_params, place_all, rngs
+from runconfig.draws import draw_params, extra_params, place_all, rngs
 from runconfig.run import MAX_SEED, RunConfig
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
@@ -232,30 +232,16 @@ def resolve(sc: Scenario) -> RunConfig:
         v0=tuple((0.0,) * sc.dim for _ in range(sc.n)),
         environment=Environment.from_dict(sc.environment, sc.dim),
     )
-    run.validate()
-    _check_clear(run)
+    run.validate()  # every agent outside the obstacles, too
+    first = 0
+    for c, table in enumerate(sc.classes):  # a class beyond n is the joiners' with its ids
+        if first >= sc.n:
+            extra_params(sc, first).validate(world.ts, sc.dim, who=f"scenario class {c}")
+        first += table["count"]
     if sc.adversaries:
         run = roles.from_scenario_table(run, sc.adversaries)
         run.validate()
     return run
-
-
-def _check_clear(run: RunConfig) -> None:
-    """Refuse a run whose agents start inside an obstacle (the box overlaps one)."""
-    if not run.environment.obstacles:
-        return
-    import numpy as np
-
-    from protocol.environment import signed_distance
-
-    x0 = np.array(run.x0, dtype=float)
-    for k, ob in enumerate(run.environment.obstacles):
-        inside = np.flatnonzero(signed_distance(ob, x0) < 0.0)
-        if inside.size:
-            raise ConfigError(
-                f"scenario: agent {int(inside[0])} starts inside obstacle {k} ({ob.kind}); "
-                "move the obstacle out of the initial box (side spread, centred at 0)"
-            )
 
 
 def of_config(config: RunConfig) -> Scenario:

@@ -276,6 +276,38 @@ def test_a_scenario_whose_agents_would_start_inside_an_obstacle_is_refused() -> 
         scenario.resolve(scenario.from_dict(data))
 
 
+def test_a_run_configuration_inside_an_obstacle_or_a_point_segment_is_refused() -> None:
+    """--config took a start inside a disc (the agent stayed trapped), and a segment whose
+    |b - a|^2 underflows made every clearance NaN, hiding collisions."""
+    from runconfig.run import RunConfig
+
+    cfg = scenario.resolve(scenario.load("obstacles")).to_dict()
+    ob = cfg["environment"]["obstacles"][0]
+    x0 = [list(ob["centre"]), *cfg["x0"][1:]]
+    with pytest.raises(ConfigError, match="agent 0 starts inside obstacle 0"):
+        RunConfig.from_dict({**cfg, "x0": x0}).validate()
+    point = {"kind": "segment", "a": [0.0, 100.0], "b": [1e-170, 100.0], "radius": 1.0}
+    with pytest.raises(ConfigError, match="a and b must differ"):
+        scenario.resolve(scenario.from_dict({"name": "x", "obstacles": [point]}))
+
+
+def test_a_late_joiner_is_of_the_robot_class_its_id_falls_in() -> None:
+    """Joiners got the scenario's [agent] and [draw] only: id 4 of mixed-robots (the medium
+    class) flew with no limits, and a class that no agent within n had was never checked."""
+    from runconfig.draws import extra_params
+
+    sc = scenario.override(scenario.load("mixed-robots"), {"n": 3})
+    run3 = scenario.resolve(sc)
+    medium, aerial = extra_params(sc, 4), extra_params(sc, 7)
+    full = scenario.resolve(scenario.load("mixed-robots"))
+    assert (medium.r, medium.v_max_i, medium.u_max_i) == (
+        full.agents[4].r, full.agents[4].v_max_i, full.agents[4].u_max_i)  # fmt: skip
+    assert aerial.r == full.agents[7].r == 16.0 and run3.n == 3
+    bad = [{"count": 3, "r": 10.0}, {"count": 3, "r": -1.0}]
+    with pytest.raises(ConfigError, match="scenario class 1"):
+        scenario.resolve(scenario.from_dict({"name": "x", "n": 3, "classes": bad}))
+
+
 def test_the_export_of_a_run_with_obstacles_has_its_environment_metrics(tmp_path: Path) -> None:
     from procs import tool
 
