@@ -486,21 +486,27 @@ def state_fields(
     v: list[list[float]],
     pins: list[int],
     stats: dict[str, Any],
+    r: list[list[Any]] | None = None,
 ) -> dict[str, Any]:
     """The world's true state at the start of step k (before its commands), as the map of
-    a ``state`` message's fields (docs/protocol.md, 4), in their wire order."""
-    return {"step": step, "t": t, "ids": ids, "x": x, "vel": v, "pins": pins, "stats": stats}
+    a ``state`` message's fields (docs/protocol.md, 4), in their wire order; ``r``: the
+    [id, r_i] of the live agents it senses with another range than the run's configuration
+    gives (a join's own r), sent only when there are some."""
+    out = {"step": step, "t": t, "ids": ids, "x": x, "vel": v, "pins": pins, "stats": stats}
+    if r:
+        out["r"] = r
+    return out
 
 
-def state(*fields: Any) -> bytes:
+def state(*fields: Any, r: list[list[Any]] | None = None) -> bytes:
     """A ``state`` message: one step's state, :func:`state_fields` of ``fields``."""
-    return encode({"v": VERSION, "type": "state", **state_fields(*fields)})
+    return encode({"v": VERSION, "type": "state", **state_fields(*fields, r=r)})
 
 
-def state_entry(*fields: Any) -> bytes:
+def state_entry(*fields: Any, r: list[list[Any]] | None = None) -> bytes:
     """One step's state as an entry of :func:`state_batch` (:func:`state_fields` of
     ``fields``, without ``v`` and ``type``), encoded now: the batch only joins the bytes."""
-    return encode(state_fields(*fields))
+    return encode(state_fields(*fields, r=r))
 
 
 def state_batch(entries: list[bytes]) -> bytes:
@@ -542,6 +548,21 @@ def _check_state(msg: dict[str, Any], dim: int) -> dict[str, Any]:
         raise ProtocolError("pins must be live ids")
     if type(msg.get("stats")) is not dict:
         raise ProtocolError("stats must be a map")
+    if "r" in msg:  # optional: {id: r_i} of the agents sensed with their own range
+        own = msg["r"]
+        if type(own) is not list or not own or len(own) > len(ids):
+            raise ProtocolError("r must be a non-empty list of [id, r] pairs, one per agent")
+        live, out = set(ids), {}
+        for pair in own:
+            if type(pair) is not list or len(pair) != 2 or type(pair[0]) is not int:
+                raise ProtocolError("r must hold [id, r] pairs")
+            if pair[0] not in live or pair[0] in out:
+                raise ProtocolError("r must name live ids, once each")
+            val = _num(pair[1], "r")
+            if val <= 0:
+                raise ProtocolError("r must be > 0")
+            out[pair[0]] = val
+        msg["r"] = out
     return msg
 
 

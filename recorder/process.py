@@ -421,8 +421,12 @@ class RecorderProcess:
                 self.memory.pop(gone, None)
         ids_t = tuple(ids)
         first = self.pending[0] if self.pending else None
-        if first is not None and (ids_t != first.ids or self.trust_seen != first.trust):
-            self.measure()  # a batch holds one set of agents, with or without trust
+        if first is not None and (
+            ids_t != first.ids
+            or self.trust_seen != first.trust
+            or st.get("r") != first.state.get("r")
+        ):
+            self.measure()  # a batch holds one set of agents (and ranges), with or without trust
         mem = [self.memory.get(i) for i in ids]  # each agent's lists, as the messages have them
         self.pending.append(_Pending(k, ids_t, st, self.trust_seen, mem))
         if len(self.pending) >= self.batch_max(len(ids)):
@@ -449,6 +453,10 @@ class RecorderProcess:
             pins[b, [slot[i] for i in p.state["pins"]]] = True  # pins are live ids (decode_state)
         d, dh, w = self._memory_arrays(batch, ids, trust)
         r, d_min, d_max = self.bounds(ids)
+        own = batch[0].state.get("r")  # agents the world senses with their join's range
+        if own:
+            r = r.copy()
+            r[[slot[i] for i in own]] = list(own.values())
         s, dist = sense(x, r)
         if B <= ALONE:  # the same bits either way (tests/test_metrics.py); cheaper alone
             xr = self.x_r

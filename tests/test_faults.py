@@ -149,6 +149,39 @@ def test_the_recorder_forgets_an_agent_that_left(tmp_path: Path) -> None:
     assert 2 not in rec.memory and rec.next_k == 3
 
 
+def test_the_recorder_senses_with_the_range_the_world_senses_with(tmp_path: Path) -> None:
+    """An agent that joined giving its own r was sensed by the world with it and by the
+    recorder with the configuration's: the state now names such ranges (optional r)."""
+    from protocol import messages as msg
+    from protocol.keys import Keys
+
+    def edges(own: list[list] | None) -> float:
+        args = recorder_args(["--run-id", "R", "--record-dir", str(tmp_path), "--n", "2",
+                              "--steps", "5", "--r", "13"])  # fmt: skip
+        rec = RecorderProcess(args, logging.getLogger("t"))
+        keys, ids = Keys("R"), [0, 1]
+        for k in range(4):
+            for i in ids:
+                tel = msg.telemetry(k, i, [1 - i], [9.0], [9.5], None)
+                rec.receive("telemetry", (keys.telemetry(i), tel))
+            state = msg.state(k, k * TS, ids, [[0.0, 0.0], [12.0, 0.0]], [[0.0, 0.0]] * 2, [],
+                              {}, r=own)  # fmt: skip
+            rec.receive("state", (keys.state, state))
+            rec.write_ready()
+        rec.write_ready(final=True)
+        assert rec.rejects.count == 0 and rec.next_k == 4
+        return rec.summary("done")["edges"]
+
+    assert edges(None) == 1  # 12 m apart, both sensing 13 m
+    assert edges([[0, 5.0], [1, 5.0]]) == 0  # as the world senses them
+    with pytest.raises(msg.ProtocolError, match="live ids"):
+        msg.decode_state(msg.state(0, 0.0, [0], [[0.0, 0.0]], [[0.0, 0.0]], [], {},
+                                   r=[[3, 5.0]]), 2)  # fmt: skip
+    with pytest.raises(msg.ProtocolError, match="r must be > 0"):
+        msg.decode_state(msg.state(0, 0.0, [0], [[0.0, 0.0]], [[0.0, 0.0]], [], {},
+                                   r=[[0, -1.0]]), 2)  # fmt: skip
+
+
 def test_recording_path_never_clobbers(tmp_path: Path) -> None:
     log = logging.getLogger("t")
     rec = tmp_path / "runs"

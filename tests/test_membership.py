@@ -312,3 +312,32 @@ def test_realtime_counts_no_departure_as_a_miss_and_keeps_a_bounded_age_histogra
     for k in range(3 * AGE_MAX):
         w.collect_realtime(k, 0.0, {0})
     assert max(w.ages) == AGE_MAX and len(w.ages) == AGE_MAX + 1
+
+
+def test_the_world_tells_the_recorder_the_range_a_join_gave(monkeypatch) -> None:  # noqa: ANN001
+    """The world senses a joiner with the r of its join; its states now say so (r), where
+    the recorder sensed it with the configuration's."""
+    from types import SimpleNamespace
+
+    import msgpack
+
+    from world import process as wp
+
+    w = bare_world("--steps", "3", "--deadline", "0.01")  # nobody answers: no wait
+    sink = SimpleNamespace(put=lambda _b: None, undeclare=lambda: None)
+    monkeypatch.setattr(wp, "publisher", lambda *_a, **_k: sink)
+    monkeypatch.setattr(w, "await_routes", lambda _pubs: None)
+    w.beacon_kind = "beacon"
+    w.admit(0)
+    assert w.own_r_list is None
+    w.members.join(5, "z", 4.5, 0.0)
+    w.members.token_up(5)
+    w.members.join(6, "y", None, 0.0)  # the configuration's r: nothing to say
+    w.members.token_up(6)
+    w.admit(1)
+    assert w.own_r_list == [[5, 4.5]]
+    sent: list[bytes] = []
+    w.states_out.pub = SimpleNamespace(put=sent.append)
+    w.loop()
+    states = [e for b in sent for e in msgpack.unpackb(b)["entries"]]
+    assert states and all(s["r"] == [[5, 4.5]] for s in states)

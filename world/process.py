@@ -205,6 +205,10 @@ class WorldProcess:
         self.stop.also(self.all_in)  # a stop ends the wait for a step's commands at once
         self.latest: dict[int, tuple[int, list[float], float]] = {}  # realtime
         self.fresh: set[int] = set()  # admitted at the step in flight: their first beacon
+        # live agents sensed with a range of their join, not the configuration's: for the
+        # recorder, in every state ([id, r] pairs; None when there are none)
+        self.own_r: dict[int, float] = {}
+        self.own_r_list: list[list[Any]] | None = None
         self.stats: dict[str, Any] = {
             "missed": 0,
             "joined": [],
@@ -455,6 +459,7 @@ class WorldProcess:
         for i in gone:
             with self.lock:
                 self.latest.pop(i, None)  # a later agent with its id flies its own commands
+            self.own_r.pop(i, None)
             if i in w:
                 w.remove(i)
                 self.stats["left"].append([i, k])
@@ -464,6 +469,8 @@ class WorldProcess:
         for i in new:
             par = draws.params_for(self.sc, cfg, i)
             r = r_of.get(i, par.r)
+            if r != par.r:
+                self.own_r[i] = r
             if k == 0 and i < cfg.n:
                 x, v = cfg.x0[i], cfg.v0[i]
             else:
@@ -476,6 +483,8 @@ class WorldProcess:
         if new and not self.args.realtime:
             self.await_routes([self.beacon_pub[i] for i in new])
         self.fresh = set(new)
+        if gone or new:
+            self.own_r_list = [[i, self.own_r[i]] for i in sorted(self.own_r)] or None
 
     def await_routes(self, pubs: list[zenoh.Publisher]) -> None:
         """Lockstep: wait, up to ROUTE_WAIT s, until every new beacon publisher sees its
@@ -534,7 +543,8 @@ class WorldProcess:
             stats = {"edges": int(adj.sum()) // 2, "components": n_comp, "max_speed": vmax}
             self.last_stats = stats
             now = time.monotonic()
-            self.states_out.add(m.state_entry(k, k * ts, ids, xl, vl, pins, stats), now, last)
+            entry = m.state_entry(k, k * ts, ids, xl, vl, pins, stats, r=self.own_r_list)
+            self.states_out.add(entry, now, last)
             if last or now - self.progress_at >= PROGRESS_EVERY:
                 self.progress_at = now
                 self.progress_pub.put(m.progress(k, k * ts, stats))
