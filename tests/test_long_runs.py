@@ -99,17 +99,20 @@ def test_run_summary_equals_the_whole_series() -> None:
 
 def _trace_reference(n: int, dim: int, ts: float, steps: list) -> dict[str, np.ndarray]:
     """The arrays the world wrote from its steps kept in memory (before the trace went to
-    disk): the layout :class:`world.trace.TraceWriter` must keep."""
-    width = max([n] + [max(ids) + 1 for _, ids, _, _, _ in steps if ids])
-    x = np.full((len(steps), width, dim), np.nan)
-    v = np.full((len(steps), width, dim), np.nan)
-    pins = np.zeros((len(steps), width), dtype=bool)
+    disk), one column per agent ever in the flock (at least 0..n-1, ascending): the layout
+    :class:`world.trace.TraceWriter` must keep."""
+    cols = sorted(set(range(n)).union(*[ids for _, ids, _, _, _ in steps]))
+    at = {i: c for c, i in enumerate(cols)}
+    x = np.full((len(steps), len(cols), dim), np.nan)
+    v = np.full((len(steps), len(cols), dim), np.nan)
+    pins = np.zeros((len(steps), len(cols)), dtype=bool)
     for row, (_, ids, xs, vs, pn) in enumerate(steps):
         if ids:
-            x[row, ids] = xs
-            v[row, ids] = vs
-        pins[row, pn] = True
-    return {"t": np.array([k for k, *_ in steps]) * ts, "x": x, "v": v, "pins": pins}
+            x[row, [at[i] for i in ids]] = xs
+            v[row, [at[i] for i in ids]] = vs
+        pins[row, [at[i] for i in pn]] = True
+    t = np.array([k for k, *_ in steps]) * ts
+    return {"t": t, "x": x, "v": v, "pins": pins, "ids": np.array(cols, dtype=np.int64)}
 
 
 def test_the_world_trace_goes_to_disk_and_keeps_its_layout(tmp_path: Path) -> None:
@@ -125,6 +128,8 @@ def test_the_world_trace_goes_to_disk_and_keeps_its_layout(tmp_path: Path) -> No
     for k in range(300):
         if k % 37 == 5:
             ids = sorted(set(ids) | {int(rng.integers(0, 9))})  # a joiner, maybe past n
+        if k == 200:
+            ids = sorted(set(ids) | {9999})  # one high id: one column more, not 9,990
         if k % 53 == 7 and len(ids) > 1:
             ids = ids[1:]  # a departure
         if k == 250:
@@ -140,6 +145,7 @@ def test_the_world_trace_goes_to_disk_and_keeps_its_layout(tmp_path: Path) -> No
     assert sorted(got.files) == sorted(want)
     for name, arr in want.items():
         assert got[name].dtype == arr.dtype and np.array_equal(got[name], arr, equal_nan=True)
+    assert got["ids"][-1] == 9999 and got["x"].shape[1] <= 10
 
     # 20,000 steps of 30 agents: 19 MB of x and v, none of it held by the writer
     tw = TraceWriter(tmp_path / "long.npz", 30, 2, TS)

@@ -5,8 +5,10 @@ step is appended, as raw bytes, to ``<trace>.part`` beside the trace; at the end
 laid out in ``.npy`` files on disk (memory-mapped, in a temporary folder beside the trace) and
 written into the ``.npz``, so the end costs no more memory than a step either.  The arrays
 are those the world always wrote: ``t`` (steps,), ``x`` and ``v`` (steps, width, dim) with NaN
-where an agent was not in the flock, ``pins`` (steps, width); width is the largest id + 1, at
-least the configuration's n.
+where an agent was not in the flock, ``pins`` (steps, width), and ``ids`` (width,): the id of
+each column, every agent ever in the flock and at least 0..n-1 (the configuration's), in
+ascending order.  Column i is agent i when no id of n or more joined; one agent with id 9,999
+in a run of 7 adds one column, not 9,993 (an hour of it took 29 GB for x alone).
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ class TraceWriter:
         self.path = npz_path(path)
         self.part = self.path.with_name(self.path.name + ".part")
         self.dim, self.ts = dim, ts
-        self.width = n
+        self.n = n
+        self.beyond: set[int] = set()  # ids >= n that were in the flock
         self.steps = 0
         self._f = self.part.open("wb")
 
@@ -45,7 +48,8 @@ class TraceWriter:
             f.write(np.asarray(ids, dtype="<i8").tobytes())
             f.write(np.ascontiguousarray(x, dtype="<f8").tobytes())
             f.write(np.ascontiguousarray(v, dtype="<f8").tobytes())
-            self.width = max(self.width, max(ids) + 1)
+            if ids[-1] >= self.n:  # ids ascend: only then is one beyond n
+                self.beyond.update(i for i in ids if i >= self.n)
         if pins:
             f.write(np.asarray(pins, dtype="<i8").tobytes())
         self.steps += 1
@@ -65,8 +69,14 @@ class TraceWriter:
         self._f.close()
         self.part.unlink(missing_ok=True)
 
+    @property
+    def ids(self) -> np.ndarray:
+        """The id of each column: 0..n-1, then every id beyond n seen, ascending."""
+        return np.array([*range(self.n), *sorted(self.beyond)], dtype=np.int64)
+
     def _write(self, tmp: Path) -> None:
-        steps, width, dim = self.steps, self.width, self.dim
+        cols = self.ids
+        steps, width, dim = self.steps, len(cols), self.dim
         mm = np.lib.format.open_memmap
         x = mm(tmp / "x.npy", "w+", np.float64, (steps, width, dim))
         v = mm(tmp / "v.npy", "w+", np.float64, (steps, width, dim))
@@ -79,10 +89,12 @@ class TraceWriter:
                 k, m, p = _HEAD.unpack(f.read(_HEAD.size))
                 t[row] = k * self.ts
                 if m:
-                    ids = np.frombuffer(f.read(8 * m), dtype="<i8")
-                    x[row, ids] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
-                    v[row, ids] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
+                    at = np.searchsorted(cols, np.frombuffer(f.read(8 * m), dtype="<i8"))
+                    x[row, at] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
+                    v[row, at] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
                 if p:
-                    pins[row, np.frombuffer(f.read(8 * p), dtype="<i8")] = True
-        np.savez(self.path, t=t, x=x, v=v, pins=pins)
+                    pins[row, np.searchsorted(cols, np.frombuffer(f.read(8 * p), dtype="<i8"))] = (
+                        True
+                    )
+        np.savez(self.path, t=t, x=x, v=v, pins=pins, ids=cols)
         del x, v, pins, t  # the maps closed before their folder goes
