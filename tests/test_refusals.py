@@ -82,6 +82,8 @@ def test_spawn_refuses_outputs_before_starting_anything(
         # silently ignored before
         ([*rec, "--in-process", "--no-record", "--record-every", "3"], "nothing is kept"),
         ([*rec, "--run-id", ""], "invalid run id ''"),
+        # the reference engine's arrays: a MemoryError traceback after the start before
+        ([*rec, "--in-process", "--no-record", "--steps", str(10**12)], "GiB available"),
         ([*rec, "--config", "c.json", "--adversaries", "0"], "drop --steps, --adversaries"),
         ([*rec, "--config", "c.json", "--adversary-kind", "far"], "drop --steps, --adversary-kind"),
     ]

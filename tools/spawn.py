@@ -249,6 +249,8 @@ def run_in_process(
                     "engine (--engine batch: per-pair data sparse) or --no-record"
                 )
             opts = batch_options(args, config, every) if args.engine == "batch" else {}
+            if args.engine != "batch":
+                reference_fits(config, keep)
             if args.no_record:
                 res = run_function(args.engine)(config, record=keep, **opts)
             else:
@@ -395,6 +397,28 @@ def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -
         "record_every": every,
         "kernel": args.kernel or "auto",
     }
+
+
+def reference_fits(config: RunConfig, keep: bool) -> None:
+    """Refuse an in-process run of the reference engine that cannot fit in memory: it keeps
+    every step's metrics, and with ``keep`` (an export) every step's arrays, whatever
+    ``--record-every`` (``engine.batch.needed_bytes`` for one flock; the batch engine refuses
+    its own from the same estimate)."""
+    from engine.batch import needed_bytes
+    from recorder.trust_rrd import has_trust
+
+    avail = available_bytes()
+    need = needed_bytes(1, config.n, config.dim, config.steps, keep, 1, has_trust(config))
+    if avail is not None and need > avail:
+        how = (
+            "no --export, or --engine batch with --record-every K"
+            if keep
+            else "or a run of processes (it keeps nothing per step in memory)"
+        )
+        raise ConfigError(
+            f"{config.steps:,} steps of n = {config.n} in-process need about "
+            f"{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available: fewer --steps, {how}"
+        )
 
 
 def table(s: dict[str, Any]) -> str:
