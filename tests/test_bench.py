@@ -32,3 +32,30 @@ def test_no_machine_line_where_there_is_no_proc_stat(tmp_path: Path) -> None:
     assert bench.cpu_times(str(tmp_path / "bad")) is None
     assert bench.machine_line("x", None, [1] * 8) is None
     assert bench.machine_line("x", [1] * 8, [1] * 8) is None  # no time passed
+
+
+def test_the_profile_finds_the_router_in_spawns_no_agents_line() -> None:
+    """spawn's line became '... at router tcp/H:P; log ...' and the profile's pattern wanted
+    a comma: every --only profile run failed with 'spawn did not name its router'."""
+    cpu_share = tool("cpu_share")
+    line = "run r: waiting for 7 agents (ids 0-6) at router tcp/127.0.0.1:40123; log runs/r.log\n"
+    found = cpu_share.router_of(line)
+    assert found is not None and found.group(1) == "tcp/127.0.0.1:40123"
+
+
+def test_the_lockstep_share_is_each_run_over_the_floors_around_it(monkeypatch) -> None:  # noqa: ANN001
+    """The share was the best run over the best floor, however far apart in time; a run that
+    lost agents counted as a run of n."""
+    import itertools
+
+    floors = itertools.cycle([100.0, 300.0, 100.0])  # fast once, between the two runs
+    runs = itertools.cycle([(60.0, 0.0, 0), (60.0, 1.0, 1)])
+    monkeypatch.setattr(bench, "floor_rate", lambda n, steps: next(floors))
+    monkeypatch.setattr(bench, "spawn_run", lambda cfg, record: next(runs))
+    monkeypatch.setattr(bench, "config_for", lambda *a: None)
+    opts = bench.Options(quick=False, large=False, repeats=2)
+    rows = {r.case: r for r in bench.bench_lockstep(opts) if r.case.startswith("n=7 ")}
+    share = rows["n=7 lockstep / floor, median of 2 sandwiched"]
+    assert share.value == 100 * (60 / 200 + 60 / 200) / 2 and share.mark == "FAIL"  # 30 %
+    assert rows["n=7 missed agent-steps (2 runs)"].value == 1.0
+    assert rows["n=7 agents dropped or lost (2 runs)"].value == 1

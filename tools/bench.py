@@ -102,15 +102,19 @@ def bench_in_process(opts: Options) -> list[Row]:
 def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) -> float:
     """Lockstep steps/s of one multi-process run (``tools/spawn.py``), as the world measured it.
 
-    The world's own clock: from step 0 to the end, so process start-up is not counted.
+    The world's own clock, after its warm-up steps (``steps/s after warm-up``: from step 20
+    on, as ``tools/floor.py`` times its rounds after 20), so neither process start-up nor the
+    agents' first beacons are counted.
     """
     return spawn_run(config, record, extra)[0]
 
 
 def spawn_run(
     config: RunConfig, record: bool, extra: list[str] | None = None
-) -> tuple[float, float]:
-    """(steps/s, missed agent-steps) of one multi-process run, from spawn's table."""
+) -> tuple[float, float, int]:
+    """(steps/s after warm-up, missed agent-steps, agents dropped or lost) of one
+    multi-process run, from spawn's table.  A run that lost an agent ran fewer agents than
+    its label says: the caller reports it (target 0)."""
     import os
     import subprocess
     import tempfile
@@ -144,9 +148,11 @@ def spawn_run(
         parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
         if len(parts) == 2:
             vals[parts[0]] = parts[1]
-    if "steps/s" not in vals:
-        raise RuntimeError(f"no steps/s in spawn's table:\n{out.stdout}")
-    return float(vals["steps/s"]), float(vals.get("missed steps", "0"))
+    rate = vals.get("steps/s after warm-up", vals.get("steps/s"))
+    if rate is None or "missed steps" not in vals:
+        raise RuntimeError(f"no steps/s or missed steps in spawn's table:\n{out.stdout}")
+    lost = int(vals.get("dropped agents", "0")) + int(vals.get("agents lost", "0"))
+    return float(rate), float(vals["missed steps"]), lost
 
 
 def floor_rate(n: int, rounds: int) -> float:
@@ -168,9 +174,14 @@ def bench_lockstep(opts: Options) -> list[Row]:
 
     Beside each, alternated with it in the same run, the transport's floor (``tools/floor.py``:
     the same round trips with echo processes that run no law): how much of the time is Zenoh
-    and the processes themselves, and how much is the project's Python.  Target (issue 15):
-    lockstep at least 60 % of the floor measured here.
+    and the processes themselves, and how much is the project's Python.  Each lockstep run is
+    sandwiched between two floor runs (floor, run, floor, run, ..., floor) and its share is its
+    rate over the mean of those two: the machine's speed drifts by 10-15 % between runs, which
+    a best run over a best floor would count in.  The share reported is the median.  Target
+    (issue 15): lockstep at least 60 % of the floor measured here.
     """
+    import statistics
+
     cases = [(7, 2000), (30, 1000), (100, 300), (300, 200)]
     if opts.large:
         cases.append((1000, 20))
@@ -179,29 +190,30 @@ def bench_lockstep(opts: Options) -> list[Row]:
         if opts.quick:
             steps = max(20 if n >= 300 else 50, steps // 10)
         cfg = config_for("heterogeneous", n, steps)
-        runs, echo, missed = [], [], 0.0
-        repeats = 1 if n >= 300 else max(1, opts.repeats)
+        runs, missed, lost = [], 0.0, 0
+        repeats = 1 if n >= 300 else max(1, opts.repeats)  # a run at 300 takes minutes
+        echo = [floor_rate(n, steps)]
         for _ in range(repeats):
-            rate, miss = spawn_run(cfg, record=False)
+            rate, miss, gone = spawn_run(cfg, record=False)
             runs.append(rate)
             missed += miss
+            lost += gone
             echo.append(floor_rate(n, steps))
-        best, floor = max(runs), max(echo)
-        share = best / floor
-        case = f"n={n} agent processes ({share:.0%} of the floor)"
-        rows.append(Row("lockstep", case, steps, best, 0.6 * floor))
-        rows.append(Row("lockstep", f"n={n} echo floor", steps, floor))
-        rows.append(
-            SoakRow(
-                "lockstep",
-                f"n={n} missed agent-steps ({repeats} runs)",
-                steps,
-                missed,
-                0.0,
-                True,
-                "",
-            )  # fmt: skip
-        )
+        around = zip(echo[:-1], echo[1:], strict=True)  # the floors before and after each run
+        shares = [r / ((a + b) / 2) for r, (a, b) in zip(runs, around, strict=True)]
+        k = f"median of {repeats}" if repeats > 1 else "1 run"
+        rows += [
+            Row("lockstep", f"n={n} agent processes, after warm-up ({k})", steps,
+                statistics.median(runs), None),
+            Row("lockstep", f"n={n} echo floor (median of {repeats + 1})", steps,
+                statistics.median(echo), None),
+            SoakRow("lockstep", f"n={n} lockstep / floor, {k} sandwiched", steps,
+                    100 * statistics.median(shares), 60.0, False, "%"),
+            SoakRow("lockstep", f"n={n} missed agent-steps ({repeats} runs)", steps, missed,
+                    0.0, True, ""),
+            SoakRow("lockstep", f"n={n} agents dropped or lost ({repeats} runs)", steps, lost,
+                    0.0, True, ""),
+        ]  # fmt: skip
     return rows
 
 
@@ -685,7 +697,7 @@ def bench_profile(opts: Options) -> list[Row]:
     for n, steps in cases:
         if opts.quick:
             steps = max(100, steps // 4)
-        spread = None if n <= 30 else config_for("heterogeneous", n, steps).spread
+        spread = config_for("heterogeneous", n, steps).spread  # the lockstep rows' density
         ls = cpu_share.lockstep(n, steps, spread)
         fl = cpu_share.floor(n, steps)
 

@@ -183,6 +183,12 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
 # -- the measurements -------------------------------------------------------------------------
 
 
+def router_of(line: str) -> re.Match[str] | None:
+    """The router endpoint in spawn's --no-agents line (``... at router tcp/H:P; log ...``):
+    group 1."""
+    return re.search(r"router (tcp/[^\s;,]+)", line)
+
+
 def lockstep(
     n: int, steps: int, spread: float | None = None, record_dir: str | None = None
 ) -> dict[str, float]:
@@ -199,7 +205,7 @@ def lockstep(
     try:
         assert spawn.stdout is not None
         head = spawn.stdout.readline()
-        found = re.search(r"router (tcp/\S+?),", head)
+        found = router_of(head)
         if not found:
             raise RuntimeError(f"spawn did not name its router: {head!r}")
         agents = subprocess.Popen(

@@ -444,6 +444,7 @@ def table(s: dict[str, Any]) -> str:
     ]
     for key, label, unit in (
         ("steps_per_s", "steps/s", ""),
+        ("steps_per_s_warm", "steps/s after warm-up", ""),
         ("missed", "missed steps", ""),
         ("dropped", "dropped agents", ""),
         ("left", "agents lost", ""),

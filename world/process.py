@@ -57,6 +57,9 @@ FIRST_DEADLINE = 10.0
 # of the agents' and the router's from 0.37-0.40 to 0.34-0.37 (/proc, three pairs).
 DEADLINE = 1.0  # s: lockstep, how long the world waits for a step's commands (--deadline)
 AGE_MAX = 1000  # steps: realtime command ages above are counted as this one (a bounded histogram)
+# steps left out of the steady rate (steps_per_s_warm), as tools/floor.py's 20 warm-up rounds:
+# the first steps include the agents' first beacons (page faults, first calls; FIRST_DEADLINE)
+WARMUP_STEPS = 20
 MAX_DEADLINE = 86400.0  # s: a far longer wait overflows the clock (inf: an OverflowError)
 MAX_MISSES = 5  # missed steps in a row before an agent is dropped (--max-misses)
 STATE_BATCH = 10  # states in one message at most
@@ -209,6 +212,7 @@ class WorldProcess:
         # recorder, in every state ([id, r] pairs; None when there are none)
         self.own_r: dict[int, float] = {}
         self.own_r_list: list[list[Any]] | None = None
+        self.warm_at: tuple[int, float] | None = None  # (step, perf_counter) of the warm rate
         self.stats: dict[str, Any] = {
             "missed": 0,
             "joined": [],
@@ -422,8 +426,8 @@ class WorldProcess:
             if self.trace is not None:
                 self.trace.discard()
             raise
-        wall = time.perf_counter() - t0
-        traced = self.finish(reason, wall)
+        t_end = time.perf_counter()
+        traced = self.finish(reason, t_end - t0, t_end)
         return {"done": 0, "router lost": 3}.get(reason, 130) if traced else 1
 
     def wait_start(self, expect: int) -> bool:
@@ -511,9 +515,13 @@ class WorldProcess:
         self.motion = RunSummary()
         self.last_stats = {"edges": 0, "components": 0}
         t_start = time.monotonic()
+        warm = min(WARMUP_STEPS, cfg.steps // 4)  # the steady rate counts from this step
+        self.warm_at = None
         for k in range(cfg.steps + 1):
             if self.stop.is_set():
                 return "interrupted"
+            if k == warm:
+                self.warm_at = (k, time.perf_counter())
             self.admit(k)
             s, _ = w.sense_step()
             ids, x, v, _ = w.arrays()
@@ -654,7 +662,7 @@ class WorldProcess:
         if pub is not None:
             pub.put(m.end_beacon(k, i, "dropped: missed too many steps"))
 
-    def finish(self, reason: str, wall: float) -> bool:
+    def finish(self, reason: str, wall: float, t_end: float | None = None) -> bool:
         """The end: states flushed, the end sent, agents told, the trace written (False when
         it could not be)."""
         self.states_out.flush()  # every state before the end, which names the last one
@@ -669,6 +677,7 @@ class WorldProcess:
             "components": self.last_stats["components"],
             "wall": wall,
             "steps_per_s": (k_last / wall) if wall > 0 else 0.0,
+            "steps_per_s_warm": self._warm_rate(k_last, t_end),
             "missed": self.stats["missed"],
             "joined": self.stats["joined"],
             "left": self.stats["left"],
@@ -694,6 +703,14 @@ class WorldProcess:
             self.stats["missed"],
         )
         return traced
+
+    def _warm_rate(self, k_last: int, t_end: float | None) -> float | None:
+        """Steps/s from step WARMUP_STEPS (a quarter of a shorter run) to the end: the rate
+        without the first steps, as ``tools/floor.py`` times its rounds after a warm-up."""
+        at = self.warm_at
+        if at is None or t_end is None or k_last <= at[0] or t_end <= at[1]:
+            return None
+        return (k_last - at[0]) / (t_end - at[1])
 
     def say_goodbye(self, k: int, reason: str) -> None:
         """Tell every agent the run is over, until their presence tokens are gone (<= 2 s;
