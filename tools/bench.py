@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from engine.runner import run  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
+from tools.cpu_share import tied  # noqa: E402
 
 
 @dataclass
@@ -140,7 +141,9 @@ def spawn_run(
         ]
         if not record:
             cmd.append("--no-record")
-        out = subprocess.run(cmd + (extra or []), capture_output=True, text=True, timeout=900)
+        out = subprocess.run(
+            cmd + (extra or []), capture_output=True, text=True, timeout=900, preexec_fn=tied
+        )
     if out.returncode != 0:
         raise RuntimeError(f"spawn failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
     vals = {}
@@ -162,7 +165,7 @@ def floor_rate(n: int, rounds: int) -> float:
 
     script = Path(__file__).resolve().parent / "floor.py"
     cmd = [sys.executable, str(script), "--n", str(n), "--rounds", str(rounds)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, preexec_fn=tied)
     if out.returncode != 0 or not out.stdout.startswith("rounds/s"):
         raise RuntimeError(f"floor.py failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
     return float(out.stdout.split()[1])
@@ -332,7 +335,7 @@ def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
                "--record-dir", tmp, "--run-id", run_id]  # fmt: skip
         out_path = Path(tmp) / "spawn.out"
         with out_path.open("w") as out:
-            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, preexec_fn=tied)
         log = Path(tmp) / f"{run_id}.log"
         try:
             start, mid, end = _sample_rss(proc, log, n, seconds, settle)
@@ -483,7 +486,9 @@ def memory_run(n: int, steps: int) -> dict[int, dict[str, list[int]]]:
         cmd = [sys.executable, str(spawn), "--scenario", "heterogeneous", "--n", str(n),
                "--steps", str(steps), "--spread", repr(cfg.spread), "--record-dir", tmp,
                "--run-id", f"mem-{n}-{os.getpid()}"]  # fmt: skip
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=tied
+        )
         try:
             for line in proc.stderr:  # "[####------] t=..." once per tenth of the run
                 got = re.search(r"t=\s*([\d.]+)/([\d.]+) s", line)

@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -114,6 +115,7 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
     from agent import law as law_mod
     from agent import process as ap
     from protocol import messages as msgs
+    from protocol.transport import die_with_parent
 
     acc: dict[str, list[float]] = {}
 
@@ -164,6 +166,7 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
     for i in range(n):
         pid = os.fork()
         if pid == 0:
+            die_with_parent()  # not orphaned when the --agents process is killed
             try:
                 ap.main(["--id", str(i), "--run-id", run_id, "--connect", endpoint,
                          "--join-timeout", "120", "--log-level", "WARNING"])  # fmt: skip
@@ -183,6 +186,14 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
 # -- the measurements -------------------------------------------------------------------------
 
 
+def tied() -> None:
+    """A child's ``preexec_fn``: SIGTERM when this process dies (spawn then stops its run as
+    on Ctrl-C), so that a killed benchmark leaves no run behind."""
+    from protocol.transport import die_with_parent
+
+    die_with_parent(signal.SIGTERM)
+
+
 def router_of(line: str) -> re.Match[str] | None:
     """The router endpoint in spawn's --no-agents line (``... at router tcp/H:P; log ...``):
     group 1."""
@@ -200,7 +211,9 @@ def lockstep(
     cmd += ["--record-dir", record_dir] if record_dir else ["--no-record"]
     if spread is not None:
         cmd += ["--spread", repr(spread)]
-    spawn = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    spawn = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=tied
+    )
     agents = None
     try:
         assert spawn.stdout is not None
@@ -212,6 +225,7 @@ def lockstep(
             [sys.executable, __file__, "--agents", rid, found.group(1), str(n)],
             stdout=subprocess.PIPE,
             text=True,
+            preexec_fn=tied,
         )
         samples = Samples()
         while spawn.poll() is None:
@@ -266,7 +280,7 @@ def _spawn_roles(
 def floor(n: int, rounds: int) -> dict[str, float]:
     """CPU per round of ``tools/floor.py``: ms of the driver and the router, us per echo."""
     cmd = [sys.executable, str(ROOT / "tools" / "floor.py"), "--n", str(n), "--rounds", str(rounds)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, preexec_fn=tied)
     samples = Samples()
     try:
         while proc.poll() is None:
