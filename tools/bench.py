@@ -377,7 +377,8 @@ def _sample_rss(
             continue
         now = time.monotonic() - t_start
         cur = run_processes(proc.pid)
-        sample = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
+        # a process gone is left out, not counted as 0 KiB (a -100 % growth)
+        sample = {r: [k for p in pids if (k := rss_kib(p))] for r, pids in cur.items()}
         if not start and now >= settle and len(cur["agent"]) >= n:
             start = sample
         if start and not mid and now >= seconds / 2:
@@ -418,7 +419,9 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
     rows: list[Row] = []
     for role in ("router", "world", "recorder", "agent"):
         a, h, b = r.start.get(role, []), r.mid.get(role, []), r.end.get(role, [])
-        if not a or not h or not b:
+        if not a or not h or not b:  # not sampled (or gone): said, not left out in silence
+            rows.append(SoakRow("soak", f"{case}, {role} growth middle -> end (not sampled)",
+                                steps, math.nan, GROWTH_MAX, True, "%"))  # fmt: skip
             continue
         a_v, h_v, b_v = role_mib(role, a), role_mib(role, h), role_mib(role, b)
         if role == "agent":  # the largest agent at each point, and the mean
@@ -441,7 +444,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
             ),
         ]
     n_steps = figure("steps")
-    missed = figure("missed steps") if "missed steps" in r.table else 0.0
+    missed = figure("missed steps")  # NaN (a FAIL) when the table has none, not 0
     rows += [
         row("steps run", n_steps),
         row(f"steps/s (target {1 / ts:.0f})", figure("steps/s")),
@@ -450,7 +453,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
             "soak",
             f"{case}, missed per agent-step (target: under 1 %)",
             steps,
-            missed / max(1.0, n * n_steps),
+            missed / (n * n_steps) if n_steps > 0 else math.nan,
             0.01,
             True,
         ),  # fmt: skip
@@ -495,7 +498,9 @@ def memory_run(n: int, steps: int) -> dict[int, dict[str, list[int]]]:
                 tenth = int(10 * float(got[1]) / float(got[2])) if got else -1
                 if tenth in (2, 5, 9) and tenth not in at:
                     cur = run_processes(proc.pid)
-                    at[tenth] = {r: [rss_kib(p) or 0 for p in pids] for r, pids in cur.items()}
+                    at[tenth] = {
+                        r: [k for p in pids if (k := rss_kib(p))] for r, pids in cur.items()
+                    }
             proc.wait(timeout=600)
         finally:
             if proc.poll() is None:
@@ -516,10 +521,12 @@ def bench_memory(opts: Options) -> list[Row]:
     at = memory_run(n, steps)
     rows: list[Row] = []
     for role in ("router", "world", "recorder", "agent"):
-        if not all(at.get(t, {}).get(role) for t in (2, 5, 9)):
+        label = "largest agent" if role == "agent" else role
+        if not all(at.get(t, {}).get(role) for t in (2, 5, 9)):  # said, not left out in silence
+            rows.append(SoakRow("memory", f"n={n}, {label} growth 50 -> 90 % (not sampled)",
+                                steps, math.nan, GROWTH_MAX, True, "%"))  # fmt: skip
             continue
         v = {t: role_mib(role, at[t][role]) for t in (2, 5, 9)}
-        label = "largest agent" if role == "agent" else role
         for t in (2, 5, 9):
             rows.append(SoakRow("memory", f"n={n}, RSS {label} at {t}0 %", steps, v[t], None,
                                 False, "MiB"))  # fmt: skip
