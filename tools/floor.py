@@ -74,7 +74,11 @@ def measure(n: int, rounds: int, timeout: float = 60.0) -> float:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     kids = [_child(lambda: _router(endpoint))]
     try:
-        if not wait_port(endpoint, 10.0, lambda: True):
+
+        def router_alive() -> bool:  # not someone else's listener on a port taken meanwhile
+            return os.waitpid(kids[0], os.WNOHANG) == (0, 0)
+
+        if not wait_port(endpoint, 10.0, router_alive) or not router_alive():
             raise RuntimeError("the router did not start")
         kids += [_child(lambda i=i: _echo(endpoint, root, i)) for i in range(n)]
         nb = [1, 2, 3, 4, 5, 6]
