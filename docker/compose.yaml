@@ -145,6 +145,11 @@ services:
       - ${RUN_ID:-compose}
       - --id
       - auto
+      # the world starts after every agent (depends_on below): with vfs, creating the 7
+      # containers took over the agents' default 30 s once; they wait as long as the world
+      # waits for them (its --start-timeout), as spawn's agents do
+      - --join-timeout
+      - "120"
       - --connect
       - tcp/router:7447
       - --zenoh-config

@@ -60,6 +60,7 @@ STEPS = 3000  # the heterogeneous scenario: 60 s at ts = 0.02 s
 ROUNDS = 3
 # flags of a process that do not shape the run (everything else must be the same everywhere)
 PROCESS_FLAGS = {"--connect", "--zenoh-config", "--id", "--expect", "--wait-recorder"}
+PROCESS_FLAGS |= {"--join-timeout"}
 PROCESS_FLAGS |= {"--record-dir", "--out", "--log-level"}
 
 # Service keys of the Compose specification these files may use (a typo fails the test).
@@ -506,6 +507,9 @@ def test_every_command_is_an_invocation_of_one_run(compose: dict[str, Any]) -> N
     assert run[0] == run[1] == run[2], run
     assert set(run[0]) == {"--run-id", "--n", "--seed"}  # the default scenario, heterogeneous
     assert got["agent"]["--id"] == "auto"
+    # started before the world (depends_on), the agents wait for it as long as it waits for
+    # them: with the default 30 s, one gave up once while vfs created the containers
+    assert float(str(got["agent"]["--join-timeout"])) >= 120.0
     assert got["world"]["--wait-recorder"] is True
     assert "--realtime" not in got["world"]  # lockstep
     assert int(str(got["world"]["--expect"])) == N == svcs["agent"]["deploy"]["replicas"]
