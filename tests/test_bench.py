@@ -49,7 +49,7 @@ def test_the_lockstep_share_is_each_run_over_the_floors_around_it(monkeypatch) -
     import itertools
 
     floors = itertools.cycle([100.0, 300.0, 100.0])  # fast once, between the two runs
-    runs = itertools.cycle([(60.0, 0.0, 0), (60.0, 1.0, 1)])
+    runs = itertools.cycle([(60.0, 0.0, 0, 0), (60.0, 1.0, 1, 0)])
     monkeypatch.setattr(bench, "floor_rate", lambda n, steps: next(floors))
     monkeypatch.setattr(bench, "spawn_run", lambda cfg, record: next(runs))
     monkeypatch.setattr(bench, "config_for", lambda *a: None)
@@ -59,3 +59,15 @@ def test_the_lockstep_share_is_each_run_over_the_floors_around_it(monkeypatch) -
     assert share.value == 100 * (60 / 200 + 60 / 200) / 2 and share.mark == "FAIL"  # 30 %
     assert rows["n=7 missed agent-steps (2 runs)"].value == 1.0
     assert rows["n=7 agents dropped or lost (2 runs)"].value == 1
+
+
+def test_a_recorder_that_dropped_messages_is_reported(monkeypatch) -> None:  # noqa: ANN001
+    """A recorder that dropped messages did less work, and its run counted as a plain one."""
+    monkeypatch.setattr(bench, "spawn_run", lambda cfg, record, extra=None: (
+        (90.0, 0.0, 0, 3) if record else (100.0, 0.0, 0, 0)))  # fmt: skip
+    monkeypatch.setattr(bench, "config_for", lambda *a: None)
+    rows = bench.bench_recording(bench.Options(quick=False, large=False, repeats=2))
+    lost = [r for r in rows if "dropped or states missing" in r.case]
+    assert [r.value for r in lost] == [6, 6] and all(r.mark == "FAIL" for r in lost)
+    shares = [r for r in rows if "sandwiched" in r.case]
+    assert [round(r.value) for r in shares] == [90, 90]

@@ -112,10 +112,11 @@ def spawn_rate(config: RunConfig, record: bool, extra: list[str] | None = None) 
 
 def spawn_run(
     config: RunConfig, record: bool, extra: list[str] | None = None
-) -> tuple[float, float, int]:
-    """(steps/s after warm-up, missed agent-steps, agents dropped or lost) of one
-    multi-process run, from spawn's table.  A run that lost an agent ran fewer agents than
-    its label says: the caller reports it (target 0)."""
+) -> tuple[float, float, int, int]:
+    """(steps/s after warm-up, missed agent-steps, agents dropped or lost, the recorder's
+    messages dropped and states missing) of one multi-process run, from spawn's table.  A
+    run that lost an agent ran fewer agents than its label says, and a recorder that dropped
+    messages did less work: the callers report both (target 0)."""
     import os
     import subprocess
     import tempfile
@@ -155,7 +156,10 @@ def spawn_run(
     if rate is None or "missed steps" not in vals:
         raise RuntimeError(f"no steps/s or missed steps in spawn's table:\n{out.stdout}")
     lost = int(vals.get("dropped agents", "0")) + int(vals.get("agents lost", "0"))
-    return float(rate), float(vals["missed steps"]), lost
+    rec_lost = sum(
+        int(vals.get(f"recorder: {what}", "0")) for what in ("messages dropped", "states missing")
+    )
+    return float(rate), float(vals["missed steps"]), lost, rec_lost
 
 
 def floor_rate(n: int, rounds: int) -> float:
@@ -197,7 +201,7 @@ def bench_lockstep(opts: Options) -> list[Row]:
         repeats = 1 if n >= 300 else max(1, opts.repeats)  # a run at 300 takes minutes
         echo = [floor_rate(n, steps)]
         for _ in range(repeats):
-            rate, miss, gone = spawn_run(cfg, record=False)
+            rate, miss, gone, _ = spawn_run(cfg, record=False)
             runs.append(rate)
             missed += miss
             lost += gone
@@ -237,9 +241,11 @@ def bench_recording(opts: Options) -> list[Row]:
             steps = max(50, steps // 10)
         cfg = config_for("heterogeneous", n, steps)
         k = max(1, opts.repeats)
-        plain, recorded = [spawn_rate(cfg, record=False)], []
+        plain, recorded, rec_lost = [spawn_rate(cfg, record=False)], [], 0
         for _ in range(k):
-            recorded.append(spawn_rate(cfg, record=True))
+            rate, _, _, lost = spawn_run(cfg, record=True)
+            recorded.append(rate)
+            rec_lost += lost
             plain.append(spawn_rate(cfg, record=False))
         around = zip(plain[:-1], plain[1:], strict=True)  # the runs before and after each
         shares = [r / ((a + b) / 2) for r, (a, b) in zip(recorded, around, strict=True)]
@@ -250,6 +256,8 @@ def bench_recording(opts: Options) -> list[Row]:
                 statistics.median(recorded), None),
             SoakRow("recording", f"n={n}, recorded / unrecorded, median of {k} sandwiched",
                     steps, 100 * statistics.median(shares), 100 * ratio, False, "%"),
+            SoakRow("recording", f"n={n}, recorder messages dropped or states missing ({k} runs)",
+                    steps, rec_lost, 0.0, True, ""),
         ]  # fmt: skip
     return rows
 
