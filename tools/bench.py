@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from engine.runner import run  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
-from tools.cpu_share import tied  # noqa: E402
+from tools.cpu_share import spawn_table, tied  # noqa: E402
 
 
 @dataclass
@@ -147,11 +147,7 @@ def spawn_run(
         )
     if out.returncode != 0:
         raise RuntimeError(f"spawn failed ({out.returncode}):\n{out.stdout}\n{out.stderr}")
-    vals = {}
-    for line in out.stdout.splitlines():
-        parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
-        if len(parts) == 2:
-            vals[parts[0]] = parts[1]
+    vals = spawn_table(out.stdout)
     rate = vals.get("steps/s after warm-up", vals.get("steps/s"))
     if rate is None or "missed steps" not in vals:
         raise RuntimeError(f"no steps/s or missed steps in spawn's table:\n{out.stdout}")
@@ -160,6 +156,12 @@ def spawn_run(
         int(vals.get(f"recorder: {what}", "0")) for what in ("messages dropped", "states missing")
     )
     return float(rate), float(vals["missed steps"]), lost, rec_lost
+
+
+def sandwiched(runs: list[float], around: list[float]) -> list[float]:
+    """Each run's rate over the mean of the two measured just before and after it
+    (``around`` has one more: before the first run, between each two, after the last)."""
+    return [r / ((a + b) / 2) for r, a, b in zip(runs, around[:-1], around[1:], strict=True)]
 
 
 def floor_rate(n: int, rounds: int) -> float:
@@ -206,8 +208,7 @@ def bench_lockstep(opts: Options) -> list[Row]:
             missed += miss
             lost += gone
             echo.append(floor_rate(n, steps))
-        around = zip(echo[:-1], echo[1:], strict=True)  # the floors before and after each run
-        shares = [r / ((a + b) / 2) for r, (a, b) in zip(runs, around, strict=True)]
+        shares = sandwiched(runs, echo)
         k = f"median of {repeats}" if repeats > 1 else "1 run"
         rows += [
             Row("lockstep", f"n={n} agent processes, after warm-up ({k})", steps,
@@ -247,8 +248,7 @@ def bench_recording(opts: Options) -> list[Row]:
             recorded.append(rate)
             rec_lost += lost
             plain.append(spawn_rate(cfg, record=False))
-        around = zip(plain[:-1], plain[1:], strict=True)  # the runs before and after each
-        shares = [r / ((a + b) / 2) for r, (a, b) in zip(recorded, around, strict=True)]
+        shares = sandwiched(recorded, plain)
         rows += [
             Row("recording", f"n={n}, no recorder (median of {k + 1})", steps,
                 statistics.median(plain), None),
@@ -355,12 +355,7 @@ def soak_run(n: int, seconds: float, settle: float) -> SoakRun:
         log_text = log.read_text(errors="replace") if log.exists() else ""
     if proc.returncode != 0:
         raise RuntimeError(f"spawn failed ({proc.returncode}):\n{text}")
-    table_vals = {}
-    for line in text.splitlines():
-        parts = line.rsplit("  ", 1)
-        if len(parts) == 2:
-            table_vals[parts[0].strip()] = parts[1].strip()
-    return SoakRun(start, mid, end, table_vals, log_text, steps, cfg.world.ts)
+    return SoakRun(start, mid, end, spawn_table(text), log_text, steps, cfg.world.ts)
 
 
 Samples = dict[str, list[int]]  # RSS (KiB) by role, one per process

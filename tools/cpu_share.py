@@ -307,12 +307,22 @@ def floor(n: int, rounds: int) -> dict[str, float]:
     }
 
 
-def _table_value(table: str, key: str) -> float:
-    for line in table.splitlines():
+def spawn_table(text: str) -> dict[str, str]:
+    """spawn.py's summary table (``label  value``, at least two spaces between) as a map;
+    other lines of ``text`` give keys no label has."""
+    out = {}
+    for line in text.splitlines():
         parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
-        if len(parts) == 2 and parts[0] == key:
-            return float(parts[1])
-    raise RuntimeError(f"no {key} in spawn's table:\n{table}")
+        if len(parts) == 2:
+            out[parts[0]] = parts[1]
+    return out
+
+
+def _table_value(table: str, key: str) -> float:
+    vals = spawn_table(table)
+    if key not in vals:
+        raise RuntimeError(f"no {key} in spawn's table:\n{table}")
+    return float(vals[key])
 
 
 def main(argv: list[str] | None = None) -> int:
