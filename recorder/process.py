@@ -547,10 +547,13 @@ class RecorderProcess:
         quiet_gc()  # after Rerun's start: its objects are frozen too
         live = session.liveliness()
         self.clock = time.monotonic()  # nothing can be in the inbox before the subscribers
-        self._keep = [
+        data = [  # undeclared at the end, before the last drain
             session.declare_subscriber(keys.state, self.on_state),
             session.declare_subscriber(keys.telemetry_all, self.on_telemetry),
             session.declare_subscriber(keys.lifecycle_all, self.on_lifecycle),
+        ]
+        self._keep = [
+            *data,
             # not beacons nor commands: the lockstep's messages never wait for the recorder
             # (they are never dropped, docs/protocol.md 1): a stalled recorder would stall them
             live.declare_subscriber(keys.world_presence, self.on_world, history=True),
@@ -581,8 +584,8 @@ class RecorderProcess:
                 self.log.error("the world is gone for %.0f s: closing", self.args.world_timeout)
                 reason = "world vanished"
                 break
-        for sub in self._keep[:3]:  # no more states, telemetry nor lifecycle: a world still
-            sub.undeclare()  # sending faster than we read would keep the drain below going
+        for sub in data:  # no more states, telemetry nor lifecycle: a world still sending
+            sub.undeclare()  # faster than we read would keep the drain below going
         if self.mismatch:
             return self._refuse_run()
         self.drain()  # what came before the end is checked too (its rejects are counted)

@@ -136,9 +136,9 @@ class RunConfig:
             )
         except KeyError as e:
             raise ConfigError(f"run configuration is incomplete: no {e} in it") from None
+        except ConfigError:
+            raise
         except (TypeError, AttributeError, ValueError) as e:
-            if isinstance(e, ConfigError):
-                raise
             raise ConfigError(f"run configuration is malformed: {e}") from None
 
 
