@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import tempfile
 import warnings
@@ -31,6 +30,7 @@ from rerun.chunk import RrdReader  # (recorder/__init__.py sets Rerun's environm
 
 from protocol.config import ConfigError
 from recorder.rrd import CLOSED
+from runconfig.outputs import available_bytes
 from runconfig.run import RunConfig
 from world.metrics import METRIC_NAMES
 from world.pairs import SensedPairs
@@ -256,9 +256,8 @@ def _check_room(path: Path, steps: int, slots: int, arrays: int) -> None:
     that joined with id 1,500 makes 1,501 slots, and numpy's fill would meet the kernel's
     out-of-memory killer rather than raise."""
     need = 8.0 * steps * slots * slots * arrays
-    try:
-        avail = float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (OSError, ValueError):
+    avail = available_bytes()
+    if avail is None:
         return
     if need > 0.8 * avail:
         raise RecordingError(

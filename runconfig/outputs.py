@@ -13,6 +13,20 @@ import tempfile
 from pathlib import Path
 
 
+def available_bytes() -> int | None:
+    """The memory a run may still take, bytes: MemAvailable of /proc/meminfo (None where
+    there is none). One reading for every memory check (spawn's recording buffers, the batch
+    engine's limit, review's arrays): free pages alone leave out the page cache the kernel
+    gives back, and refused runs that fit."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 class OutputError(ValueError):
     """An output path the run could not write (the message names the flag and the reason)."""
 

@@ -41,7 +41,7 @@ from protocol.transport import (  # noqa: E402
     zenoh_reason,
 )
 from runconfig import cli  # noqa: E402
-from runconfig.outputs import free_path, output_dir, output_file  # noqa: E402
+from runconfig.outputs import available_bytes, free_path, output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
@@ -352,17 +352,6 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
 
 
 RECORD_MAX_BYTES_SHARE = 0.5  # a recording's (n, n) buffers may take this much of the memory
-
-
-def available_bytes() -> int | None:
-    """MemAvailable of /proc/meminfo, bytes (None where there is none)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -> dict[str, Any]:
