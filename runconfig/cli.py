@@ -255,7 +255,13 @@ def resolve_args(args: argparse.Namespace) -> tuple[scenario.Scenario, RunConfig
     spread and dim, and the defaults that late joiners beyond n get.
     """
     path = getattr(args, "config", None)
-    if not path:
+    for name, value, what in (
+        ("--config", path, "a JSON file"),
+        ("--scenario", args.scenario, "a name or a .toml file"),
+    ):
+        if value is not None and not value.strip():  # not taken as "not given"
+            raise ConfigError(f"{name} is empty: give {what}, or leave {name} out")
+    if path is None:
         sc = scenario_from_args(args)
         config = scenario.resolve(sc)
         stray = stray_trust_flags(args)

@@ -218,6 +218,11 @@ def test_flags_that_would_change_nothing_are_refused(tmp_path: Path) -> None:
     binary.write_bytes(b"PK\x03\x04\xff\xfe\x00")
     refused([py, str(ROOT / "tools" / "spawn.py"), "--config", str(binary)], tmp_path,
             "not JSON (not even text)")  # fmt: skip
+    # an empty --config or --scenario ran the default scenario, as if it were not given
+    refused([py, str(ROOT / "tools" / "spawn.py"), "--config", ""], tmp_path,
+            "spawn: --config is empty: give a JSON file")  # fmt: skip
+    refused([py, "-m", "world", "--run-id", "w", "--scenario", " "], tmp_path,
+            "world: --scenario is empty: give a name or a .toml file")  # fmt: skip
     assert not (tmp_path / "t").exists()
 
 
