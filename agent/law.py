@@ -67,13 +67,16 @@ def bump(
     d_max: np.ndarray | float,
     p: np.ndarray | float,
 ) -> np.ndarray:
-    """:func:`bump1` on arrays: V_i^b(s) (paper eq:bump), 0 at and outside the bounds."""
+    """:func:`bump1` on arrays: V_i^b(s) (paper eq:bump), 0 at and outside the bounds, and
+    0 where rounding makes lam^2 >= 1 just inside a bound, as :func:`bump1` (a negative
+    1 - lam^2 to a non-integer p was NaN, which the negotiation then kept in d_ij for good)."""
     s = np.asarray(s, dtype=float)
-    inside = (d_min < s) & (s < d_max)
     lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
     lam2 = lam * lam
+    den = 1.0 - lam2
+    inside = (d_min < s) & (s < d_max) & (den > 0.0)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        val = np.exp(-((lam2 / (1.0 - lam2)) ** p))
+        val = np.exp(-((lam2 / den) ** p))  # overflow: exp(-inf) = 0, bump1's 0
     return np.where(inside, val, 0.0)
 
 

@@ -51,26 +51,16 @@ class BatchEnvironment:
         self, u: np.ndarray, x: np.ndarray, v: np.ndarray, sensed: list | None = None
     ) -> np.ndarray:
         """u (N, dim) plus every sensed beta-agent's term: the beta-agents of every obstacle
-        (``sensed``: :meth:`sensed` of this x, v, when the caller has it already), then one
-        pass of the term over all of them, summed per agent in obstacle order
-        (``np.bincount`` adds in input order; the reference adds them one by one, so the
-        two agree to the last bits, not in every bit)."""
-        rows, rel, dv = [], [], []
+        (``sensed``: :meth:`sensed` of this x, v, when the caller has it already), one pass of
+        the term per obstacle, added to u obstacle by obstacle in the run's order, as the
+        reference adds them ((u + t_1) + t_2, not u + (t_1 + t_2)); the two then differ only
+        where numpy's functions differ from the C library's, in the last bits."""
         for seen, qh, ph, _ in self.sensed(x, v) if sensed is None else sensed:
-            rows.append(seen)
-            rel.append(qh[seen] - x[seen])
-            dv.append(ph[seen] - v[seen])
-        if not rows:
-            return u
-        i = np.concatenate(rows)
-        order = np.argsort(i, kind="stable")  # per agent, obstacles in the run's order
-        i = i[order]
-        t = beta_terms(
-            np.concatenate(rel)[order], np.concatenate(dv)[order], self.k_bx[i], self.k_bv[i],
-            self.eps[i], self.d_beta[i], self.h_obs[i],
-        )  # fmt: skip
-        for c in range(u.shape[1]):
-            u[:, c] = u[:, c] + np.bincount(i, weights=t[:, c], minlength=u.shape[0])
+            t = beta_terms(
+                qh[seen] - x[seen], ph[seen] - v[seen], self.k_bx[seen], self.k_bv[seen],
+                self.eps[seen], self.d_beta[seen], self.h_obs[seen],
+            )  # fmt: skip
+            u[seen] = u[seen] + t
         return u
 
     def sensed(self, x: np.ndarray, v: np.ndarray) -> list[tuple[np.ndarray, ...]]:

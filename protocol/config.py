@@ -132,6 +132,13 @@ class AgentParams:
                 raise ConfigError(f"{who}: {name} must be >= 0, got {getattr(self, name)}")
         if self.eps == 0:
             raise ConfigError(f"{who}: eps must be > 0 (sigma-norm divides by it)")
+        for name in ("r", "d_obs"):  # sigma(z) = (sqrt(1 + eps z^2) - 1) / eps rounds to 0
+            z = getattr(self, name)
+            if math.isfinite(z) and z > 0 and 1.0 + self.eps * (z * z) == 1.0:
+                raise ConfigError(
+                    f"{who}: eps = {self.eps} is too small for {name} = {z}: the sigma-norm of "
+                    f"{name} rounds to 0, and the law divides by it"
+                )
         if not 0 <= self.h < 1:
             raise ConfigError(f"{who}: h must be in [0, 1), got {self.h}")
         if ts * self.k_d > 1:

@@ -54,7 +54,12 @@ def bump(s: float, d_min: float, d_max: float, p: float) -> float:
         return 0.0
     lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
     lam2 = lam * lam
-    return math.exp(-((lam2 / (1.0 - lam2)) ** p))
+    if 1.0 - lam2 <= 0.0:  # rounding, a float step inside a bound: the limit
+        return 0.0
+    try:
+        return math.exp(-((lam2 / (1.0 - lam2)) ** p))
+    except OverflowError:  # the power overflows: exp(-inf) is 0
+        return 0.0
 
 
 class Law:

@@ -49,6 +49,7 @@ def test_every_parameter_is_documented_with_symbol_and_unit() -> None:
 # --- validation ------------------------------------------------------------------------------
 
 AGENT_BAD: list[tuple[dict[str, Any], str]] = [
+    ({"eps": 1e-19}, "eps"),  # the sigma-norm of r rounds to 0: a ZeroDivisionError per step
     ({"r": 0.0}, "r"),
     ({"r": -1.0}, "r"),
     ({"d_min": 10.0, "d_max": 10.0}, "d_min"),

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.law import Agent, bump, bump1, bump_gradient, cohesion, rho, sigma
+from agent.law import Agent, bump, bump1, bump_gradient, cohesion, negotiated, rho, sigma
 from protocol.config import AgentParams
 from protocol.geometry import norm
 from protocol.observation import Observation
@@ -167,6 +167,21 @@ def test_the_scalar_bump_is_the_limit_an_ulp_inside_a_bound() -> None:
         assert bump1(float(s), 5.0, 15.0, 4.0) == math.exp(
             -((lam * lam / (1.0 - lam * lam)) ** 4.0)
         )
+
+
+def test_the_array_bump_is_zero_where_rounding_puts_lam_past_one() -> None:
+    """A float step inside a bound, rounding can make lam^2 a little above 1: with a
+    non-integer p, (lam^2 / (1 - lam^2))^p was NaN in the array form (the batch engine's),
+    which the negotiation then kept in d_ij for good; the scalar form gave 0."""
+    d_min, d_max = 1.3269665047467436, 9.082329444245127
+    s = math.nextafter(d_min, d_max)
+    lam = 2.0 * (s - 0.5 * (d_min + d_max)) / (d_max - d_min)
+    assert lam * lam > 1.0  # the rounding case itself
+    for p in (3.5, 4.0):
+        assert bump1(s, d_min, d_max, p) == 0.0
+        assert float(bump(s, d_min, d_max, p)) == 0.0
+    d = negotiated(np.array([5.0]), np.array([s]), 0.1, bump(s, d_min, d_max, 3.5))
+    assert d.tolist() == [5.0]
 
 
 def test_bump_gradient_matches_finite_differences_and_is_zero_outside() -> None:
