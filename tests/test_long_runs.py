@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import logging
 import math
+import subprocess
+import sys
 from collections import deque
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from recorder.process import RecorderProcess
 from recorder.process import parse_args as recorder_args
@@ -162,3 +165,50 @@ def test_the_world_trace_goes_to_disk_and_keeps_its_layout(tmp_path: Path) -> No
     assert grown < 200_000, grown  # the file's buffer; in memory the steps were 36 MB
     tw.close()
     assert np.load(tmp_path / "long.npz")["x"].shape == (20_000, 30, 2)
+
+
+def test_a_trace_that_could_not_be_written_keeps_its_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full disk at the end removed the part file (every step of the run) and left a
+    half-written ``.npz`` where the trace should be; a world killed during its run left a part
+    file nothing could read.  Now the part file stays, describes itself, and
+    ``python -m world.trace`` writes the trace from it, without a step cut off at its end."""
+    from world import trace
+
+    rng = np.random.default_rng(4)
+    steps = [
+        (k, [0, 1, 5], rng.normal(size=(3, 2)), rng.normal(size=(3, 2)), [1]) for k in range(50)
+    ]
+    tw = trace.TraceWriter(tmp_path / "run.npz", 3, 2, TS)
+    for step in steps:
+        tw.add(*step)
+
+    def full_disk(file: Path, **arrays: np.ndarray) -> None:
+        Path(file).write_bytes(b"PK\x03\x04 half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(trace.np, "savez", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        tw.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz.part"]  # nothing half-written
+    monkeypatch.undo()
+
+    part = tmp_path / "run.npz.part"
+    with part.open("ab") as f:  # a world killed while it wrote a step
+        f.write(trace._HEAD.pack(50, 3, 1) + b"\0" * 20)
+    res = subprocess.run(
+        [sys.executable, "-m", "world.trace", str(part)], capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]
+    got, want = np.load(tmp_path / "run.npz"), _trace_reference(3, 2, TS, steps)
+    for name, arr in want.items():
+        assert np.array_equal(got[name], arr, equal_nan=True), name
+    bad = tmp_path / "junk.part"
+    bad.write_bytes(b"not a trace")
+    res = subprocess.run(
+        [sys.executable, "-m", "world.trace", str(bad)], capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 2 and "not a trace's part file" in res.stderr
+    assert bad.exists()

@@ -735,7 +735,10 @@ class WorldProcess:
         try:
             path = trace.close()
         except OSError as e:
-            self.log.error("the trace of %d steps could not be written: %s", trace.steps, e)
+            self.log.error(
+                "the trace of %d steps could not be written: %s; its steps are kept in %s "
+                "(python -m world.trace %s writes it)", trace.steps, e, trace.part, trace.part
+            )  # fmt: skip
             return False
         self.log.info("trace of %d steps written to %s", trace.steps, path)
         return True

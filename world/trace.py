@@ -9,17 +9,32 @@ where an agent was not in the flock, ``pins`` (steps, width), and ``ids`` (width
 each column, every agent ever in the flock and at least 0..n-1 (the configuration's), in
 ascending order.  Column i is agent i when no id of n or more joined; one agent with id 9,999
 in a run of 7 adds one column, not 9,993 (an hour of it took 29 GB for x alone).
+
+The part file describes itself (a header with n, dim and ts), and the ``.npz`` is written
+beside the trace and moved into place: a trace that could not be written (a full disk, a
+second Ctrl-C during the end, a world killed with -9) keeps its part file, and
+``python -m world.trace <trace>.npz.part`` writes the ``.npz`` from it later (a step cut off
+at the end of the file is left out).
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 import struct
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+_MAGIC = b"disagree-trace-1"  # the part file's first bytes
+_FILE = struct.Struct("<qqd")  # n (the configuration's agents), dim, ts
 _HEAD = struct.Struct("<qqq")  # step k, agents in the flock, pinned agents
+
+
+class TraceError(ValueError):
+    """A part file that is not a trace's."""
 
 
 def npz_path(path: str | Path) -> Path:
@@ -39,6 +54,7 @@ class TraceWriter:
         self.beyond: set[int] = set()  # ids >= n that were in the flock
         self.steps = 0
         self._f = self.part.open("wb")
+        self._f.write(_MAGIC + _FILE.pack(n, dim, ts))
 
     def add(self, k: int, ids: list[int], x: np.ndarray, v: np.ndarray, pins: list[int]) -> None:
         """Step k: the flock's ids and their x, v (rows in the order of ids), the pinned ids."""
@@ -55,46 +71,133 @@ class TraceWriter:
         self.steps += 1
 
     def close(self) -> Path:
-        """Write the ``.npz`` from the steps on disk, remove the part file; the path written."""
+        """Write the ``.npz`` from the steps on disk, then remove the part file; the path
+        written.  When writing fails, the part file stays (:func:`convert` writes it later)."""
         self._f.close()
-        try:
-            with tempfile.TemporaryDirectory(dir=self.path.parent, prefix=".trace-") as tmp:
-                self._write(Path(tmp))
-        finally:
-            self.part.unlink(missing_ok=True)
-        return self.path
+        return convert(self.part, self.path, _Layout(self.n, self.dim, self.ts, self.steps,
+                                                     self.beyond))  # fmt: skip
 
     def discard(self) -> None:
         """The run failed: drop what was written."""
         self._f.close()
         self.part.unlink(missing_ok=True)
 
+
+class _Layout:
+    """What a part file holds: its header, its complete steps and the ids beyond n."""
+
+    def __init__(self, n: int, dim: int, ts: float, steps: int, beyond: set[int]) -> None:
+        self.n, self.dim, self.ts, self.steps, self.beyond = n, dim, ts, steps, beyond
+
     @property
     def ids(self) -> np.ndarray:
         """The id of each column: 0..n-1, then every id beyond n seen, ascending."""
         return np.array([*range(self.n), *sorted(self.beyond)], dtype=np.int64)
 
-    def _write(self, tmp: Path) -> None:
-        cols = self.ids
-        steps, width, dim = self.steps, len(cols), self.dim
-        mm = np.lib.format.open_memmap
-        x = mm(tmp / "x.npy", "w+", np.float64, (steps, width, dim))
-        v = mm(tmp / "v.npy", "w+", np.float64, (steps, width, dim))
-        pins = mm(tmp / "pins.npy", "w+", np.bool_, (steps, width))  # zeros, as a new file is
-        t = mm(tmp / "t.npy", "w+", np.float64, (steps,))
-        x[:] = np.nan
-        v[:] = np.nan
-        with self.part.open("rb") as f:
-            for row in range(steps):
-                k, m, p = _HEAD.unpack(f.read(_HEAD.size))
-                t[row] = k * self.ts
-                if m:
-                    at = np.searchsorted(cols, np.frombuffer(f.read(8 * m), dtype="<i8"))
-                    x[row, at] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
-                    v[row, at] = np.frombuffer(f.read(8 * m * dim), dtype="<f8").reshape(m, dim)
-                if p:
-                    pins[row, np.searchsorted(cols, np.frombuffer(f.read(8 * p), dtype="<i8"))] = (
-                        True
-                    )
-        np.savez(self.path, t=t, x=x, v=v, pins=pins, ids=cols)
-        del x, v, pins, t  # the maps closed before their folder goes
+
+def _records(f, dim: int):  # noqa: ANN001, ANN202 (a private generator over an open file)
+    """(k, ids, x bytes, v bytes, pins) of every complete step from the file's position."""
+    while True:
+        head = f.read(_HEAD.size)
+        if len(head) < _HEAD.size:
+            return
+        k, m, p = _HEAD.unpack(head)
+        if m < 0 or p < 0 or m > 10**7 or p > 10**7:
+            raise TraceError(f"a step with {m} agents and {p} pins: not a trace")
+        body = f.read(8 * m * (1 + 2 * dim) + 8 * p)
+        if len(body) < 8 * m * (1 + 2 * dim) + 8 * p:
+            return  # cut off: the world stopped while writing it
+        yield k, m, p, body
+
+
+def _layout(part: Path) -> _Layout:
+    """Read a part file's header, count its complete steps and the ids beyond n."""
+    with part.open("rb") as f:
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise TraceError(f"{part}: not a trace's part file")
+        raw = f.read(_FILE.size)
+        if len(raw) < _FILE.size:
+            raise TraceError(f"{part}: its header is cut off")
+        n, dim, ts = _FILE.unpack(raw)
+        if not 0 < dim <= 3 or n < 0:
+            raise TraceError(f"{part}: not a trace's part file (n = {n}, dim = {dim})")
+        steps, beyond = 0, set()
+        for _, m, _, body in _records(f, dim):
+            ids = np.frombuffer(body[: 8 * m], dtype="<i8")
+            beyond.update(int(i) for i in ids[ids >= n])
+            steps += 1
+    return _Layout(n, dim, ts, steps, beyond)
+
+
+def convert(
+    part: str | Path, path: str | Path | None = None, layout: _Layout | None = None
+) -> Path:
+    """Write the ``.npz`` of a part file (``path``: the part's name without ``.part`` by
+    default), then remove the part file; the path written.  The arrays are laid out in
+    ``.npy`` files on disk (memory-mapped) in a folder beside the trace, and the ``.npz``
+    written there too and moved into place, so that a failure leaves no half-written trace
+    and the part file as it was."""
+    part = Path(part)
+    if path is None:
+        if part.suffix != ".part":
+            raise TraceError(f"{part}: a part file's name ends with .part")
+        path = part.with_suffix("")
+    path = npz_path(path)
+    lay = _layout(part) if layout is None else layout
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".trace-") as tmp:
+        out = Path(tmp) / "trace.npz"
+        _write(part, out, lay, Path(tmp))
+        os.replace(out, path)
+    part.unlink(missing_ok=True)
+    return path
+
+
+def _write(part: Path, out: Path, lay: _Layout, tmp: Path) -> None:
+    cols = lay.ids
+    steps, width, dim = lay.steps, len(cols), lay.dim
+    mm = np.lib.format.open_memmap
+    x = mm(tmp / "x.npy", "w+", np.float64, (steps, width, dim))
+    v = mm(tmp / "v.npy", "w+", np.float64, (steps, width, dim))
+    pins = mm(tmp / "pins.npy", "w+", np.bool_, (steps, width))  # zeros, as a new file is
+    t = mm(tmp / "t.npy", "w+", np.float64, (steps,))
+    x[:] = np.nan
+    v[:] = np.nan
+    with part.open("rb") as f:
+        f.seek(len(_MAGIC) + _FILE.size)
+        for row, (k, m, p, body) in enumerate(_records(f, dim)):
+            if row == steps:
+                break
+            t[row] = k * lay.ts
+            if m:
+                at = np.searchsorted(cols, np.frombuffer(body[: 8 * m], dtype="<i8"))
+                xv = np.frombuffer(body[8 * m : 8 * m * (1 + 2 * dim)], dtype="<f8")
+                x[row, at] = xv[: m * dim].reshape(m, dim)
+                v[row, at] = xv[m * dim :].reshape(m, dim)
+            if p:
+                pin_ids = np.frombuffer(body[8 * m * (1 + 2 * dim) :], dtype="<i8")
+                pins[row, np.searchsorted(cols, pin_ids)] = True
+    np.savez(out, t=t, x=x, v=v, pins=pins, ids=cols)
+    del x, v, pins, t  # the maps closed before their folder goes
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m world.trace PART``: write the trace a world could not (from its part)."""
+    ap = argparse.ArgumentParser(
+        prog="python -m world.trace",
+        description="Write a --trace's .npz from the part file a world left (a full disk, a "
+        "world killed during its run or its end).",
+    )
+    ap.add_argument("part", help="the part file: <trace>.npz.part")
+    ap.add_argument("--out", help="the .npz to write (default: the part's name without .part)")
+    args = ap.parse_args(argv)
+    try:
+        path = convert(args.part, args.out)
+    except (OSError, TraceError) as e:
+        print(f"world.trace: {e}", file=sys.stderr)
+        return 2
+    print(f"trace written to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
