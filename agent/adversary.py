@@ -5,8 +5,10 @@ observation (model step 4), runs the same command (model step 6: cohesion eq:lj,
 eq:Va / eq:align1 and pinned navigation eq:dVn, inherited from :class:`agent.law.Agent`) and
 moves under the same physics.  The one difference is its desired separation: instead of
 negotiating d_ij (eq:d_c, eq:dij_feedback) it sets d_ij := s(t) for every neighbour j, where
-s(t) is its kind's separation schedule (``runconfig/kinds/``: one file per kind, each chosen
-out of the honest agents' bounds [d_i,min, d_i,max]).  It still runs the observation filter
+s(t) is its kind's separation schedule (``runconfig/kinds/``: one file per kind).  Against the
+honest bounds [d_i,min, d_i,max], ``close`` keeps below every bundled d_i,min and ``far`` above
+most d_i,max; by design ``erratic`` (uniform in 3 to 12.8 m) and ``drift`` (9 m, then down to
+3 m) are inside them part of the time.  It still runs the observation filter
 (eq. filter), so its dhat_ji are those of a real observer; it never moves d_ij towards them.
 
 Which agents are adversaries is part of the run's configuration (``runconfig.roles``), never
@@ -49,7 +51,8 @@ class Adversary(Agent):
         return self.behaviour.at(t, self.seed, self.id)
 
     def step(self, obs: Observation) -> list[float]:
-        """Command u_i of model step 6 with d_ij = s(k ts); filter only, no negotiation."""
+        """Command u_i of model step 6 (eq:lj, eq:Va, eq:align1, eq:dVn) with d_ij = s(k ts);
+        filter only (eq. filter), no negotiation (no eq:d_c)."""
         s = self._sep = self.separation(obs.step * self.ts)
         for j in obs.ids:
             if j not in self.dhat:

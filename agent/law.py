@@ -91,15 +91,16 @@ def bump_gradient(s: np.ndarray, d_min: float, d_max: float, p: float) -> np.nda
 
 
 def cohesion_factor(d: np.ndarray, dist: np.ndarray, k_c: np.ndarray | float) -> np.ndarray:
-    """:func:`cohesion1` on arrays: 6 k_c (d_ij^6 / D^13 - 1 / D^7) / D (the paper's stated
-    gradient of eq:lj)."""
+    """:func:`cohesion1` on arrays: 6 k_c (d_ij^6 / D^13 - 1 / D^7) / D, minus the gradient the
+    paper states after eq:lj, divided by D (docs/model.md, "Differences from the paper")."""
     return 6.0 * k_c * (d**6 / dist**13 - 1.0 / dist**7) / dist
 
 
 def cohesion(
     d: np.ndarray, dist: np.ndarray, rel: np.ndarray, k_c: np.ndarray | float
 ) -> np.ndarray:
-    """Cohesion terms, one row per neighbour: :func:`cohesion1` times x_i - x_j."""
+    """Cohesion terms (eq:lj, model step 6), one row per neighbour: :func:`cohesion1` times
+    x_i - x_j, i.e. minus the gradient of V_i^c stated after eq:lj."""
     return np.asarray(cohesion_factor(d, dist, k_c))[:, None] * rel
 
 
@@ -148,8 +149,9 @@ def filtered(dhat: np.ndarray, dist: np.ndarray, a: np.ndarray | float) -> np.nd
 def negotiated(
     d: np.ndarray, dh: np.ndarray, g: np.ndarray | float, vb: np.ndarray | float
 ) -> np.ndarray:
-    """Array form of eq:dij_feedback (model step 7): d_ij - ts k_d V_b (d_ij - dhat_ji), with
-    the filtered dhat_ji ``dh`` and ``vb`` the bump of it (1 with the bump off)."""
+    """Array form of the explicit Euler step of eq:d_c with the gradient eq:dij_feedback (model
+    step 7): d_ij - ts k_d V_b (d_ij - dhat_ji), with the filtered dhat_ji ``dh`` and ``vb``
+    the bump of it (eq:bump; 1 with the bump off)."""
     return d - g * vb * (d - dh)
 
 
@@ -173,7 +175,10 @@ class Agent:
 
         u_i = sum_j [cohesion1(d_ij, D) (x_i - x_j) + k_a rho_h(sigma(D)/sigma(r_i)) (v_j - v_i)]
               - pin_i (k_nx (x_i - x_r) + k_nv (v_i - v_r)),
-        summed over the neighbours in id order, component by component.
+        summed over the neighbours in id order, component by component: minus the gradients of
+        eq:lj (cohesion) and eq:Va (alignment; rho_h is eq:align1's rho_beta, beta = h), less
+        eq:dVn (navigation, pin_i = kappa(i)); sensed obstacles' terms (agent/obstacles.py) are
+        added before the navigation.
         """
         p = self.params
         x = [float(c) for c in obs.x]
@@ -204,7 +209,8 @@ class Agent:
         vs: list[list[float]],
         u: list[float],
     ) -> list[float]:
-        """Add every neighbour's cohesion and alignment terms to ``u``; returns the D_ij.
+        """Add every neighbour's cohesion (eq:lj) and alignment (eq:Va, eq:align1) terms to
+        ``u`` (model step 6); returns the D_ij.
 
         New neighbours get d_ij := d0_i, dhat_ji := d0_i first (model step 5).  A neighbour
         at D = 0 (the same position) adds nothing: x_i - x_j has no direction.

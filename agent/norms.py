@@ -32,7 +32,8 @@ def rho1(a: float, h: float) -> float:
 
 
 def sigma(z: np.ndarray | float, eps: np.ndarray | float) -> np.ndarray:
-    """:func:`sigma1` on arrays (numpy broadcasting), in the same order of operations."""
+    """:func:`sigma1` on arrays (numpy broadcasting), in the same order of operations: the
+    sigma-norm standing for the paper's ||.||_epsilon (below eq:Va, unlabelled)."""
     z = np.asarray(z, dtype=float)
     return (np.sqrt(1.0 + eps * (z * z)) - 1.0) / eps
 

@@ -341,8 +341,9 @@ class Batch:
         self.k += 1
 
     def command(self, pr: Pairs, slot: np.ndarray, sensed: list | None = None) -> np.ndarray:
-        """Model step 6: u (N, dim), summed over the neighbours in id order, then the
-        obstacles' terms (``sensed``: their beta-agents, when already found) and navigation."""
+        """Model step 6: u (N, dim), cohesion (eq:lj) and alignment (eq:Va, eq:align1) summed
+        over the neighbours in id order, then the obstacles' terms (``sensed``: their
+        beta-agents, when already found) and navigation (eq:dVn)."""
         c, x, v = self.cols, self.x, self.v
         i, j, dist, rel, slot = _nonzero(pr.dist, pr.i, pr.j, pr.dist, pr.rel, slot)
         d = self.memory.state["d"][slot]
@@ -373,8 +374,9 @@ class Batch:
         return u
 
     def negotiate(self, pr: Pairs, slot: np.ndarray) -> None:
-        """Model step 7 for the pairs with D != 0: the filter for honest agents negotiating
-        and for adversaries; the bump-weighted d_ij update for honest agents negotiating."""
+        """Model step 7 for the pairs with D != 0: the filter (eq. filter) for honest agents
+        negotiating and for adversaries; the bump-weighted (eq:bump) d_ij update, the Euler step
+        of eq:d_c with eq:dij_feedback, for honest agents negotiating."""
         c, moves, filters = self.cols, self._moves, self._filters
         i, sl, dist = _nonzero(pr.dist, pr.i, slot, pr.dist)
         if not filters.all():

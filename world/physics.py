@@ -34,7 +34,8 @@ def sense(x: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def graph(s: np.ndarray) -> np.ndarray:
-    """Adjacency A: an edge {i, j} iff i senses j and j senses i (model step 2)."""
+    """Adjacency A (paper sec:con, unlabelled; A_ij = 1 iff an edge): an edge {i, j} iff i
+    senses j and j senses i (eq:connectivity both ways, model step 2)."""
     return s & s.T
 
 
@@ -73,10 +74,10 @@ def components(adj: np.ndarray) -> list[list[int]]:
 
 
 def select_pins(adj: np.ndarray) -> np.ndarray:
-    """Pin set P = P_d u P_l (paper section II.C, model step 3), as a boolean array.
+    """Pin set P = P_d u P_l (paper section II.C, unlabelled; model step 3), as a boolean array.
 
-    In each component the vertex of largest degree (ties: the smallest index; a lone vertex is
-    pinned), plus every vertex of degree exactly 1.
+    In each component the vertex of largest degree Delta_i (eq:degcentrality; ties: the smallest
+    index; a lone vertex is pinned), plus every vertex of degree exactly 1.
     """
     deg = adj.sum(axis=1)
     pins = deg == 1
@@ -87,7 +88,8 @@ def select_pins(adj: np.ndarray) -> np.ndarray:
 
 
 def limit(vec: np.ndarray, bound: float) -> np.ndarray:
-    """vec * min(1, bound / ||vec||) (model step 8), a no-op when ||vec|| <= bound."""
+    """vec * min(1, bound / ||vec||) (model step 8), a no-op when ||vec|| <= bound: the u_max,
+    v_max limits, which are not in the paper (docs/model.md, "Differences from the paper")."""
     n = float(norm(vec))
     if n > bound:
         return vec * (bound / n)
@@ -217,6 +219,7 @@ class World:
     def integrate(self, commands: Mapping[int, Any]) -> None:
         """Model step 8 for every live agent, then k += 1; a missing command counts as zero.
 
+        Explicit Euler step of eq:dyn (x_i' = v_i, v_i' = u_i), with the limits of :func:`limit`:
         u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
         v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
         """
@@ -238,7 +241,8 @@ def integrate_rows(
     u_lim: np.ndarray | None = None,
     v_lim: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Model step 8 on rows (one per agent): the new (x, v).
+    """Model step 8 on rows (one per agent): the new (x, v), by the explicit Euler step of
+    eq:dyn (x_i' = v_i, v_i' = u_i) with the limits of :func:`limit`.
 
     u_i := u_i min(1, u_max / ||u_i||);  x_i += ts v_i;  v_i += ts u_i;
     v_i := v_i min(1, v_max / ||v_i||).  Row-wise, so the same numbers as one at a time.
@@ -335,7 +339,8 @@ def candidate_pairs(
 
 
 def mutual(dist: np.ndarray, r_j: np.ndarray) -> np.ndarray:
-    """(P,) bool: the sensed pair (i, j) is a graph edge, j also senses i (model step 2):
+    """(P,) bool: the sensed pair (i, j) is a graph edge (A_ij = 1, the adjacency of sec:con,
+    unlabelled), j also senses i (model step 2):
     D_ji < r_j, and D_ji is D_ij in every bit (x_j - x_i is -(x_i - x_j) exactly)."""
     return dist < r_j
 
@@ -366,9 +371,10 @@ def pair_components(i: np.ndarray, j: np.ndarray, rows: int, small: bool) -> np.
 
 
 def select_pins_rows(deg: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Array form of :func:`select_pins` (paper section II.C, model step 3), from each agent's
-    degree and component label: in each component the largest degree (ties: the smallest row,
-    which is the smallest id), a lone agent included, plus every agent of degree exactly 1."""
+    """Array form of :func:`select_pins` (paper section II.C, unlabelled; model step 3), from
+    each agent's degree Delta_i (eq:degcentrality) and component label: in each component the
+    largest degree (ties: the smallest row, which is the smallest id), a lone agent included,
+    plus every agent of degree exactly 1."""
     rows = np.arange(deg.size)
     order = np.lexsort((rows, -deg, labels))
     first = np.ones(order.size, dtype=bool)

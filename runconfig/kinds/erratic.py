@@ -16,9 +16,11 @@ STREAM = 173  # tag of the erratic draws: np.random.default_rng([seed, 173, id, 
 
 @dataclass(frozen=True)
 class Erratic(Kind):
-    """``erratic``: interval m = floor(t / period) has s = U(low, high) drawn from
-    ``np.random.default_rng([seed, 173, agent_id, m])``: deterministic from the run's seed and
-    the agent's id, and the same whatever order the times are asked in."""
+    """``erratic``: interval m = max(0, floor(t / period + 1e-9)) has s = U(low, high) drawn
+    from ``np.random.default_rng([seed, 173, agent_id, m])``: deterministic from the run's seed
+    and the agent's id, and the same whatever order the times are asked in.  The 1e-9 puts a t
+    that rounding leaves just below a multiple of the period in the next interval
+    (docs/model.md)."""
 
     name = "erratic"
     color = (44, 160, 44)  # green
