@@ -249,11 +249,35 @@ def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
     try:
         yield spawn
     finally:
-        if spawn.poll() is None:
+        kids = descendants(spawn.pid)  # before the kill: then they belong to init
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(spawn.pid, signal.SIGKILL)
-        for p in descendants(spawn.pid) if spawn.poll() is None else ():
-            os.kill(p, signal.SIGKILL)
+        # and whatever is left from a spawn that exited first (what the tests look for) or
+        # outside its group (the router): every process working in this test's folder
+        for p in kids | working_in(tmp_path):
+            if p != os.getpid() and alive(p):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p, signal.SIGKILL)
         spawn.wait(5)
+
+
+def cmdline(pid: int) -> bytes:
+    """A process's command line, NUL-separated (empty once it has exited)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def working_in(folder: Path) -> set[int]:
+    """The processes whose working directory is ``folder`` (spawn's children inherit it)."""
+    out = set()
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            with contextlib.suppress(OSError):
+                if Path(os.readlink(proc / "cwd")) == folder:
+                    out.add(int(proc.name))
+    return out
 
 
 def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:
@@ -278,7 +302,16 @@ def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:
     log_text = log.read_text()
     assert "the trace of 101 steps could not be written" in log_text, log_text[-3000:]
     assert "Traceback" not in log_text, log_text[-3000:]
-    assert sorted(p.name for p in folder.iterdir()) == ["t.npz"]  # no part file left
+    # the steps are kept, and the trace can be written from them once the path is free
+    assert sorted(p.name for p in folder.iterdir()) == ["t.npz", "t.npz.part"]
+    assert "python -m world.trace" in log_text and "t.npz.part" in log_text, log_text[-3000:]
+    (folder / "t.npz").rmdir()
+    res = subprocess.run(
+        [sys.executable, "-m", "world.trace", str(folder / "t.npz.part")],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert np.load(folder / "t.npz")["x"].shape == (101, 3, 2)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -487,7 +520,9 @@ def test_spawn_serves_the_live_stream_where_it_is_told(tmp_path: Path) -> None:
             live = tmp_path / "viewer.rrd"
             viewer = save_stream(f"rerun+http://127.0.0.1:{port}/proxy", live)
             rrd = tmp_path / "live.rrd"
-            wait_for(lambda: rrd.stat().st_size > 100_000, 60, "some steps in the file")
+            wait_for(
+                lambda: rrd.exists() and rrd.stat().st_size > 100_000, 60, "some steps in the file"
+            )
             spawn.send_signal(signal.SIGTERM)
             out, _ = spawn.communicate(timeout=30)
         said, _ = viewer.communicate(timeout=30)  # the stream closed: it saved and exited
@@ -592,7 +627,7 @@ def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
             lambda: log.is_file() and "recording run norec" in log.read_text(), 60, "the recorder"
         )
         kids = descendants(spawn.pid)
-        recorder = [k for k in kids if b"-m\0recorder\0" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        recorder = [k for k in kids if b"-m\0recorder\0" in cmdline(k)]
         assert len(recorder) == 1, kids
         os.kill(recorder[0], signal.SIGKILL)
         out, _ = spawn.communicate(timeout=30)
@@ -637,21 +672,26 @@ def test_realtime_steps_on_the_wall_clock_and_reports_command_age(tmp_path: Path
 
 def test_floor_tool_measures_echo_round_trips_and_leaves_no_process(tmp_path: Path) -> None:
     cmd = [sys.executable, str(ROOT / "tools" / "floor.py"), "--n", "3", "--rounds", "200"]
-    p = subprocess.Popen(cmd, cwd=tmp_path, env=env(), stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env(), stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
     kids: set[int] = set()
     try:
         wait_for(lambda: len(descendants(p.pid)) >= 4 or p.poll() is not None, 30, "children")
         kids = descendants(p.pid)  # the router and the three echo processes
         out, _ = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == 0
+        assert p.returncode == 0
+        assert len(kids) >= 4
+        wait_for(lambda: not any(alive(k) for k in kids), 5, "the children to be gone")
+    finally:  # on a failure: the tool and whatever it left
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        for k in kids | working_in(tmp_path):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+        p.wait(5)
     word, rate = out.split()
     assert word == "rounds/s" and float(rate) > 0
-    assert len(kids) >= 4
-    wait_for(lambda: not any(alive(k) for k in kids), 5, "the children to be gone")
 
 
 def test_agents_without_scenario_flags_fly_the_run_bit_for_bit(procs: Procs, router: str) -> None:
