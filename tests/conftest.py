@@ -8,11 +8,16 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
 from procs import Procs  # noqa: E402
+
+# no example database in the repository's .hypothesis/: a run does not depend on earlier ones
+settings.register_profile("disagree", database=None)
+settings.load_profile("disagree")
 
 
 @pytest.fixture

@@ -101,6 +101,7 @@ def test_kill_9_of_one_agent_leaves_the_others_flocking(procs: Procs, router: st
         w, agents, trace = start_flock(procs, router, "kill9", steps, range(N))
         wait_for(lambda: watch.step >= 200, 60, "step 200")
         os.kill(agents[3].pid, signal.SIGKILL)
+        k_kill = watch.step  # the world is at this step or past it (states lag, never lead)
         assert w.wait(120) == 0, w.text()[-3000:]
         assert watch.end is not None and watch.end["reason"] == "done"
         left = watch.end["stats"]["left"]
@@ -108,7 +109,10 @@ def test_kill_9_of_one_agent_leaves_the_others_flocking(procs: Procs, router: st
         watch.close()
     assert [i for i, _ in left] == [3]
     k_left = left[0][1]
-    assert 200 <= k_left <= 260  # removed within a few steps of the kill, not on a timeout
+    # removed within a few steps of the kill (counted from the step seen at the kill, not from
+    # step 200: a test process scheduled late saw 200 late), not after misses on a timeout
+    assert 200 <= k_kill <= k_left <= k_kill + 60, (k_kill, k_left)
+    assert watch.end["stats"]["dropped"] == []
     got = np.load(trace)
     assert np.isnan(got["x"][k_left:, 3]).all()  # nobody senses it any more
     others = [i for i in range(N) if i != 3]
@@ -145,7 +149,14 @@ def test_late_agent_joins_with_auto_id(procs: Procs, router: str) -> None:
     # it is placed by the scenario's rule: at least 2 m from every agent present
     others = got["x"][k_join, :6]
     assert np.min(np.linalg.norm(others - got["x"][k_join, 6], axis=1)) >= 2.0
-    # and it is sensed by the flock from then on (its neighbours' beacons include it)
+    # and it is in the flock from then on: within some agent's range (13 m) at every step,
+    # in the world's states, and the seven one component at the end
+    gap = np.linalg.norm(got["x"][k_join:, :6] - got["x"][k_join:, 6:7], axis=2).min(axis=1)
+    assert (gap < 13.0).all(), gap.max()
+    assert all(
+        6 in watch.states[k]["ids"] for k in range(k_join + 1, steps + 1) if k in watch.states
+    )
+    assert watch.states[steps]["stats"]["components"] == 1
     assert watch.end["stats"]["missed"] == 0
 
 

@@ -331,11 +331,11 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, np.nda
     path = tmp_path_factory.mktemp("export") / "run.npz"
     out = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "spawn.py"), "--in-process"]
-        + ["--steps", "50", "--export", str(path)],
+        + ["--steps", "50", "--export", str(path), "--record-dir", str(path.parent)],
         capture_output=True,
         text=True,
         timeout=120,
-        cwd=ROOT,
+        cwd=path.parent,  # nothing into the repository's runs/
     )
     assert out.returncode == 0, out.stderr
     assert path.is_file()
