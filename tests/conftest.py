@@ -13,7 +13,7 @@ from hypothesis import settings
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
-from procs import Procs  # noqa: E402
+from procs import Procs, close_watches  # noqa: E402
 
 # no example database in the repository's .hypothesis/: a run does not depend on earlier ones
 settings.register_profile("disagree", database=None)
@@ -27,6 +27,7 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
     try:
         yield p
     finally:
+        close_watches()
         p.cleanup()
 
 

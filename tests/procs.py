@@ -199,6 +199,7 @@ class Watch:
         keys = Keys(run_id)
         self.keys = keys
         self.session = zenoh.open(make_config("client", connect=[endpoint]))
+        OPEN_WATCHES.add(self)  # closed by the procs fixture if a test fails before close()
         self._subs = [
             self.session.declare_subscriber(keys.state, self._state),
             self.session.declare_subscriber(keys.end, self._end),
@@ -216,4 +217,14 @@ class Watch:
         self.session.put(key, payload)
 
     def close(self) -> None:
+        OPEN_WATCHES.discard(self)
         self.session.close()
+
+
+OPEN_WATCHES: set[Watch] = set()  # a session left open hangs the test process at its exit
+
+
+def close_watches() -> None:
+    """Close every :class:`Watch` a test left open (one that failed before its close)."""
+    for watch in list(OPEN_WATCHES):
+        watch.close()

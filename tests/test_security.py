@@ -12,6 +12,7 @@ attack does change a run without --secure.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import stat
@@ -329,7 +330,7 @@ def test_denial_log_reports_attempts_not_cache_evaluations() -> None:
             records.append(fmt % a)
 
     d = security.DenialLog(Log())
-    d.out = open(os.devnull, "w")  # noqa: SIM115
+    d.out = io.StringIO()  # the lines passed on: not what this test reads
     zid = "82a73fc96139de6482efc834ed0c0278"
     subj = f"Interface(lo)+Username(agent-5)+Transport(Tcp)+{zid}"
     pre = "2026-01-01T00:00:00Z \x1b[35mTRACE\x1b[0m rx-1 ThreadId(09) "
