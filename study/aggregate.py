@@ -32,8 +32,14 @@ SUMMARY = (
 )
 
 
-def num(s: str) -> float:
+def num(s: str | None) -> float:
+    """A results.csv cell as a float: NaN for an empty cell (how the writer writes NaN)."""
     return math.nan if s in ("", None) else float(s)
+
+
+def finite(s: str | None) -> bool:
+    """Whether a cell holds a finite number (a settled time that is there)."""
+    return math.isfinite(num(s))
 
 
 def mean_sd(vals: Iterable[float]) -> tuple[float, float, int]:
@@ -45,6 +51,13 @@ def mean_sd(vals: Iterable[float]) -> tuple[float, float, int]:
     return float(a.mean()), sd, int(a.size)
 
 
+def _seed_order(r: dict[str, str]) -> tuple[int, str, str]:
+    """A row's place in its cell: by seed (a non-negative integer: by its number of digits,
+    then its digits), then by key (one per run, whatever the file's order)."""
+    seed = r.get("seed") or ""
+    return len(seed), seed, r.get("key") or ""
+
+
 @dataclass
 class CellSummary:
     cell: Cell
@@ -53,30 +66,38 @@ class CellSummary:
     honest_viol_runs: int  # runs with at least one honest bound violation
     stats: dict[str, tuple[float, float, int]]
     honest_settled: int = 0  # runs whose honest agents settled (study/honest.py)
+    honest_runs: int = 0  # runs with honest agents (an honest_viol value): none, "-"
 
 
 def aggregate(rows: list[dict[str, str]], cells: list[Cell]) -> list[CellSummary]:
-    """Per cell, in grid order: runs, settled runs, runs with honest violations, mean/sd/count."""
+    """Per cell, in grid order: runs, settled runs, runs with honest violations, mean/sd/count.
+
+    A cell's rows are taken in seed order (then key), not in the order given: the order a
+    resumed or parallel study wrote them in would otherwise change the sums' last bits."""
     out = []
     for cell in cells:
-        mine = [
-            r
-            for r in rows
-            if r["kind"] == cell.kind
-            and int(r["adversaries"]) == cell.adversaries
-            and r["negotiate"] == onoff(cell.negotiate)
-            and r["bump"] == onoff(cell.bump)
-            and (r.get("trust") or "off") == onoff(cell.trust)
-        ]
+        mine = sorted(
+            (
+                r
+                for r in rows
+                if r["kind"] == cell.kind
+                and int(r["adversaries"]) == cell.adversaries
+                and r["negotiate"] == onoff(cell.negotiate)
+                and r["bump"] == onoff(cell.bump)
+                and (r.get("trust") or "off") == onoff(cell.trust)
+            ),
+            key=_seed_order,
+        )
         stats = {col: mean_sd(num(r[col]) for r in mine) for col, _, _ in SUMMARY}
         out.append(
             CellSummary(
                 cell,
                 len(mine),
-                sum(1 for r in mine if r["settled_time"] != ""),
+                sum(1 for r in mine if finite(r.get("settled_time"))),
                 sum(1 for r in mine if num(r["honest_viol"]) > 0),
                 stats,
-                sum(1 for r in mine if r.get("honest_settled_time", "") != ""),
+                sum(1 for r in mine if finite(r.get("honest_settled_time"))),
+                sum(1 for r in mine if finite(r.get("honest_viol"))),
             )
         )
     return out

@@ -24,6 +24,10 @@ from world.metrics import (
 )
 from world.physics import components, graph, sense
 
+# the metrics of honest agents that would read 0 in a run without any (the others are NaN
+# then by their own definition): written NaN, so the table says "-"
+HONEST_ONLY = ("honest_viol", "honest_excursion", "false_distrust_end", "false_distrust_max")
+
 
 class HonestTracker:
     """Accumulates the per-run honest metrics over the steps of one run (see the module doc)."""
@@ -38,18 +42,18 @@ class HonestTracker:
         self.closest = math.inf
         self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # honest settling (max honest speed < 0.05 m/s, honest-only graph one component, to
-        # the end) and the trust extension's metrics (w: NaN rows where trust is off)
-        self.ts = config.world.ts
-        self.k = 0
-        self.ok_from: int | None = None
+        # the end) and the trust extension's metrics (w: NaN rows where trust is off), as the
+        # times of the steps given (a recording's t, which may skip steps, not row x ts)
+        self.ok_from: float | None = None
         self.speed_end = math.nan
         self.false_max = 0
         self.false_end = 0
         self.adv_ids = [int(j) for j in np.flatnonzero(self.a)]
-        self.distrust_k: dict[int, int] = {}
+        self.distrust_t: dict[int, float] = {}
 
     def update(
         self,
+        t: float,
         s: np.ndarray,
         dist: np.ndarray,
         d: np.ndarray,
@@ -57,10 +61,9 @@ class HonestTracker:
         v: np.ndarray | None = None,
         w: np.ndarray | None = None,
     ) -> None:
-        """One step's sensing S, distances D and memories d, dhat (NaN where never seen);
-        with ``v`` the honest settling, with ``w`` (trust, NaN where none) the trust metrics."""
-        k = self.k
-        self.k += 1
+        """The step at time ``t``: its sensing S, distances D and memories d, dhat (NaN where
+        never seen); with ``v`` the honest settling, with ``w`` (trust, NaN where none) the
+        trust metrics."""
         if v is not None and self.h.any():
             self.speed_end = float(norm(v[self.h]).max())
             hh = np.ix_(self.h, self.h)
@@ -68,13 +71,13 @@ class HonestTracker:
             if not ok:
                 self.ok_from = None
             elif self.ok_from is None:
-                self.ok_from = k
+                self.ok_from = t
         if w is not None:
             self.false_end = false_distrust(w, self.h)
             self.false_max = max(self.false_max, self.false_end)
             for j in self.adv_ids:
-                if j not in self.distrust_k and distrusted_by_all(w, s, self.h, j):
-                    self.distrust_k[j] = k
+                if j not in self.distrust_t and distrusted_by_all(w, s, self.h, j):
+                    self.distrust_t[j] = t
         dh = d[self.h]
         with np.errstate(invalid="ignore"):
             below = np.where(dh < self.d_min, self.d_min - dh, 0.0)
@@ -89,22 +92,27 @@ class HonestTracker:
         self.last = (s, d, dhat)
 
     def result(self) -> dict[str, Any]:
+        """The run's honest metrics (study.results.METRIC_COLS); NaN (an empty cell, "-" in
+        the table) for those of honest agents when the run has none: 0 violations or 0
+        false distrust would read as a result about honest agents that are not there."""
         out: dict[str, Any] = {
             "honest_viol": self.viol,
             "honest_excursion": self.excursion,
             "closest_adv": self.closest if math.isfinite(self.closest) else math.nan,
             "honest_components": math.nan,
             "honest_sep_error": math.nan,
-            "honest_settled_time": (math.nan if self.ok_from is None else self.ok_from * self.ts),
+            "honest_settled_time": math.nan if self.ok_from is None else self.ok_from,
             "honest_speed_end": self.speed_end,
             "false_distrust_end": self.false_end,
             "false_distrust_max": self.false_max,
             "distrust_time": (
-                max(self.distrust_k[j] * self.ts for j in self.adv_ids)
-                if self.adv_ids and len(self.distrust_k) == len(self.adv_ids)
+                max(self.distrust_t[j] for j in self.adv_ids)
+                if self.adv_ids and len(self.distrust_t) == len(self.adv_ids)
                 else math.nan
             ),
         }
+        if not self.h.any():
+            out.update(dict.fromkeys(HONEST_ONLY, math.nan))
         if self.last is not None and self.h.any():
             s, d, dhat = self.last
             hh = np.ix_(self.h, self.h)
@@ -154,6 +162,8 @@ def metrics_from_arrays(
         mets[k] = step_metrics(
             x[k], v[k], s, dist, pins[k], d[k], dhat[k], d_min, d_max, x_r
         ).as_tuple()
-        tracker.update(s, dist, d[k], dhat[k], v[k], None if trust is None else trust[k])
+        tracker.update(
+            float(t[k]), s, dist, d[k], dhat[k], v[k], None if trust is None else trust[k]
+        )
     env = run_environment_metrics(config.environment, np.asarray(t), np.asarray(x), config.dim)
     return {**flock_metrics(np.asarray(t), mets), **tracker.result(), **env}

@@ -20,6 +20,11 @@ def _pm(stat: tuple[float, float, int], fmt: str) -> str:
     return fmt.format(m) if n == 1 or sd == 0 else f"{fmt.format(m)} ± {fmt.format(sd)}"
 
 
+def _of(count: int, s: CellSummary) -> str:
+    """``count/runs`` of a count over honest agents; "-" for a cell without any."""
+    return f"{count}/{s.runs}" if s.honest_runs else "-"
+
+
 def markdown(summaries: list[CellSummary]) -> str:
     """The summary table: one row per cell, mean ± sample sd over its seeds."""
     head = ["adversaries", "negotiate", "bump", "runs", "settled", "runs with honest violations"]
@@ -29,9 +34,9 @@ def markdown(summaries: list[CellSummary]) -> str:
         c = s.cell
         adv = "0" if not c.adversaries else f"{c.adversaries} {c.kind}"
         vals = [adv, onoff(c.negotiate), onoff(c.bump), str(s.runs)]
-        vals += [f"{s.settled}/{s.runs}", f"{s.honest_viol_runs}/{s.runs}"]
+        vals += [f"{s.settled}/{s.runs}", _of(s.honest_viol_runs, s)]
         vals += [_pm(s.stats[col], fmt) for col, _, fmt in SUMMARY]
-        vals += [onoff(c.trust), f"{s.honest_settled}/{s.runs}"]
+        vals += [onoff(c.trust), _of(s.honest_settled, s)]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
@@ -47,7 +52,9 @@ def write_summary_csv(path: Path, summaries: list[CellSummary]) -> None:
         for s in summaries:
             c = s.cell
             row: list[Any] = [c.kind, c.adversaries, onoff(c.negotiate), onoff(c.bump)]
-            row += [onoff(c.trust), s.runs, s.settled, s.honest_settled, s.honest_viol_runs]
+            row += [onoff(c.trust), s.runs, s.settled]
+            # counts over honest agents: empty (as a NaN) for a cell without any
+            row += [s.honest_settled, s.honest_viol_runs] if s.honest_runs else ["", ""]
             for col, _, _ in SUMMARY:
                 row += [fmt_cell(v) for v in s.stats[col]]
             w.writerow(row)

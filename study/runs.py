@@ -18,11 +18,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from engine import run_function
 from engine.batch import Batch, Pairs, run_batch
 from engine.runner import StepState
 from recorder.inprocess import record_run
-from recorder.readback import load
+from recorder.readback import RecordingError, load
 from runconfig.roles import role_array
 from runconfig.run import RunConfig
 from study.grid import Task, config_key, onoff
@@ -32,6 +34,11 @@ from world.envmetrics import summarise
 from world.export import export_arrays, write_npz
 
 RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
+
+
+class RunFailed(Exception):
+    """A run of the grid failed (its runner raised, or its recording is not whole): the
+    message names the run, so trials can stop with one line and keep the rows done."""
 
 
 def run_inprocess(
@@ -58,7 +65,7 @@ def run_inprocess(
     tracker = HonestTracker(config)
 
     def on_step(st: StepState) -> None:
-        tracker.update(st.s, st.dist, st.d, st.dhat, st.v, st.w)
+        tracker.update(st.t, st.s, st.dist, st.d, st.dhat, st.v, st.w)
 
     res = run_function(engine)(config, record=False, on_step=on_step)
     return {**flock_metrics(res.t, res.metrics), **tracker.result(), **summarise(res.extra)}
@@ -72,7 +79,7 @@ def run_batch_inprocess(configs: list[RunConfig]) -> list[dict[str, Any]]:
     def on_step(k: int, b: Batch, pr: Pairs, mets: Any) -> None:
         for f, tracker in enumerate(trackers):
             st = b.flock_state(f, pr, mets)
-            tracker.update(st.s, st.dist, st.d, st.dhat, st.v, st.w)
+            tracker.update(st.t, st.s, st.dist, st.d, st.dhat, st.v, st.w)
 
     results = run_batch(configs, record=False, on_step=on_step)
     return [
@@ -86,6 +93,8 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
     process per agent), then the metrics from its recording, read back through the Rerun SDK.
 
     ``record``: a path stem; keeps ``STEM.rrd`` and ``STEM.npz`` (the export, with ``role``).
+    A recording without every step k = 0..K, or not closed cleanly, raises RuntimeError: its
+    metrics would be those of part of the run.
     """
     spawn = Path(__file__).resolve().parent.parent / "tools" / "spawn.py"
     with tempfile.TemporaryDirectory(prefix="trial-") as tmp:
@@ -101,9 +110,21 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
         stop = functools.partial(die_with_parent, signal.SIGTERM)
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop)
         if out.returncode != 0:
-            raise RuntimeError(f"spawn.py failed ({out.returncode}): {out.stderr[-2000:]}")
+            lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+            raise RuntimeError(
+                f"spawn.py failed (exit {out.returncode}): {lines[-1] if lines else 'no message'}"
+            )
         path = rec_dir / f"{run_id}.rrd"
         rec = load(path)
+        # a recording cut short or missing steps would give metrics of part of the run (a
+        # violation count too low, a settled time of steps that are not there)
+        want = config.steps + 1
+        if rec.truncated or len(rec.k) != want or not np.array_equal(rec.k, np.arange(want)):
+            cut = " and is truncated" if rec.truncated else ""
+            raise RuntimeError(
+                f"its recording has {len(rec.k)} of its {want} steps{cut}"
+                + (f" (kept: {path})" if record else "")
+            )
         if record:
             path = path.rename(record + ".rrd")
             (rec_dir / f"{run_id}.log").unlink(missing_ok=True)
@@ -127,27 +148,41 @@ RUNNERS: dict[str, RunFn] = {
     "batch": run_batch_single,
     "processes": run_processes,
 }
+# each runner's label in results.csv's ``runner`` column (study.results.RUNNER_FLAGS): the
+# command line's name (``--engine reference`` is the in-process runner)
+LABELS = {"inprocess": "reference", "batch": "batch", "processes": "processes"}
+# what a failing run raises (a worker's exception comes back to the parent through the pool)
+FAILURES = (RuntimeError, RecordingError, OSError, subprocess.SubprocessError)
 
 
 def execute(args: tuple[str, Task]) -> dict[str, Any]:
     """Run one task with the named runner and return its CSV row (a pool worker's job)."""
     runner, task = args
     t0 = time.perf_counter()
-    metrics = RUNNERS[runner](task.config, task.record)
-    return task_row(task, metrics, time.perf_counter() - t0)
+    try:
+        metrics = RUNNERS[runner](task.config, task.record)
+    except FAILURES as e:
+        raise RunFailed(f"run {task.cell.label}, seed {task.seed} failed: {e}") from None
+    return task_row(task, metrics, time.perf_counter() - t0, LABELS[runner])
 
 
 def execute_batch(tasks: list[Task]) -> list[dict[str, Any]]:
     """Run tasks (one cell's seeds, unrecorded) as one batch; their CSV rows (each row's
     ``wall_s`` is the batch's wall time shared out equally)."""
     t0 = time.perf_counter()
-    metrics = run_batch_inprocess([t.config for t in tasks])
+    try:
+        metrics = run_batch_inprocess([t.config for t in tasks])
+    except FAILURES as e:
+        seeds = ",".join(str(t.seed) for t in tasks)
+        raise RunFailed(f"runs {tasks[0].cell.label}, seeds {seeds} failed: {e}") from None
     wall = (time.perf_counter() - t0) / len(tasks)
-    return [task_row(t, m, wall) for t, m in zip(tasks, metrics, strict=True)]
+    return [task_row(t, m, wall, "batch") for t, m in zip(tasks, metrics, strict=True)]
 
 
-def task_row(task: Task, metrics: dict[str, Any], wall: float) -> dict[str, Any]:
-    """The CSV row of one finished task."""
+def task_row(
+    task: Task, metrics: dict[str, Any], wall: float, runner: str = "reference"
+) -> dict[str, Any]:
+    """The CSV row of one finished task (``runner``: its label, :data:`LABELS`)."""
     cell = task.cell
     row = {
         "key": task.key,
@@ -159,6 +194,7 @@ def task_row(task: Task, metrics: dict[str, Any], wall: float) -> dict[str, Any]
         "trust": onoff(cell.trust),
         "seed": task.seed,
         "steps": task.config.steps,
+        "runner": runner,
         **metrics,
         "wall_s": wall,
     }
@@ -202,11 +238,13 @@ class Progress:
 
 @dataclass
 class GridResult:
-    """What :func:`run_grid` did: runs executed and skipped, and this grid's rows."""
+    """What :func:`run_grid` did: runs executed and skipped, this grid's rows (one per run,
+    in grid order) and how many valid rows of ``results.csv`` are of other grids."""
 
     executed: int
     skipped: int
     rows: list[dict[str, str]]
+    other: int = 0
 
 
 def run_grid(
@@ -216,15 +254,29 @@ def run_grid(
     runner: str = "inprocess",
     stream: Any = None,
 ) -> GridResult:
-    """Run the tasks not yet in ``out/results.csv``, ``jobs`` at a time; return this grid's rows."""
-    results = ResultsFile(out / "results.csv")
+    """Run the tasks not yet in ``out/results.csv``, ``jobs`` at a time; return this grid's rows.
+
+    The caller holds ``out``'s lock (:func:`study.results.lock`, as tools/trials.py does) when
+    another process may run a study there.  The rows come back one per key (the first valid
+    one) in the tasks' order, whatever order the runs finished in: the summary's means and
+    sds are then the same to the last bit however often the grid was resumed."""
+    stream = stream if stream is not None else sys.stderr
+    results = ResultsFile(out / "results.csv", LABELS[runner])
     todo = [t for t in tasks if t.key not in results.done]
     todo = list({t.key: t for t in todo}.values())
     if results.partial:
         print(
             f"trials: {results.path} ended in a partial row (a run cut while it was written): "
             "removed, that run runs again",
-            file=stream if stream is not None else sys.stderr,
+            file=stream,
+        )
+    if results.bad:
+        line, problem = results.bad[0]
+        print(
+            f"trials: warning: {results.path}: {len(results.bad)} row(s) not as trials.py "
+            f"writes them (e.g. line {line}: {problem}), left in the file but not read: a run "
+            "without a valid row runs again",
+            file=stream,
         )
     progress = Progress(len(todo), len(tasks) - len(todo), stream)
     try:
@@ -235,10 +287,18 @@ def run_grid(
     finally:
         progress.close()
         results.close()
-    keys = {t.key for t in tasks}
-    rows = [r for r in read_rows(out / "results.csv") if r["key"] in keys]
-    rows = list({r["key"]: r for r in rows}.values())
-    return GridResult(len(todo), len(tasks) - len(todo), rows)
+    order: dict[str, int] = {}
+    for i, t in enumerate(tasks):
+        order.setdefault(t.key, i)
+    mine: dict[str, dict[str, str]] = {}
+    other = 0
+    for r in read_rows(out / "results.csv"):
+        if r["key"] in order:
+            mine.setdefault(r["key"], r)
+        else:
+            other += 1
+    rows = sorted(mine.values(), key=lambda r: order[r["key"]])
+    return GridResult(len(todo), len(tasks) - len(todo), rows, other)
 
 
 def _pool(jobs: int, work: int) -> Any:

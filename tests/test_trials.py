@@ -3,7 +3,9 @@ a tiny grid."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import math
 from pathlib import Path
 
@@ -63,18 +65,18 @@ def test_resume_skips_finished_runs(tmp_path: Path) -> None:
     cells = gr.grid(["close"], [0, 1], [True], [True, False])
     tasks = gr.build_tasks(base, cells, [0, 1], {})
     assert len(tasks) == 8 and len({t.key for t in tasks}) == 8
-    first = runs.run_grid(tasks[:5], tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    first = runs.run_grid(tasks[:5], tmp_path, jobs=1, stream=io.StringIO())
     assert (first.executed, first.skipped) == (5, 0)
     assert len(rows(tmp_path / "results.csv")) == 5
-    again = runs.run_grid(tasks, tmp_path, jobs=2, stream=open("/dev/null", "w"))
+    again = runs.run_grid(tasks, tmp_path, jobs=2, stream=io.StringIO())
     assert (again.executed, again.skipped) == (3, 5)  # only the unfinished runs, in a pool
     assert len(rows(tmp_path / "results.csv")) == 8 and len(again.rows) == 8
-    done = runs.run_grid(tasks, tmp_path, jobs=1, stream=open("/dev/null", "w"))
+    done = runs.run_grid(tasks, tmp_path, jobs=1, stream=io.StringIO())
     assert (done.executed, done.skipped) == (0, 8)
     assert len(rows(tmp_path / "results.csv")) == 8
     # a changed configuration (more steps) is a different run, not a finished one
     longer = gr.build_tasks(scenario.override(base, {"steps": 61}), cells[:1], [0], {})
-    assert runs.run_grid(longer, tmp_path, stream=open("/dev/null", "w")).executed == 1
+    assert runs.run_grid(longer, tmp_path, stream=io.StringIO()).executed == 1
 
 
 def test_main_writes_tables_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -310,10 +312,10 @@ def test_ctrl_c_keeps_what_is_done_and_the_same_command_runs_the_rest(
         else:
             proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
+    finally:  # the tool and its pool's workers, even when it exited first
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        proc.wait(10)
     assert proc.returncode == 130, err
     assert "Traceback" not in err, err
     said = re.search(r"trials: interrupted after [\d.]+ s: (\d+) of (\d+) run\(s\) are in", err)
@@ -325,3 +327,266 @@ def test_ctrl_c_keeps_what_is_done_and_the_same_command_runs_the_rest(
     assert again.returncode == 0, again.stderr
     assert f"{total - kept} run(s) in" in again.stderr and f"{kept} skipped" in again.stderr
     assert len(results.read_rows(csv_path)) == total
+
+
+# -- audit: what results.csv holds, what is refused, what the summary counts -----------------
+
+SMALL = ["--seeds", "0-1", "--adversaries", "0", "--bump", "on", "--steps", "20", "--jobs", "1"]
+
+
+def test_rows_name_their_runner_and_another_runner_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The engine was in neither the key nor the file: a resume with --engine reference on
+    rows of the batch engine mixed the two (which differ in chaotic runs) in one summary."""
+    assert trials.main([*SMALL, "--out", str(tmp_path)]) == 0
+    assert {r["runner"] for r in rows(tmp_path / "results.csv")} == {"batch"}
+    before = (tmp_path / "results.csv").read_bytes()
+    capsys.readouterr()
+    assert (
+        trials.main([*SMALL, "--seeds", "0-2", "--engine", "reference", "--out", str(tmp_path)])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--out {tmp_path} holds runs of --engine batch" in err, err
+    assert "give --engine batch" in err
+    assert (tmp_path / "results.csv").read_bytes() == before
+
+
+def test_invalid_rows_run_again_and_are_not_summarised(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A short row (fields missing: None, which counted as settled) and a non-numeric metric
+    (a ValueError traceback in the summary): both are left out, warned of, and run again;
+    the summary has one row per run."""
+    args = [*SMALL, "--engine", "reference", "--out", str(tmp_path)]
+    assert trials.main(args) == 0
+    path = tmp_path / "results.csv"
+    head, first, second = path.read_text().splitlines()
+    assert first.split(",")[7] == "0" and second.split(",")[7] == "1"  # seed
+    bad = second.split(",")
+    bad[results.COLUMNS.index("honest_viol")] = "lots"
+    path.write_text("\n".join([head, ",".join(first.split(",")[:12]), ",".join(bad)]) + "\n")
+    capsys.readouterr()
+    assert trials.main(args) == 0
+    err = capsys.readouterr().err
+    assert "2 row(s) not as trials.py writes them" in err and "line 2: fields missing" in err
+    assert "2 run(s) in" in err and "0 skipped" in err, err
+    assert len(results.read_rows(path)) == 2 and len(path.read_text().splitlines()) == 5
+    table = (tmp_path / "summary.md").read_text()
+    assert "| 0 | on | on | 2 | 0/2 | 0/2 |" in table, table  # 2 runs, neither settled
+    # the same again: nothing runs, the table is the same
+    assert trials.main(args) == 0
+    assert "0 run(s) in" in capsys.readouterr().err
+    assert (tmp_path / "summary.md").read_text() == table
+
+
+def test_row_checks() -> None:
+    good = {c: "" for c in results.COLUMNS}
+    good.update(key="k", adversaries="0", seed="1", steps="20", negotiate="on", bump="on")
+    good.update(trust="off", runner="batch", settled_time="inf", honest_viol="3")
+    assert results.row_problem(good) is None
+    assert "fields missing" in results.row_problem({**good, "wall_s": None})
+    assert "more fields" in results.row_problem({**good, None: ["x"]})
+    assert "seed" in results.row_problem({**good, "seed": "x"})
+    assert "runner" in results.row_problem({**good, "runner": "turbo"})
+    assert "settled_time" in results.row_problem({**good, "settled_time": "soon"})
+
+
+def test_a_refused_results_file_is_left_as_it_was(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """Another version's results.csv lost its last line (cut as a partial row) before it
+    was refused; a binary file and a folder gave tracebacks."""
+    cases = {
+        "other": b"key,seed\nabc,0\nxyz,1",  # no newline at the end
+        "binary": b"\x89PNG\r\n\x1a\n\xff\xfe\x00\x00",
+    }
+    for name, data in cases.items():
+        out = tmp_path / name
+        out.mkdir()
+        (out / "results.csv").write_bytes(data)
+        assert trials.main([*SMALL, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert (out / "results.csv").read_bytes() == data
+    folder = tmp_path / "folder"
+    (folder / "results.csv").mkdir(parents=True)
+    assert trials.main([*SMALL, "--out", str(folder)]) == 2
+    assert "results.csv: not a file" in capsys.readouterr().err
+
+
+def test_a_second_run_on_one_out_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Two runs on one --out both ran every run and could interleave lines in results.csv."""
+    import fcntl
+
+    with (tmp_path / results.LOCK_NAME).open("a") as held:  # as another trials run holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert trials.main([*SMALL, "--out", str(tmp_path)]) == 2
+        assert f"another trials run is writing to {tmp_path}" in capsys.readouterr().err
+        assert not (tmp_path / "results.csv").exists()
+    assert trials.main([*SMALL, "--out", str(tmp_path)]) == 0  # once it is let go
+
+
+def test_rows_of_other_grids_are_said_and_left_out_of_the_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert trials.main([*SMALL, "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert trials.main([*SMALL, "--seeds", "1", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "also holds 1 row(s) of other grids" in err and "this grid's 1 only" in err, err
+    assert "| 0 | on | on | 1 |" in (tmp_path / "summary.md").read_text()
+
+
+def test_a_run_of_adversaries_only_has_no_honest_metrics(tmp_path: Path) -> None:
+    """Every agent an adversary: the honest metrics read 0 ("0/1 runs with honest
+    violations"), a result about honest agents that are not there."""
+    args = ["--seeds", "0", "--n", "3", "--adversaries", "3", "--kinds", "close", "--bump", "on"]
+    assert trials.main([*args, "--steps", "20", "--out", str(tmp_path)]) == 0
+    (row,) = rows(tmp_path / "results.csv")
+    for col in honest.HONEST_ONLY + ("honest_components", "honest_settled_time"):
+        assert row[col] == "", col
+    assert row["paper_viol_max"] != ""  # the flock's metrics are there
+    table = (tmp_path / "summary.md").read_text()
+    assert "| 3 close | on | on | 1 | 0/1 | - | - | - | - |" in table, table
+    assert table.rstrip().endswith("| off | - |")
+    (summary,) = rows(tmp_path / "summary.csv")
+    assert summary["honest_viol_runs"] == summary["honest_settled"] == ""
+
+
+def test_a_failed_run_is_one_line_and_keeps_the_runs_done(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A runner's RuntimeError (spawn.py failing, say) escaped trials as a traceback."""
+    real = runs.RUNNERS["inprocess"]
+
+    def fails_on_seed_1(config, record=None):  # type: ignore[no-untyped-def]
+        if config.seed == 1:
+            raise RuntimeError("spawn.py failed (exit 1): the router is gone")
+        return real(config, record)
+
+    args = [*SMALL, "--seeds", "0-2", "--engine", "reference", "--out", str(tmp_path)]
+    monkeypatch.setitem(runs.RUNNERS, "inprocess", fails_on_seed_1)
+    assert trials.main(args) == 1
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("trials:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "seed 1 failed: spawn.py failed (exit 1): the router is gone" in lines[0]
+    assert "1 of 3 run(s) are in" in lines[0]
+    assert [r["seed"] for r in rows(tmp_path / "results.csv")] == ["0"]
+    monkeypatch.setitem(runs.RUNNERS, "inprocess", real)
+    assert trials.main(args) == 0
+    assert "2 run(s) in" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("steps", "cut", "said"),
+    [
+        (6, 1.0, "its recording has 7 of its 11 steps"),  # closed cleanly, steps missing
+        (10, 0.3, "the file is truncated: cut before the first flush"),
+    ],
+)
+def test_a_recording_without_every_step_is_a_failed_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, steps: int, cut: float, said: str
+) -> None:
+    """--processes took a recording missing steps (a recorder that fell behind, a file cut
+    short) as the whole run: its violations undercounted, no error (or a RecordingError
+    traceback)."""
+    import shutil
+    import subprocess
+
+    from recorder.inprocess import record_run
+
+    base = scenario.override(scenario.load("heterogeneous"), {"steps": 10})
+    (task,) = gr.build_tasks(base, gr.grid(["close"], [0], [True], [True]), [0], {})
+    _, made = record_run(
+        scenario.resolve(scenario.override(base, {"steps": steps})), tmp_path / "r.rrd"
+    )
+    data = made.read_bytes()
+    made.write_bytes(data[: int(len(data) * cut)])
+
+    def spawn(cmd: list[str], **kw: object) -> subprocess.CompletedProcess:
+        """spawn.py as far as run_processes sees it: exit 0 and a recording in --record-dir."""
+        arg = dict(zip(cmd[2::2], cmd[3::2], strict=False))
+        shutil.copy(made, Path(arg["--record-dir"]) / f"{arg['--run-id']}.rrd")
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(runs.subprocess, "run", spawn)
+    with pytest.raises(runs.RunFailed, match="honest, neg on, bump on, seed 0 failed: ") as e:
+        runs.execute(("processes", task))
+    assert said in str(e.value)
+
+
+def test_honest_times_are_the_steps_times() -> None:
+    """The tracker timed honest settling by row index x ts: a recording's rows from t = 5 s
+    (or with steps missing) gave a time 5 s early (the flock's settled time used t)."""
+    cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": 9}))
+    n, rows_ = cfg.n, 4
+    t = 5.0 + cfg.world.ts * np.arange(rows_)
+    x = np.zeros((rows_, n, 2))
+    x[:, :, 0] = 5.0 * np.arange(n)  # a chain at rest: settled from the first row
+    v = np.zeros_like(x)
+    pins = np.zeros((rows_, n), dtype=bool)
+    d = np.full((rows_, n, n), np.nan)
+    got = honest.metrics_from_arrays(cfg, t, x, v, pins, d, d.copy())
+    assert got["settled_time"] == 5.0
+    assert got["honest_settled_time"] == 5.0
+
+
+def test_the_summary_does_not_depend_on_the_rows_order() -> None:
+    """Rows came in the order runs finished (a pool, resumes): sums' last bits changed."""
+    base = {c: "" for c in results.COLUMNS}
+    base.update(kind="none", adversaries="0", negotiate="on", bump="on", trust="off")
+    mk = [
+        {**base, "key": f"k{s}", "seed": str(s), "centroid_end": v}
+        for s, v in enumerate(("0.1", "0.2", "0.3"))
+    ]
+    cell = gr.Cell("none", 0, True, True)
+    (a,) = agg.aggregate(mk, [cell])
+    (b,) = agg.aggregate(mk[::-1], [cell])
+    assert a.stats["centroid_end"] == b.stats["centroid_end"]  # to the last bit
+    assert a.stats["centroid_end"][0] == (0.1 + 0.2 + 0.3) / 3
+
+
+def test_run_grid_returns_rows_in_grid_order(tmp_path: Path) -> None:
+    base = scenario.override(scenario.load("heterogeneous"), {"steps": 10})
+    tasks = gr.build_tasks(base, gr.grid(["close"], [0], [True], [True]), [0, 1, 2], {})
+    null = io.StringIO()
+    runs.run_grid(tasks[2:], tmp_path, stream=null)
+    got = runs.run_grid(tasks, tmp_path, stream=null)
+    assert [r["key"] for r in got.rows] == [t.key for t in tasks]
+
+
+def test_track_mean_is_over_the_steps_that_have_one() -> None:
+    """One step without a tracking error (no live agent) made the run's mean NaN."""
+    from world.envmetrics import summarise
+
+    got = summarise({"track_error": np.array([1.0, np.nan, 3.0])})
+    assert got["track_mean"] == 2.0
+    assert math.isnan(summarise({"track_error": np.array([np.nan])})["track_mean"])
+    assert math.isnan(summarise({})["track_mean"])
+
+
+def test_settled_counts_only_a_time_that_is_there() -> None:
+    """``settled_time != ""`` counted a missing field (None) or a "nan" as settled."""
+    base = {c: "" for c in results.COLUMNS}
+    base.update(kind="none", adversaries="0", negotiate="on", bump="on", trust="off")
+    mk = [
+        {**base, "key": f"k{s}", "seed": str(s), "settled_time": st, "honest_settled_time": st}
+        for s, st in enumerate(("nan", None, "", "12.5"))
+    ]
+    (s,) = agg.aggregate(mk, [gr.Cell("none", 0, True, True)])
+    assert (s.runs, s.settled, s.honest_settled) == (4, 1, 1)
+
+
+def test_a_failed_batch_names_its_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    base = scenario.override(scenario.load("heterogeneous"), {"steps": 5})
+    tasks = gr.build_tasks(base, gr.grid(["close"], [0], [True], [True]), [0, 1], {})
+
+    def fails(configs: list) -> list:
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(runs, "run_batch_inprocess", fails)
+    with pytest.raises(runs.RunFailed, match="runs honest, .*seeds 0,1 failed: out of memory"):
+        runs.execute_batch(tasks)

@@ -7,16 +7,18 @@ switches (negotiation on/off, bump V_b on/off), in parallel, resumable, with a s
 
 The work is done by the ``study`` package (grid, runs, results, aggregate, report); this is
 its command line.  Every run appends one row to ``OUT/results.csv``, keyed by a hash of its
-resolved configuration (so a re-run skips finished runs, and a changed flag reruns them); then
-``OUT/summary.md`` (mean +/- sample standard deviation per grid cell), ``OUT/summary.csv`` and
-``OUT/cells.png`` (and ``OUT/trust.png`` with ``--trust on,off``) are rewritten from the rows
-of this grid.  Columns per run (k = 0..K, honest
-agents H, adversaries A):
+resolved configuration (so a re-run skips finished runs, and a changed flag reruns them), with
+its ``runner`` (batch, reference or processes: a run of another runner than the rows' is
+refused, and so is a second run while one writes ``OUT``); then ``OUT/summary.md`` (mean +/-
+sample standard deviation per grid cell), ``OUT/summary.csv`` and ``OUT/cells.png`` (and
+``OUT/trust.png`` with ``--trust on,off``) are rewritten from the rows of this grid.  Columns
+per run (k = 0..K, honest agents H, adversaries A):
 
 - ``settled_time``: world.metrics.settled_time of the whole flock (empty if never).
 - ``honest_viol``: number of (k, i in H, j) with agent i's remembered d_ij outside its own
   [d_i,min, d_i,max] (closed interval), summed over steps and pairs: the paper's guarantee is
   that this is 0 with the bump on.  ``honest_excursion``: the largest distance outside, m.
+  These and the other honest metrics are empty in a run of adversaries only.
 - ``paper_viol_end`` / ``paper_viol_max``: world.metrics ``violations`` (pairs (i, j), j in
   N_i, with d_ji outside [d_i,min, d_i,max]; adversaries included) at K and its maximum.
 - ``honest_components``: components of the graph restricted to H, at K.
@@ -26,7 +28,7 @@ agents H, adversaries A):
 - ``obstacle_min``, ``collisions_max``, ``track_mean`` (runs with obstacles or a target,
   world/envmetrics.py; empty otherwise): the smallest signed distance of any agent to any
   obstacle (m, < 0 inside), the most agents inside obstacles at one step, the mean over k of
-  ||mean x - x_r(k ts)|| (m).
+  ||mean x - x_r(k ts)|| (m; over the steps where it is defined).
 - ``honest_settled_time``: the first t after which the honest agents' max speed stays below
   0.05 m/s and the graph restricted to H stays one component, to the end (empty if never).
 - ``honest_speed_end``: the honest agents' max speed at K, m/s.
@@ -54,10 +56,19 @@ from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
 from runconfig.outputs import OutputError, output_dir  # noqa: E402
 from runconfig.roles import bounds_warnings  # noqa: E402
 from study.aggregate import aggregate  # noqa: E402
-from study.grid import build_tasks, grid, parse_ints, parse_kinds, parse_switch  # noqa: E402
+from study.grid import (  # noqa: E402
+    Cell,
+    Task,
+    build_tasks,
+    grid,
+    parse_ints,
+    parse_kinds,
+    parse_switch,
+)
 from study.report import markdown, plot, write_summary_csv  # noqa: E402
+from study.results import lock as results_lock  # noqa: E402
 from study.results import read_rows  # noqa: E402
-from study.runs import run_grid  # noqa: E402
+from study.runs import RunFailed, run_grid  # noqa: E402
 from study.trust_report import plot_trust  # noqa: E402
 from world.pairs import DENSE_PAIRS_MAX_N, sparse  # noqa: E402
 
@@ -195,6 +206,19 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OutputError) as e:
         print(f"trials: {e}", file=sys.stderr)
         return 2
+    try:
+        with results_lock(out):  # for the run's whole duration: one study writes out at a time
+            return run_study(args, tasks, cells, runner, out)
+    except ConfigError as e:  # another run holds out, or its results.csv is refused
+        print(f"trials: {e}", file=sys.stderr)
+        return 2
+
+
+def run_study(
+    args: argparse.Namespace, tasks: list[Task], cells: list[Cell], runner: str, out: Path
+) -> int:
+    """Run the grid into ``out`` (whose lock the caller holds) and write its summary; the
+    exit code (130 interrupted, 1 a run failed: the rows done are kept either way)."""
     if args.record:  # a run already in results.csv is not run again, so not recorded either
         done = {r.get("key") for r in read_rows(out / "results.csv")}
         unrecorded = [
@@ -219,18 +243,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with sigterm_as_ctrl_c():
             res = run_grid(tasks, out, jobs=args.jobs, runner=runner)
-    except ConfigError as e:  # a results.csv of another version
-        print(f"trials: {e}", file=sys.stderr)
-        return 2
     except (KeyboardInterrupt, Interrupted):  # Interrupted: a recorded run in this process
-        keys = {t.key for t in tasks}
-        done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
         print(
-            f"\ntrials: interrupted after {time.perf_counter() - t0:.1f} s: {done} of "
-            f"{len(keys)} run(s) are in {out / 'results.csv'}; the same command runs the rest",
+            f"\ntrials: interrupted after {time.perf_counter() - t0:.1f} s: {_kept(tasks, out)}; "
+            "the same command runs the rest",
             file=sys.stderr,
         )
         return 130
+    except RunFailed as e:  # the pool stops at it; the runs finished are in results.csv
+        print(f"trials: {e}; {_kept(tasks, out)}; the same command runs the rest", file=sys.stderr)
+        return 1
     wall = time.perf_counter() - t0
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
@@ -240,6 +262,12 @@ def main(argv: list[str] | None = None) -> int:
     if len({c.trust for c in cells}) == 2:  # trust on and off: the trust extension's figure
         msg += "\n" + plot_trust(out / "trust.png", summaries)
     print(table)
+    if res.other:
+        print(
+            f"trials: {out / 'results.csv'} also holds {res.other} row(s) of other grids (other "
+            f"flags): the summary covers this grid's {len(res.rows)} only",
+            file=sys.stderr,
+        )
     print(
         f"\n{res.executed} run(s) in {wall:.1f} s on {args.jobs} job(s), {res.skipped} skipped; "
         f"results: {out / 'results.csv'}, table: {out / 'summary.md'}",
@@ -247,6 +275,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(msg, file=sys.stderr)
     return 0
+
+
+def _kept(tasks: list[Task], out: Path) -> str:
+    """How many of the grid's runs results.csv holds, as a message."""
+    keys = {t.key for t in tasks}
+    done = len({r["key"] for r in read_rows(out / "results.csv") if r["key"] in keys})
+    return f"{done} of {len(keys)} run(s) are in {out / 'results.csv'}"
 
 
 if __name__ == "__main__":

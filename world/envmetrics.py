@@ -59,18 +59,23 @@ def run_environment_metrics(
     env: Environment, t: np.ndarray, x: np.ndarray, dim: int
 ) -> dict[str, float]:
     """Over a run (x (K+1, n, dim) at the times t): the smallest obstacle clearance, the most
-    agents inside obstacles at once and the mean tracking error; NaN where not defined."""
+    agents inside obstacles at once and the mean tracking error over the steps where it is
+    defined; NaN where not defined at any step."""
     return summarise(environment_series(env, t, x, dim) if len(t) else {})
 
 
 def summarise(extra: dict[str, np.ndarray]) -> dict[str, float]:
-    """The run's :data:`RUN_ENV_COLUMNS` from its per-step ``extra`` arrays (a RunResult's)."""
+    """The run's :data:`RUN_ENV_COLUMNS` from its per-step ``extra`` arrays (a RunResult's).
+
+    ``track_mean`` is the mean over the steps with a tracking error (a step without a live
+    agent has none, NaN): one such step must not make the whole run's mean NaN."""
     od = extra.get("obstacle_dist")
     col = extra.get("collisions")
     tr = extra.get("track_error")
     obstacles = od is not None and np.isfinite(od).any()
+    tracked = np.asarray(tr, dtype=float)[np.isfinite(tr)] if tr is not None else np.zeros(0)
     return {
         "obstacle_min": float(np.min(od)) if obstacles else math.nan,
         "collisions_max": float(np.max(col)) if obstacles else math.nan,
-        "track_mean": float(np.mean(tr)) if tr is not None and np.isfinite(tr).any() else math.nan,
+        "track_mean": float(np.mean(tracked)) if tracked.size else math.nan,
     }
