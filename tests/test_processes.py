@@ -245,9 +245,12 @@ def alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
+def spawn_running(
+    tmp_path: Path, *flags: str, ignore_sigint: bool = False
+) -> Iterator[subprocess.Popen]:
     """``tools/spawn.py FLAGS`` started in its own session (output in a pipe), recording into
-    ``tmp_path``; killed with every process it started if still running at the end."""
+    ``tmp_path`` (with SIGINT ignored, as ``nohup`` starts it, if ``ignore_sigint``); killed
+    with every process it started if still running at the end."""
     cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), *flags, "--record-dir", str(tmp_path)]
     spawn = subprocess.Popen(
         cmd,
@@ -256,6 +259,9 @@ def spawn_running(tmp_path: Path, *flags: str) -> Iterator[subprocess.Popen]:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         start_new_session=True,
+        preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        if ignore_sigint
+        else None,
     )
     try:
         yield spawn
@@ -362,13 +368,16 @@ def test_ctrl_c_or_sigterm_leaves_no_process(tmp_path: Path, sig: int) -> None:
     assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize(
+    ("sig", "ignored"), [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, False)]
+)
 def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
-    tmp_path: Path, sig: int
+    tmp_path: Path, sig: int, ignored: bool
 ) -> None:
     """``--in-process`` stopped: it said so with a KeyboardInterrupt traceback and no path
     (and SIGTERM killed it, the recording left unclosed).  Now: how many steps were
-    recorded, the recording closed and named, exit code 130."""
+    recorded, the recording closed and named, exit code 130.  Also when started with SIGINT
+    ignored (``nohup``, ``cmd &`` in a script): ``kill -INT`` did nothing then."""
     from recorder.readback import load
 
     # what a recording of no step holds (blueprint, properties: ~190 KB): steps come after
@@ -379,7 +388,7 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     rrd, npz = tmp_path / "ip.rrd", tmp_path / "ip.npz"
     flags = ("--in-process", "--n", "3", "--steps", "1000000", "--run-id", "ip", "--quiet")
     flags += ("--export", str(npz))
-    with spawn_running(tmp_path, *flags) as spawn:
+    with spawn_running(tmp_path, *flags, ignore_sigint=ignored) as spawn:
         wait_for(lambda: rrd.exists() and rrd.stat().st_size > head + 50_000, 120, "steps in it")
         spawn.send_signal(sig)
         out, _ = spawn.communicate(timeout=60)
