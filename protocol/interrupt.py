@@ -1,4 +1,5 @@
-"""SIGTERM taken as Ctrl-C, for the one-process tools (spawn ``--in-process``, trials).
+"""How the tools stop: SIGTERM taken as Ctrl-C, for the one-process tools (spawn
+``--in-process``, trials), and a reader that goes away (``| head``) as no error.
 
 No Zenoh here: trials imports it and runs without a session.
 """
@@ -6,9 +7,13 @@ No Zenoh here: trials imports it and runs without a session.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
-from collections.abc import Iterator
-from typing import Any
+import sys
+from collections.abc import Callable, Iterator
+from typing import Any, NoReturn
+
+PIPE_CLOSED = 128 + signal.SIGPIPE  # the exit code of a process a closed pipe ended: 141
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
@@ -31,3 +36,17 @@ def sigterm_as_ctrl_c() -> Iterator[None]:
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
+
+
+def exit_with(main: Callable[[], int]) -> NoReturn:
+    """``sys.exit(main())`` of a tool, where the reader of its output going away (``review.py
+    R | head -3``) ends it quietly with code 141, as SIGPIPE would, instead of a
+    BrokenPipeError traceback (Python ignores SIGPIPE, so the write raises)."""
+    try:
+        code = main()
+        sys.stdout.flush()  # here, so that a closed pipe raises here, not at the exit
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)  # what is left to flush goes nowhere
+        os.dup2(devnull, sys.stdout.fileno())
+        code = PIPE_CLOSED
+    sys.exit(code)

@@ -173,3 +173,16 @@ def test_cli_help_and_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture) -
     res = subprocess.run([sys.executable, tool, str(bad)], capture_output=True, text=True, env=env)
     assert res.returncode == 2
     assert res.stderr.startswith("review: ") and "Traceback" not in res.stderr
+
+
+def test_a_reader_that_goes_away_is_no_traceback(recorded: tuple, tmp_path: Path) -> None:
+    """``review.py R | head -3``: the table's later lines met a closed pipe, and Python said
+    so with a BrokenPipeError traceback; now the tool ends quietly, as SIGPIPE would (141)."""
+    _, _, path = recorded
+    cmd = [sys.executable, str(ROOT / "tools" / "review.py"), str(path), "--no-figures"]
+    read, write = os.pipe()
+    os.close(read)  # the reader has gone before the first line
+    with os.fdopen(write, "wb") as out:
+        res = subprocess.run(cmd, stdout=out, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert res.returncode == 141, res.stderr
+    assert "Traceback" not in res.stderr and "BrokenPipe" not in res.stderr, res.stderr

@@ -35,6 +35,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from protocol.interrupt import exit_with  # noqa: E402
+
 HZ = os.sysconf("SC_CLK_TCK")
 PARTS = ("decode", "law", "encode", "put", "telemetry")  # timed parts of an agent's step
 SAMPLE = 0.25  # s between two samples of every process's CPU time
@@ -346,4 +348,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import zenoh  # noqa: E402  (imported once, then forked, as spawn does)
 
 from protocol import messages as m  # noqa: E402
+from protocol.interrupt import exit_with  # noqa: E402
 from protocol.transport import die_with_parent, lean_runtime, make_config, publisher  # noqa: E402
 from tools.spawn import free_port, wait_port  # noqa: E402
 
@@ -139,4 +140,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from agent.law import bump, bump_gradient  # noqa: E402
+from protocol.interrupt import exit_with  # noqa: E402
 from recorder.readback import Recording, RecordingError, load  # noqa: E402
 from recorder.rrd import role_color  # noqa: E402
 from runconfig.outputs import OutputError, output_dir, output_file  # noqa: E402
@@ -459,4 +460,4 @@ def _save(fig: object, path: Path) -> Path:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

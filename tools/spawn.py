@@ -31,7 +31,7 @@ from engine import ENGINES  # noqa: E402
 from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is built)
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
-from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
+from protocol.interrupt import exit_with, sigterm_as_ctrl_c  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.transport import (  # noqa: E402
     Stopper,
@@ -905,4 +905,4 @@ def tail(path: Path, lines: int = 15) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -49,7 +49,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from protocol.config import ConfigError  # noqa: E402
-from protocol.interrupt import sigterm_as_ctrl_c  # noqa: E402
+from protocol.interrupt import exit_with, sigterm_as_ctrl_c  # noqa: E402
 from recorder.inprocess import Interrupted  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
@@ -285,4 +285,4 @@ def _kept(tasks: list[Task], out: Path) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)
