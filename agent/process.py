@@ -11,6 +11,7 @@ import argparse
 import logging
 import os
 import random
+import sys
 import threading
 import time
 import uuid
@@ -385,12 +386,14 @@ class AgentProcess:
         if self.args.adversary:  # the flag replaces the role; the rest must still agree
             own = replace(own, role=spec.role, adversary=spec.adversary)
         diff = own.differences(spec)
-        if diff:
-            raise SystemExit(
+        if diff:  # a refused configuration: exit code 2, as the recorder's in this case
+            print(
                 f"agent: this process's scenario flags disagree with the world's run for agent "
                 f"{i}: {'; '.join(diff[:4])}{' ...' if len(diff) > 4 else ''} (give the world's "
-                "scenario flags, or none: the world's join reply has every parameter)"
+                "scenario flags, or none: the world's join reply has every parameter)",
+                file=sys.stderr,
             )
+            raise SystemExit(2)
 
     def run(self) -> int:
         return serve(self.args, "agent", self._run)

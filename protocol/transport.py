@@ -227,12 +227,14 @@ def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Co
     extra = {}
     user, pw_file = getattr(args, "user", None), getattr(args, "password_file", None)
     if user or pw_file:
-        if not (user and pw_file):
-            raise SystemExit("--user and --password-file go together")
+        if not (user and pw_file):  # refused as a bad configuration is: one line, exit 2
+            raise ZenohConfigError("--user and --password-file go together")
         try:
-            password = open(pw_file).readline().rstrip("\r\n")
-        except OSError as e:
-            raise SystemExit(f"cannot read --password-file: {e}") from None
+            with open(pw_file) as f:
+                password = f.readline().rstrip("\r\n")
+        except (OSError, UnicodeDecodeError) as e:
+            why = e.strerror if isinstance(e, OSError) else "not text"
+            raise ZenohConfigError(f"--password-file {pw_file}: cannot read it ({why})") from None
         from protocol.security.names import pinned, session_zid
 
         extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}

@@ -727,7 +727,7 @@ def test_agents_without_scenario_flags_fly_the_run_bit_for_bit(procs: Procs, rou
     )
     # (an id the run does not need: a refused process's claim holds its id for JOIN_GRACE)
     wrong = procs.start("wrong agent", agent_args("noflags", router, 9, "--seed", "4"))
-    assert wrong.wait(60) == 1
+    assert wrong.wait(60) == 2  # refused, as the recorder is in this case
     assert "disagree with the world's run for agent 9" in wrong.text()
     assert "d_min" in wrong.text()  # the differences are listed
     agents = [procs.start(f"agent {i}", agent_args("noflags", router, i)) for i in range(4)]

@@ -198,7 +198,12 @@ def test_the_processes_refuse_timeouts_and_limits_that_cannot_work(tmp_path: Pat
         (["-m", "recorder", "--run-id", "o", "--world-timeout", "-1"], "--world-timeout: must"),
         (["-m", "recorder", "--run-id", "o", "--inbox", "0"], "--inbox must be >= 1, got 0"),
         (["-m", "recorder", "--run-id", "o", "--nice", "50"], "--nice must be in 0..19"),
-    ]
+        # credentials half given or unreadable: exit 1 and no process name, before
+        (["-m", "agent", "--run-id", "o", "--user", "agent-1"],
+         "agent: --user and --password-file go together"),
+        (["-m", "world", "--run-id", "o", "--user", "world", "--password-file", "no-such-file"],
+         "world: --password-file no-such-file: cannot read it (No such file or directory)"),
+    ]  # fmt: skip
     for flags, message in cases:
         refused([py, *flags], tmp_path, message)
 

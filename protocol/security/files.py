@@ -177,7 +177,10 @@ def init(
     if problem:
         raise ValueError(problem)
     if tls and not have_cryptography():
-        raise SystemExit("--tls needs the cryptography package: pip install cryptography")
+        raise SystemExit(
+            "--tls needs the cryptography package: pip install -e '.[secure]' "
+            "(or pip install cryptography)"
+        )
     out = Path(out).resolve()
     old = generated(out)
     if old and not force:
