@@ -26,6 +26,7 @@ from protocol import messages as m
 from protocol.config import AgentParams, ConfigError, WorldParams
 from protocol.keys import Keys
 from protocol.observation import Observation
+from protocol.parser import Parser
 from protocol.transport import (
     Stopper,
     add_transport_args,
@@ -65,7 +66,7 @@ JOIN_BACKOFF_MAX = 3.2
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m agent", description=__doc__)
+    p = Parser(prog="python -m agent", description=__doc__)
     p.add_argument("--run-id", required=True, help="run to join (keys flock/<run-id>/...)")
     p.add_argument("--id", default="auto", help="agent id, or 'auto' for the lowest free id")
     p.add_argument(

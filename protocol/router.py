@@ -16,7 +16,6 @@ whose owner is not connected (it is admitted: README, "What is not protected"). 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 import zenoh
 
 from protocol import security
+from protocol.parser import Parser
 from protocol.transport import (
     DEFAULT_ENDPOINT,
     Stopper,
@@ -39,7 +39,7 @@ from protocol.transport import (
 
 def main(argv: list[str] | None = None) -> int:
     # about 60 lines: flags, the secure configuration, and the session kept in one place
-    parser = argparse.ArgumentParser(prog="python -m protocol.router", description=__doc__)
+    parser = Parser(prog="python -m protocol.router", description=__doc__)
     add_transport_args(parser, router=True)
     parser.add_argument(
         "--connect",

@@ -26,6 +26,7 @@ import zenoh
 from protocol import messages as m
 from protocol.config import ConfigError
 from protocol.keys import Keys
+from protocol.parser import Parser
 from protocol.transport import (
     Stopper,
     add_transport_args,
@@ -93,7 +94,7 @@ class _Pending(NamedTuple):
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m recorder", description=__doc__)
+    p = Parser(prog="python -m recorder", description=__doc__)
     p.add_argument("--run-id", required=True, help="run to record (keys flock/<run-id>/...)")
     p.add_argument("--record-dir", default="runs", help="directory of recordings (default runs)")
     p.add_argument(

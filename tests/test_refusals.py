@@ -269,3 +269,30 @@ def test_spawn_counts_the_trust_heatmap_in_a_recordings_memory(
     assert spawn.batch_options(args, plain)["memory_limit"] is not None
     with pytest.raises(ConfigError, match="the trust heatmap"):
         spawn.batch_options(args, trusting)
+
+
+def test_a_bad_flag_is_one_line_in_every_process_and_tool(tmp_path: Path) -> None:
+    """argparse printed the whole usage first (about 30 lines for spawn, the world and the
+    agent) and what was wrong last; now that line alone, with the program's name."""
+    py = sys.executable
+    tools = ROOT / "tools"
+    cases = [
+        ([str(tools / "spawn.py"), "--seed", "abc"], "spawn.py: argument --seed: invalid int"),
+        ([str(tools / "trials.py"), "--jobs", "x"], "trials.py: argument --jobs"),
+        ([str(tools / "review.py")], "review.py: the following arguments are required"),
+        ([str(tools / "bench.py"), "--repeats", "x"], "argument --repeats"),
+        ([str(tools / "floor.py"), "--n", "x"], "tools/floor.py: argument --n"),
+        (["-m", "world", "--run-id", "w", "--dim", "x"], "python -m world: argument --dim"),
+        (["-m", "agent", "--id", "1"], "python -m agent: the following arguments are required"),
+        (["-m", "recorder", "--run-id", "r", "--inbox", "x"], "python -m recorder: argument"),
+        (["-m", "protocol.router", "--nope"], "python -m protocol.router: unrecognized"),
+        (["-m", "protocol.security", "init", "--n", "0"], "python -m protocol.security init:"),
+        (["-m", "world.trace"], "python -m world.trace: the following arguments are required"),
+    ]
+    for args, said in cases:
+        res = subprocess.run(
+            [py, *args], cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=120
+        )
+        assert res.returncode == 2, (args, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and said in lines[0] and "--help" in lines[0], (args, res.stderr)

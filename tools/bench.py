@@ -12,7 +12,6 @@ and by part of an agent's step: ``tools/cpu_share.py``) only with ``--only profi
 
 from __future__ import annotations
 
-import argparse
 import math
 import re
 import sys
@@ -26,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from engine.runner import run  # noqa: E402
 from protocol.interrupt import exit_with  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from tools.cpu_share import spawn_table, tied  # noqa: E402
@@ -826,7 +826,7 @@ def table(rows: list[Row]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = Parser(description=__doc__)
     parser.add_argument(
         "--only",
         choices=sorted(BENCHMARKS),

@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from protocol.interrupt import exit_with  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 
 HZ = os.sysconf("SC_CLK_TCK")
 PARTS = ("decode", "law", "encode", "put", "telemetry")  # timed parts of an agent's step
@@ -328,7 +329,7 @@ def _table_value(table: str, key: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tools/cpu_share.py", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="tools/cpu_share.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=30, help="agents (default %(default)s)")
     p.add_argument("--steps", type=int, default=600, help="lockstep steps (default %(default)s)")
     p.add_argument("--spread", type=float, help="initial spread, m (default: the scenario's)")

@@ -17,7 +17,6 @@ forked, and every child dies with the driver.
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
@@ -31,6 +30,7 @@ import zenoh  # noqa: E402  (imported once, then forked, as spawn does)
 
 from protocol import messages as m  # noqa: E402
 from protocol.interrupt import exit_with  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 from protocol.transport import die_with_parent, lean_runtime, make_config, publisher  # noqa: E402
 from tools.spawn import free_port, wait_port  # noqa: E402
 
@@ -129,7 +129,7 @@ def measure(n: int, rounds: int, timeout: float = 60.0) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tools/floor.py", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="tools/floor.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=7, help="echo processes (default %(default)s)")
     p.add_argument("--rounds", type=int, default=1000, help="timed rounds (default %(default)s)")
     args = p.parse_args(argv)

@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from agent.law import bump, bump_gradient  # noqa: E402
 from protocol.interrupt import exit_with  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 from recorder.readback import Recording, RecordingError, load  # noqa: E402
 from recorder.rrd import role_color  # noqa: E402
 from runconfig.outputs import OutputError, output_dir, output_file  # noqa: E402
@@ -37,7 +38,7 @@ FIGURES = ("flock", "connectivity", "violations", "sep_error_heatmap", "bump")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="review.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("recording", help="a .rrd file written by the recorder")

@@ -33,6 +33,7 @@ from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
 from protocol.interrupt import exit_with, sigterm_as_ctrl_c  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 from protocol.transport import (  # noqa: E402
     Stopper,
     die_with_parent,
@@ -61,7 +62,7 @@ ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within 
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = Parser(description=__doc__)
     p.add_argument("--in-process", action="store_true", help="run without any transport")
     p.add_argument("--realtime", action="store_true", help="world steps on the wall clock")
     p.add_argument("--run-id", help="run id (default: <scenario>-<seed>-<time>)")

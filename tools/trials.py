@@ -50,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from protocol.config import ConfigError  # noqa: E402
 from protocol.interrupt import exit_with, sigterm_as_ctrl_c  # noqa: E402
+from protocol.parser import Parser  # noqa: E402
 from recorder.inprocess import Interrupted  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
@@ -74,7 +75,7 @@ from world.pairs import DENSE_PAIRS_MAX_N, sparse  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = Parser(
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         conflict_handler="resolve",  # --negotiate / --bump below are grid axes, not scalars

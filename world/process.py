@@ -20,6 +20,7 @@ import zenoh
 from protocol import messages as m
 from protocol.geometry import norm
 from protocol.keys import Keys
+from protocol.parser import Parser
 from protocol.transport import (
     Stopper,
     add_transport_args,
@@ -68,7 +69,7 @@ STATE_AGE = 0.05  # s: ... sent when the next state finds its oldest this old (a
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m world", description=__doc__)
+    p = Parser(prog="python -m world", description=__doc__)
     p.add_argument("--run-id", required=True, help="run id (keys flock/<run-id>/...)")
     p.add_argument(
         "--realtime",

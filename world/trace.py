@@ -19,7 +19,6 @@ at the end of the file is left out).
 
 from __future__ import annotations
 
-import argparse
 import os
 import struct
 import sys
@@ -27,6 +26,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from protocol.parser import Parser
 
 _MAGIC = b"disagree-trace-1"  # the part file's first bytes
 _FILE = struct.Struct("<qqd")  # n (the configuration's agents), dim, ts
@@ -182,7 +183,7 @@ def _write(part: Path, out: Path, lay: _Layout, tmp: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m world.trace PART``: write the trace a world could not (from its part)."""
-    ap = argparse.ArgumentParser(
+    ap = Parser(
         prog="python -m world.trace",
         description="Write a --trace's .npz from the part file a world left (a full disk, a "
         "world killed during its run or its end).",

@@ -55,13 +55,14 @@ import sys
 from pathlib import Path
 
 from protocol.keys import check_run_id
+from protocol.parser import Parser
 from protocol.security.certs import MaterialExists, have_cryptography, make_certs
 from protocol.security.files import init, listen_problem
 from protocol.security.names import ROUTER_CN, users_of
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="python -m protocol.security",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
