@@ -211,9 +211,15 @@ def test_an_in_process_run_never_clobbers_a_recording_either(
     assert spawn.main([*flags, "--seed", "1"]) == 0
     out = capsys.readouterr()
     assert f"recording: {tmp_path / 'same-2.rrd'}" in out.out
-    assert f"{tmp_path / 'same.rrd'} exists: recording to {tmp_path / 'same-2.rrd'}" in out.err
+    assert f"run id same was used in {tmp_path}: recording to {tmp_path / 'same-2.rrd'}" in out.err
     assert (tmp_path / "same.rrd").read_bytes() == first
     assert (tmp_path / "same-2.rrd").stat().st_size > 0
+    # and a log of that id alone (a run of processes with --no-record) takes it as well: the
+    # recording went in beside the other run's log
+    (tmp_path / "other.log").write_text("a run of processes\n")
+    assert spawn.main([*flags[:-3], "other", "--record-dir", str(tmp_path)]) == 0
+    assert f"recording: {tmp_path / 'other-2.rrd'}" in capsys.readouterr().out
+    assert not (tmp_path / "other.rrd").exists()
 
 
 def test_kill_9_of_the_recorder_then_a_second_file_of_the_same_run(

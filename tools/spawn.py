@@ -256,9 +256,14 @@ def run_in_process(
                 res = run_function(args.engine)(config, record=keep, **opts)
             else:
                 want = Path(args.record_dir) / f"{run_id}.rrd"
-                rrd = free_path(want)  # never overwritten, as the recorder process does
+                # never overwritten, as the recorder process does, and never beside another
+                # run's log: the id's first stem free of both, as a run of processes takes
+                rrd = free_path(want, ".log")
                 if rrd != want:
-                    print(f"spawn: {want} exists: recording to {rrd} instead", file=sys.stderr)
+                    print(
+                        f"spawn: run id {run_id} was used in {args.record_dir}: recording to "
+                        f"{rrd} instead", file=sys.stderr,
+                    )  # fmt: skip
                 res, path = record_run(
                     config,
                     rrd,

@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
         "results.csv key) and export (*.npz, with role)",
     )
     cli.add_adversary_args(p, selection=False)
+    for action in p._actions:  # a resolved run has one seed: trials refuses it (main), unlisted
+        if "--config" in action.option_strings:
+            action.help = argparse.SUPPRESS
     return p
 
 
