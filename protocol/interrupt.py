@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -46,7 +47,19 @@ def exit_with(main: Callable[[], int]) -> NoReturn:
         code = main()
         sys.stdout.flush()  # here, so that a closed pipe raises here, not at the exit
     except BrokenPipeError:
+        if not _stdout_closed():  # another pipe (a child's): a real error, with its traceback
+            raise
         devnull = os.open(os.devnull, os.O_WRONLY)  # what is left to flush goes nowhere
         os.dup2(devnull, sys.stdout.fileno())
         code = PIPE_CLOSED
     sys.exit(code)
+
+
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reader has gone (poll says POLLERR)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poll.poll(0))
+    except (OSError, ValueError):
+        return False
