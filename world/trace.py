@@ -97,14 +97,15 @@ class _Layout:
 
 
 def _records(f, dim: int):  # noqa: ANN001, ANN202 (a private generator over an open file)
-    """(k, ids, x bytes, v bytes, pins) of every complete step from the file's position."""
+    """(k, agents m, pins p, the step's bytes: m ids, m x rows, m v rows, p pinned ids) of
+    every complete step from the file's position; a step cut off at the end is left out."""
     while True:
         head = f.read(_HEAD.size)
         if len(head) < _HEAD.size:
             return
         k, m, p = _HEAD.unpack(head)
         if m < 0 or p < 0 or m > 10**7 or p > 10**7:
-            raise TraceError(f"a step with {m} agents and {p} pins: not a trace")
+            raise TraceError(f"{f.name}: a step with {m} agents and {p} pins: not a trace")
         body = f.read(8 * m * (1 + 2 * dim) + 8 * p)
         if len(body) < 8 * m * (1 + 2 * dim) + 8 * p:
             return  # cut off: the world stopped while writing it
