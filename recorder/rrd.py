@@ -74,7 +74,7 @@ from recorder.bins import pair_image
 from recorder.environment import log_environment
 from runconfig import draws, kinds, scenario
 from runconfig.run import RunConfig
-from runconfig.stream import LiveStream
+from runconfig.stream import LiveStream, bracketed
 from world.metrics import METRIC_NAMES, Bounds, step_metrics
 from world.pairs import (
     DENSE_PAIRS_MAX_N,
@@ -311,7 +311,7 @@ class RunRecorder:
             sinks: list[Any] = [rr.FileSink(str(self.path), write_footer=self.footer)]
             if self.live.serve:
                 server = rr.GrpcServerSink(
-                    bind_ip=self.live.host,
+                    bind_ip=bracketed(self.live.host),
                     port=self.live.port,
                     server_memory_limit=self.live.memory,
                 )

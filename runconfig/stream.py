@@ -117,7 +117,11 @@ class LiveStream:
         names the URL's host and port, ``uri: rerun+http://HOST:PORT/proxy``)."""
         if self.viewer is None:
             return False
-        return urllib.parse.urlsplit(self.viewer).netloc in message  # HOST:PORT, [::1]:PORT
+        # as Rerun writes it: the host in lower case, the port without leading zeros (the URL
+        # as typed, rerun+http://LOCALHOST:9876/proxy, did not match, and a closed viewer was
+        # taken for a failure of the file)
+        parts = urllib.parse.urlsplit(self.viewer)
+        return f"{bracketed(parts.hostname or '')}:{parts.port}" in message  # [::1]:PORT too
 
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
@@ -168,6 +172,12 @@ def check_stream_args(args: argparse.Namespace) -> LiveStream:
     return live
 
 
+def bracketed(host: str) -> str:
+    """An IP address as Rerun's server takes it and as a URL writes it: an IPv6 one in
+    brackets (``[::1]``: Rerun refuses ``::1`` as "invalid socket address syntax")."""
+    return f"[{host}]" if ":" in host else host
+
+
 def check_port_free(host: str, port: int) -> None:
     """ValueError unless a server could listen on ``host``:``port`` now.  Rerun's server
     fails on a taken port only in its own thread, later: the recorder would stop at its
@@ -179,7 +189,8 @@ def check_port_free(host: str, port: int) -> None:
             s.bind((host, port))
         except OSError as e:
             raise ValueError(
-                f"the live stream cannot listen on {host}:{port} ({e.strerror}): another live "
+                f"the live stream cannot listen on {bracketed(host)}:{port} ({e.strerror}): "
+                "another live "
                 "stream or a Rerun viewer may have it; choose a free port with --grpc-port"
             ) from None
 
@@ -214,5 +225,4 @@ def stream_url(serve_host: str, grpc_port: int) -> str:
     listens on every interface (0.0.0.0 or ::)."""
     wildcard = ipaddress.ip_address(serve_host).is_unspecified
     host = socket.gethostname() if wildcard else serve_host
-    host = f"[{host}]" if ":" in host else host
-    return f"rerun+http://{host}:{grpc_port}/proxy"
+    return f"rerun+http://{bracketed(host)}:{grpc_port}/proxy"

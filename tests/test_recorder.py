@@ -15,7 +15,7 @@ import pytest
 
 os.environ.setdefault("CI", "1")  # Rerun sends no analytics on CI
 
-from procs import Procs, port_open, wait_for  # noqa: E402
+from procs import Procs, free_port, port_open, wait_for  # noqa: E402
 
 from engine.runner import RunResult, run  # noqa: E402
 from recorder.inprocess import record_run  # noqa: E402
@@ -377,6 +377,27 @@ def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
     assert len(gone) == 1, [r.getMessage() for r in caplog.records]
     # only the viewer's failures are taken so: the served stream's server failing is not one
     assert not live.names_viewer("RuntimeError: gRPC server thread shut down")
+    # and the viewer's URL as typed, in capitals or with a leading zero, names the one Rerun
+    # writes (it did not, and a closed viewer then stopped the run as a failure of the file)
+    said = "uri: rerun+http://localhost:9876/proxy: connection refused"
+    assert LiveStream(viewer="rerun+http://LOCALHOST:09876/proxy").names_viewer(said)
+    assert not LiveStream(viewer="rerun+http://localhost:9877/proxy").names_viewer(said)
+    assert LiveStream(viewer="rerun+http://[::1]:9876/proxy").names_viewer(
+        "uri: rerun+http://[::1]:9876/proxy"
+    )
+
+
+def test_an_ipv6_serve_host_is_bracketed_for_rerun(tmp_path: Path) -> None:
+    """``--serve --serve-host ::1`` passed the checks and the recorder then died on Rerun's
+    "invalid socket address syntax": Rerun binds ``[::1]``, not ``::1``."""
+    from runconfig.stream import bracketed, stream_url
+
+    assert bracketed("::1") == "[::1]" and bracketed("127.0.0.1") == "127.0.0.1"
+    assert stream_url("::1", 9999) == "rerun+http://[::1]:9999/proxy"
+    live = LiveStream(serve=True, host="::1", port=free_port(), memory="10MB")
+    live.check()
+    _, path = record_run(config(steps=20), tmp_path / "v6.rrd", "v6", live=live)
+    assert len(load(path).k) == 21
 
 
 def test_a_serve_host_that_is_no_address_is_refused(tmp_path: Path) -> None:
