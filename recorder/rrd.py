@@ -387,15 +387,20 @@ class RunRecorder:
         if self.large:
             return
         pairs = [(i, j) for i in range(self.slots) for j in range(self.slots) if i != j]
-        rec.log(
-            "/agents/d",
-            rr.SeriesLines(
-                names=[f"d {i}->{j}" for i, j in pairs],
-                colors=[role_color(self.role(i)) for i, _ in pairs],
-                widths=[1.0] * len(pairs),
-            ),
-            **static,
-        )
+        colors = [role_color(self.role(i)) for i, _ in pairs]
+        series = [("/agents/d", "d")]
+        if self.trust is not None:  # the same pairs, in the same order (TrustTrack.mask)
+            series.append((trust_rrd.SERIES, "w"))
+        for path, symbol in series:
+            rec.log(
+                path,
+                rr.SeriesLines(
+                    names=[f"{symbol} {i}->{j}" for i, j in pairs],
+                    colors=colors,
+                    widths=[1.0] * len(pairs),
+                ),
+                **static,
+            )
 
     # -- logging -------------------------------------------------------------------------
 

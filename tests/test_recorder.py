@@ -491,3 +491,25 @@ def test_a_flush_interrupted_by_ctrl_c_sends_no_entity_a_step_twice(
     assert {k for _, k in got} == set(range(50))  # nothing lost
     assert got == want, sorted((got - want).items())[:5]  # and nothing twice
     assert "/separation/error" in {ch.entity_path for ch in RrdReader(path).stream()}
+
+
+def test_the_trust_series_are_named_and_coloured_as_the_d_series(tmp_path: Path) -> None:
+    """``/agents/trust`` had no series names nor colours: in the viewer its lines were
+    unlabelled, where ``/agents/d``'s are "d i->j" in the role's colour."""
+    from recorder.readback import _read_chunks
+
+    cfg = config(steps=20)
+    cfg = dataclasses.replace(
+        cfg, agents=tuple(dataclasses.replace(a, trust=True) for a in cfg.agents)
+    )
+    _, path = record_run(cfg, tmp_path / "tr.rrd", "tr")
+    style = {
+        entity: (batch.column("SeriesLines:names").to_pylist()[0],
+                 batch.column("SeriesLines:colors").to_pylist()[0])
+        for entity, batch in _read_chunks(path)
+        if "SeriesLines:names" in batch.schema.names
+    }  # fmt: skip
+    names, colors = style["/agents/trust"]
+    d_names, d_colors = style["/agents/d"]
+    assert names == [n.replace("d ", "w ", 1) for n in d_names] and colors == d_colors
+    assert names[:2] == ["w 0->1", "w 0->2"] and len(names) == cfg.n * (cfg.n - 1)
