@@ -93,8 +93,9 @@ class ZenohConfigError(ValueError):
 
 
 def zenoh_reason(e: Exception) -> str:
-    """Zenoh's error message without the Rust source location it ends with."""
-    return re.sub(r" at \S+\.rs:\d+\.?$", "", str(e).strip())
+    """Zenoh's error message without the Rust source locations in it (at its end, or inside
+    the brackets of a nested error: a router's port in use)."""
+    return re.sub(r" at \S+?\.rs:\d+\.?", "", str(e).strip())
 
 
 IP_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws")  # the protocols whose address is host:port

@@ -296,3 +296,17 @@ def test_a_bad_flag_is_one_line_in_every_process_and_tool(tmp_path: Path) -> Non
         assert res.returncode == 2, (args, res.stderr)
         lines = res.stderr.strip().splitlines()
         assert len(lines) == 1 and said in lines[0] and "--help" in lines[0], (args, res.stderr)
+
+
+def test_zenoh_errors_are_said_without_rust_source_paths() -> None:
+    """A router whose port was taken said "... (os error 98) at /root/.cargo/git/.../tcp.rs:61.]":
+    the location sat inside a nested error's brackets, where only one at the end was cut."""
+    from protocol.transport import zenoh_reason
+
+    nested = RuntimeError(
+        "Can not create a new TCP listener bound to tcp/127.0.0.1:7999: [127.0.0.1:7999: Address "
+        "already in use (os error 98) at /root/.cargo/git/checkouts/zenoh-9c5/cc8/io/"
+        "zenoh-link-commons/src/tcp.rs:61.]"
+    )
+    assert zenoh_reason(nested).endswith("Address already in use (os error 98)]")
+    assert zenoh_reason(RuntimeError("Timeout! at /src/zenoh/net/a.rs:12.")) == "Timeout!"
