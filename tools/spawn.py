@@ -652,7 +652,15 @@ class Spawner:
         try:
             session = zenoh.open(conf)
         except zenoh.ZError as e:
-            print(f"spawn: no Zenoh session at {endpoint}: {zenoh_reason(e)}", file=sys.stderr)
+            hint = ""
+            if endpoint.startswith("tls/") and not own:  # it listens, but the handshake failed
+                hint = (
+                    " (a router on tls/ takes clients that trust its certificate: give "
+                    "--zenoh-config with the CA, root_ca_certificate: README, Across hosts)"
+                )
+            print(
+                f"spawn: no Zenoh session at {endpoint}: {zenoh_reason(e)}{hint}", file=sys.stderr
+            )
             return 1
         with session:
             subs = [  # noqa: F841  (declarations live while referenced)
