@@ -275,8 +275,10 @@ def rss_kib(pid: int) -> int | None:
 
 
 def run_processes(root_pid: int) -> dict[str, list[int]]:
-    """The processes of a spawn run by role, from /proc: router, world, recorder, agents."""
+    """The processes of a spawn run by role, from /proc: router, world, recorder, agents, and
+    spawn itself (``root_pid``: it runs as long as they do)."""
     roles: dict[str, list[int]] = {"router": [], "world": [], "recorder": [], "agent": []}
+    roles["spawn"] = [root_pid]
     todo, seen = [root_pid], set()
     while todo:
         pid = todo.pop()
@@ -396,6 +398,7 @@ def _sample_rss(
     return start, mid, end
 
 
+ROLES = ("router", "world", "recorder", "agent", "spawn")  # the memory rows, one per role
 GROWTH_MAX = 5.0  # % RSS growth at most over a run's second half (issue 15: flat after warm-up)
 
 
@@ -421,7 +424,7 @@ def soak(n: int, seconds: float, settle: float = 20.0) -> list[Row]:
         return SoakRow("soak", f"{case}, {what}", steps, value, None, unit=unit)
 
     rows: list[Row] = []
-    for role in ("router", "world", "recorder", "agent"):
+    for role in ROLES:
         a, h, b = r.start.get(role, []), r.mid.get(role, []), r.end.get(role, [])
         if not a or not h or not b:  # not sampled (or gone): said, not left out in silence
             rows.append(SoakRow("soak", f"{case}, {role} growth middle -> end (not sampled)",
@@ -524,7 +527,7 @@ def bench_memory(opts: Options) -> list[Row]:
     n, steps = 30, 3000 if opts.quick else 30_000
     at = memory_run(n, steps)
     rows: list[Row] = []
-    for role in ("router", "world", "recorder", "agent"):
+    for role in ROLES:
         label = "largest agent" if role == "agent" else role
         if not all(at.get(t, {}).get(role) for t in (2, 5, 9)):  # said, not left out in silence
             rows.append(SoakRow("memory", f"n={n}, {label} growth 50 -> 90 % (not sampled)",
