@@ -122,7 +122,8 @@ def read(path: Path) -> Contents:
         # the header from the first line even if it is the partial one (refused if it differs)
         head = next(csv.reader(io.StringIO(text)), None)
         got.header = None if head is None else tuple(head)
-        reader = csv.DictReader(io.StringIO(data[:whole].decode("utf-8")))
+        # the complete lines ("\n" is one byte in UTF-8, never inside a character)
+        reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1]))
         for row in reader:
             problem = row_problem(row)
             if problem is None:
@@ -187,7 +188,6 @@ class ResultsFile:
                 f", this one is of {RUNNER_FLAGS[runner]} (the runners differ in the last bits, "
                 f"and chaotic runs by metres): give {RUNNER_FLAGS[theirs[0]]}, or another --out"
             )
-        self.runner = runner
         self.bad = got.bad
         self.partial = got.partial
         if got.partial:
