@@ -23,6 +23,7 @@ import os
 import struct
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -50,12 +51,14 @@ class TraceWriter:
     def __init__(self, path: str | Path, n: int, dim: int, ts: float) -> None:
         self.path = npz_path(path)
         self.part = self.path.with_name(self.path.name + ".part")
-        self.dim, self.ts = dim, ts
-        self.n = n
-        self.beyond: set[int] = set()  # ids >= n that were in the flock
-        self.steps = 0
+        self.layout = _Layout(n, dim, ts, 0, set())  # what the part file holds, as it grows
         self._f = self.part.open("wb")
         self._f.write(_MAGIC + _FILE.pack(n, dim, ts))
+
+    @property
+    def steps(self) -> int:
+        """The steps written so far."""
+        return self.layout.steps
 
     def add(self, k: int, ids: list[int], x: np.ndarray, v: np.ndarray, pins: list[int]) -> None:
         """Step k: the flock's ids and their x, v (rows in the order of ids), the pinned ids."""
@@ -65,18 +68,18 @@ class TraceWriter:
             f.write(np.asarray(ids, dtype="<i8").tobytes())
             f.write(np.ascontiguousarray(x, dtype="<f8").tobytes())
             f.write(np.ascontiguousarray(v, dtype="<f8").tobytes())
-            if ids[-1] >= self.n:  # ids ascend: only then is one beyond n
-                self.beyond.update(i for i in ids if i >= self.n)
+            n = self.layout.n
+            if ids[-1] >= n:  # ids ascend: only then is one beyond n
+                self.layout.beyond.update(i for i in ids if i >= n)
         if pins:
             f.write(np.asarray(pins, dtype="<i8").tobytes())
-        self.steps += 1
+        self.layout.steps += 1
 
     def close(self) -> Path:
         """Write the ``.npz`` from the steps on disk, then remove the part file; the path
         written.  When writing fails, the part file stays (:func:`convert` writes it later)."""
         self._f.close()
-        return convert(self.part, self.path, _Layout(self.n, self.dim, self.ts, self.steps,
-                                                     self.beyond))  # fmt: skip
+        return convert(self.part, self.path, self.layout)
 
     def discard(self) -> None:
         """The run failed: drop what was written."""
@@ -84,11 +87,16 @@ class TraceWriter:
         self.part.unlink(missing_ok=True)
 
 
+@dataclass
 class _Layout:
-    """What a part file holds: its header, its complete steps and the ids beyond n."""
+    """What a part file holds: its header (n, dim, ts), its complete steps and the ids
+    beyond n that were in the flock."""
 
-    def __init__(self, n: int, dim: int, ts: float, steps: int, beyond: set[int]) -> None:
-        self.n, self.dim, self.ts, self.steps, self.beyond = n, dim, ts, steps, beyond
+    n: int
+    dim: int
+    ts: float
+    steps: int
+    beyond: set[int]
 
     @property
     def ids(self) -> np.ndarray:
