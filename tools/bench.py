@@ -28,7 +28,7 @@ from protocol.interrupt import exit_with  # noqa: E402
 from protocol.parser import Parser  # noqa: E402
 from runconfig import scenario  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
-from tools.cpu_share import spawn_table, tied  # noqa: E402
+from tools.cpu_share import descendants, spawn_table, tied  # noqa: E402
 
 
 @dataclass
@@ -279,31 +279,19 @@ def run_processes(root_pid: int) -> dict[str, list[int]]:
     spawn itself (``root_pid``: it runs as long as they do)."""
     roles: dict[str, list[int]] = {"router": [], "world": [], "recorder": [], "agent": []}
     roles["spawn"] = [root_pid]
-    todo, seen = [root_pid], set()
-    while todo:
-        pid = todo.pop()
-        for task in Path(f"/proc/{pid}/task").glob("*"):
-            try:
-                kids = [int(c) for c in (task / "children").read_text().split()]
-            except OSError:
-                continue
-            for c in kids:
-                if c in seen:
-                    continue
-                seen.add(c)
-                todo.append(c)
-                try:
-                    cmd = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
-                except OSError:
-                    continue
-                words = [w.decode(errors="replace") for w in cmd]
-                if "-m" in words and words.index("-m") + 1 < len(words):
-                    mod = words[words.index("-m") + 1]
-                    role = {"protocol.router": "router", "world": "world", "recorder": "recorder"}
-                    if mod in role:
-                        roles[role[mod]].append(c)
-                else:  # forked from spawn: an agent
-                    roles["agent"].append(c)
+    role = {"protocol.router": "router", "world": "world", "recorder": "recorder"}
+    for c in descendants(root_pid)[1:]:  # (the first is root_pid)
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        words = [w.decode(errors="replace") for w in cmd]
+        if "-m" in words and words.index("-m") + 1 < len(words):
+            mod = words[words.index("-m") + 1]
+            if mod in role:
+                roles[role[mod]].append(c)
+        else:  # forked from spawn: an agent
+            roles["agent"].append(c)
     return roles
 
 
