@@ -266,16 +266,20 @@ def spawn_running(
     try:
         yield spawn
     finally:
-        kids = descendants(spawn.pid)  # before the kill: then they belong to init
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(spawn.pid, signal.SIGKILL)
-        # and whatever is left from a spawn that exited first (what the tests look for) or
-        # outside its group (the router): every process working in this test's folder
-        for p in kids | working_in(tmp_path):
-            if p != os.getpid() and alive(p):
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(p, signal.SIGKILL)
-        spawn.wait(5)
+        kill_all(spawn, descendants(spawn.pid), tmp_path)  # (before the kill: then init's)
+
+
+def kill_all(tool: subprocess.Popen, kids: set[int], folder: Path) -> None:
+    """Kill ``tool`` (started in a session of its own) with its process group, ``kids`` and
+    whatever is left from a tool that exited first (what the tests look for) or outside its
+    group (spawn's router): every process working in ``folder``; then reap it."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(tool.pid, signal.SIGKILL)
+    for k in kids | working_in(folder):
+        if k != os.getpid() and alive(k):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+    tool.wait(5)
 
 
 def cmdline(pid: int) -> bytes:
@@ -704,12 +708,7 @@ def test_floor_tool_measures_echo_round_trips_and_leaves_no_process(tmp_path: Pa
         assert len(kids) >= 4
         wait_for(lambda: not any(alive(k) for k in kids), 5, "the children to be gone")
     finally:  # on a failure: the tool and whatever it left
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(p.pid, signal.SIGKILL)
-        for k in kids | working_in(tmp_path):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(k, signal.SIGKILL)
-        p.wait(5)
+        kill_all(p, kids, tmp_path)
     word, rate = out.split()
     assert word == "rounds/s" and float(rate) > 0
 
