@@ -867,9 +867,29 @@ class RunRecorder:
     def _flush_sinks(self) -> None:
         """Rerun's flush, which waits until the file (and a viewer) has everything logged.  A
         viewer that is gone, or never was one, costs the live view, never the file: Rerun
-        fails the flush for it after writing the file."""
+        fails the flush for it after writing the file.  So does one that stopped reading
+        (frozen, or no viewer at all on its port): the flush waits ``live.stall`` seconds for
+        it, then its connection is cut (:meth:`LiveStream.cut_viewer`), and the flush then
+        fails for it alike."""
         try:
-            self.rec.flush()
+            if self.live.viewer is None or self._viewer_gone:
+                self.rec.flush()
+                return
+            try:
+                self.rec.flush(timeout_sec=self.live.stall)
+            except RuntimeError as e:
+                if "timed out" not in str(e):
+                    raise
+                cut = self.live.cut_viewer()
+                self._viewer_gone = True
+                _log.warning(
+                    "the viewer at %s took nothing for %g s: %s; the run goes on to %s",
+                    self.live.viewer,
+                    self.live.stall,
+                    "cut off" if cut else "no connection to it found to cut",
+                    self.path,
+                )
+                self.rec.flush()
         except RuntimeError as e:
             if not self.live.names_viewer(str(e)):  # not the viewer's client: a real failure
                 raise

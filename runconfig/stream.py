@@ -17,9 +17,12 @@ flags with the same defaults and checks.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
+import os
 import re
 import socket
+import stat
 import urllib.parse
 from dataclasses import dataclass
 
@@ -29,6 +32,12 @@ SERVE_MEMORY = "1GiB"  # Rerun's default server_memory_limit
 VIEWER_URL = f"rerun+http://127.0.0.1:{GRPC_PORT}/proxy"  # a viewer opened with `rerun`
 VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")  # what rr.GrpcSink takes
 VIEWER_TIMEOUT = 2.0  # s, to find the viewer listening before the run starts
+# s a flush may wait for the viewer (--connect-viewer) before it is taken for one that stopped
+# reading (frozen, or something on its port that accepts and never answers) and cut off: Rerun
+# sends the file and the viewer through one stream, whose flush waits for both, so such a
+# viewer held the file up for good.  3 s of a run at n = 100 in lockstep is about 15,000
+# messages, inside the recorder's inbox (recorder.process.INBOX): nothing is lost meanwhile.
+VIEWER_STALL = 3.0
 # Rerun's own syntax (re_memory::MemoryLimit::parse), checked here so that a typo stops the
 # run before it starts, not the recorder at its first flush
 _MEMORY = re.compile(r"(\d+(\.\d+)?) ?(B|kB|MB|GB|TB|KiB|MiB|GiB|TiB)|0|(\d+(\.\d+)?)%")
@@ -84,6 +93,7 @@ class LiveStream:
     host: str = SERVE_HOST
     memory: str = SERVE_MEMORY
     viewer: str | None = None
+    stall: float = VIEWER_STALL  # s: a viewer that takes nothing this long is cut off
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> LiveStream:
@@ -122,6 +132,38 @@ class LiveStream:
         # taken for a failure of the file)
         parts = urllib.parse.urlsplit(self.viewer)
         return f"{bracketed(parts.hostname or '')}:{parts.port}" in message  # [::1]:PORT too
+
+    def cut_viewer(self) -> int:
+        """Shut down this process's connections to the viewer (``viewer``'s address), and
+        return how many there were.  Rerun's client, whose socket it is, then fails on it
+        and stops waiting (nor does it connect again): the way to let go of a viewer that
+        stopped reading, since Rerun's flush, disconnect and even dropping the stream wait
+        for it without end.  Linux (``/proc/self/fd``); elsewhere nothing is cut."""
+        if self.viewer is None:
+            return 0
+        parts = urllib.parse.urlsplit(self.viewer)
+        try:
+            infos = socket.getaddrinfo(parts.hostname, parts.port, proto=socket.IPPROTO_TCP)
+        except OSError:
+            return 0
+        peers = {(_ip(info[4][0]), parts.port) for info in infos}
+        try:
+            fds = [int(fd) for fd in os.listdir("/proc/self/fd")]
+        except OSError:
+            return 0
+        cut = 0
+        for fd in fds:
+            with contextlib.suppress(OSError):  # gone meanwhile, or no connected socket
+                if not stat.S_ISSOCK(os.fstat(fd).st_mode):
+                    continue
+                with socket.socket(fileno=os.dup(fd)) as s:  # a copy: the fd stays Rerun's
+                    if s.family not in (socket.AF_INET, socket.AF_INET6):
+                        continue
+                    peer = s.getpeername()
+                    if (_ip(peer[0]), peer[1]) in peers:
+                        s.shutdown(socket.SHUT_RDWR)
+                        cut += 1
+        return cut
 
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
@@ -162,6 +204,13 @@ class LiveStream:
             check_port_free(self.host, self.port)
         if self.viewer is not None:
             check_viewer(self.viewer)
+
+
+def _ip(address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """An address as one to compare: an IPv4 one mapped into IPv6 (``::ffff:127.0.0.1``, a
+    dual-stack socket's peer) as the IPv4 one."""
+    ip = ipaddress.ip_address(address.split("%")[0])  # fe80::1%eth0: the zone is no part
+    return ip.ipv4_mapped or ip if isinstance(ip, ipaddress.IPv6Address) else ip
 
 
 def check_stream_args(args: argparse.Namespace) -> LiveStream:

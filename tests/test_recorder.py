@@ -387,6 +387,47 @@ def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
     )
 
 
+def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Something at the viewer's URL accepts the connection and never reads from it (a frozen
+    viewer does the same): Rerun's flush waited for it without end, so the file ended where
+    it stopped and an in-process run hung.  The flush now waits ``stall`` seconds, the
+    connection is cut, and the recording goes on, whole, with one warning; no second
+    connection is made."""
+    import socket
+    import threading
+
+    held: list[socket.socket] = []
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(16)
+        port = srv.getsockname()[1]
+
+        def hold() -> None:
+            with contextlib.suppress(OSError):
+                while True:
+                    held.append(srv.accept()[0])  # kept open, never read
+
+        threading.Thread(target=hold, daemon=True).start()
+        live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy", stall=0.5)
+        cfg = config(steps=300)
+        try:
+            with caplog.at_level("WARNING", logger="recorder.rrd"):
+                # flush often, so the run's data is well past what the socket buffers take
+                _, path = record_run(cfg, tmp_path / "f.rrd", "f", live=live, flush_steps=20)
+        finally:
+            for c in held:
+                c.close()
+    got = load(path)
+    assert len(got.k) == 301 and not got.truncated
+    assert np.array_equal(got.x, run(cfg).x)
+    said = [r.getMessage() for r in caplog.records]
+    cut = [m for m in said if "took nothing for 0.5 s: cut off" in m]
+    assert len(cut) == 1 and len([m for m in said if "the run goes on to" in m]) == 1, said
+    assert len(held) == 1  # cut off for good: Rerun's client did not connect again
+
+
 def test_an_ipv6_serve_host_is_bracketed_for_rerun(tmp_path: Path) -> None:
     """``--serve --serve-host ::1`` passed the checks and the recorder then died on Rerun's
     "invalid socket address syntax": Rerun binds ``[::1]``, not ``::1``."""
