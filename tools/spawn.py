@@ -237,7 +237,7 @@ def run_in_process(
     from world.pairs import sparse as is_sparse
 
     t0 = time.perf_counter()
-    path = None
+    path = rrd = None
     for line in live.lines():
         print(line, file=sys.stderr)
     keep = args.export is not None  # the arrays of every step, only for the export
@@ -291,6 +291,16 @@ def run_in_process(
             )
         print(f"recording: {e.path}")
         return 130
+    except MemoryError as e:  # past the check of what is available: a ulimit, another process
+        print(
+            f"{tty_newline()}spawn: out of memory ({e}): the machine or a limit on this process "
+            "(ulimit -v) gave less than the run needs; fewer --steps, no --export, or "
+            "--no-record",
+            file=sys.stderr,
+        )
+        if rrd is not None and rrd.exists():  # closed by record_run: the steps done, if any
+            print(f"recording: {rrd}")
+        return 1
     except KeyboardInterrupt:
         print(f"{tty_newline()}spawn: interrupted", file=sys.stderr)
         if args.export:
