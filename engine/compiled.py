@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import logging
 import marshal
 import math
 import os
@@ -85,7 +86,20 @@ def choose(
         return None
     why = ineligible(batch)
     if why is None:
-        return CompiledStep(batch, pairs, threads_for(batch.B, threads))
+        try:
+            return CompiledStep(batch, pairs, threads_for(batch.B, threads))
+        except (ImportError, OSError, MemoryError) as e:  # numba, LLVM, compiling: a ulimit -v
+            why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+            if kernel == "compiled":
+                raise ConfigError(
+                    f"the compiled kernel's numba failed to load or compile ({why})"
+                ) from None
+            logging.getLogger(__name__).warning(
+                "numba failed to load or compile (%s): the numpy kernel instead (the same "
+                "numbers to ~1e-15 a step, slower)",
+                why,
+            )
+            return None
     if kernel == "compiled":
         raise ConfigError(f"the compiled kernel does not cover {why}: use kernel auto or numpy")
     return None

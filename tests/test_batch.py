@@ -195,6 +195,29 @@ def test_the_compiled_kernel_is_the_default_where_it_applies(
         batch.run(cfg, kernel="fortran")
 
 
+def test_numba_that_will_not_load_falls_back_to_numpy_unless_compiled_is_asked_for(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Under ``ulimit -v`` LLVM's library fails to load (OSError): that was a traceback of
+    numba's.  The default kernel now says so and runs the numpy step, with the same numbers;
+    ``kernel="compiled"`` is refused in one line."""
+    from engine import compiled
+
+    def no_llvm(*_: object, **__: object) -> None:
+        raise OSError("Could not find/load shared object file 'libllvmlite.so'")
+
+    cfg = config("heterogeneous", 0, 20)
+    want = batch.run(cfg, record=True, kernel="numpy")
+    monkeypatch.setattr(compiled, "CompiledStep", no_llvm)
+    with caplog.at_level("WARNING", logger="engine.compiled"):
+        got = batch.run(cfg, record=True)
+    assert np.array_equal(got.x, want.x) and np.array_equal(got.d, want.d, equal_nan=True)
+    said = [r.getMessage() for r in caplog.records]
+    assert any("the numpy kernel instead" in m and "libllvmlite" in m for m in said), said
+    with pytest.raises(ConfigError, match="numba failed to load or compile .OSError"):
+        batch.run(cfg, kernel="compiled")
+
+
 def test_refuses_mixed_batches_and_batches_too_large() -> None:
     with pytest.raises(ConfigError, match="same n"):
         batch.run_batch([config("heterogeneous", 0), config("homogeneous", 0)])

@@ -293,9 +293,9 @@ def run_in_process(
         return 130
     except MemoryError as e:  # past the check of what is available: a ulimit, another process
         print(
-            f"{tty_newline()}spawn: out of memory ({e}): the machine or a limit on this process "
-            "(ulimit -v) gave less than the run needs; fewer --steps, no --export, or "
-            "--no-record",
+            f"{tty_newline()}spawn: out of memory ({str(e) or 'MemoryError'}): the machine or a "
+            "limit on this process (ulimit -v) gave less than the run needs; fewer --steps, "
+            "no --export, or --no-record",
             file=sys.stderr,
         )
         if rrd is not None and rrd.exists():  # closed by record_run: the steps done, if any
