@@ -124,6 +124,9 @@ HEATMAP_COLUMNS = 600  # time bins of the separation-error heatmap
 # stayed there (2026-12-19).  250,000 cells caps n = 30 at 278 steps, n = 100 at 25; n = 7
 # stays at flush_steps (1,000).  At n = 30 and 100 the smaller flushes cost no more CPU a step.
 FLUSH_CELLS = 250_000
+# s to watch the file grow when a flush has waited for a viewer: the disk slow, not the viewer
+# (recorder.rrd.RunRecorder._flush_past_viewer)
+FILE_GROWS = 0.5
 
 
 def role_color(role: str) -> tuple[int, int, int]:
@@ -868,28 +871,13 @@ class RunRecorder:
         """Rerun's flush, which waits until the file (and a viewer) has everything logged.  A
         viewer that is gone, or never was one, costs the live view, never the file: Rerun
         fails the flush for it after writing the file.  So does one that stopped reading
-        (frozen, or no viewer at all on its port): the flush waits ``live.stall`` seconds for
-        it, then its connection is cut (:meth:`LiveStream.cut_viewer`), and the flush then
-        fails for it alike."""
+        (frozen, or no viewer at all on its port), which Rerun's flush would wait for without
+        end: :meth:`_flush_past_viewer`."""
         try:
             if self.live.viewer is None or self._viewer_gone:
                 self.rec.flush()
-                return
-            try:
-                self.rec.flush(timeout_sec=self.live.stall)
-            except RuntimeError as e:
-                if "timed out" not in str(e):
-                    raise
-                cut = self.live.cut_viewer()
-                self._viewer_gone = True
-                _log.warning(
-                    "the viewer at %s took nothing for %g s: %s; the run goes on to %s",
-                    self.live.viewer,
-                    self.live.stall,
-                    "cut off" if cut else "no connection to it found to cut",
-                    self.path,
-                )
-                self.rec.flush()
+            else:
+                self._flush_past_viewer()
         except RuntimeError as e:
             if not self.live.names_viewer(str(e)):  # not the viewer's client: a real failure
                 raise
@@ -898,6 +886,54 @@ class RunRecorder:
                 _log.warning(
                     "the viewer at %s: %s; the run goes on to %s", self.live.viewer, e, self.path
                 )
+
+    def _flush_past_viewer(self) -> None:
+        """Flush, in waits of ``live.stall`` s.  After a wait that did not end it: if the file
+        did not grow meanwhile and the viewer sent nothing (:meth:`LiveStream.viewer_quiet`),
+        the viewer stopped reading: its connection is cut (:meth:`LiveStream.cut_viewer`) and
+        the flush then fails for it as for a closed viewer.  A flush slow for another reason
+        (the file's disk, a viewer slow to take it) is waited for, the viewer kept."""
+        said = False
+        while True:
+            try:
+                self.rec.flush(timeout_sec=self.live.stall)
+                return
+            except RuntimeError as e:
+                if "timed out" not in str(e):
+                    raise
+            quiet = self.live.viewer_quiet(self.live.stall)
+            if quiet and not self._file_grows() and self.live.cut_viewer():
+                self._viewer_gone = True
+                _log.warning(
+                    "the viewer at %s took nothing for %g s: cut off; the run goes on to %s",
+                    self.live.viewer,
+                    self.live.stall,
+                    self.path,
+                )
+                self.rec.flush()
+                return
+            if not said:
+                said = True
+                why = (
+                    "no connection to the viewer found to check (Linux only)"
+                    if quiet is None
+                    else "the file is still being written, or the viewer still answers"
+                )
+                wait = self.live.stall
+                _log.warning("a flush of %s has waited %g s (%s); waiting on", self.path, wait, why)
+
+    def _file_grows(self, seconds: float = FILE_GROWS) -> bool:
+        """Whether the file is still being written: larger ``seconds`` from now."""
+
+        def size() -> int:
+            try:
+                return self.path.stat().st_size
+            except OSError:
+                return -1
+
+        before = size()
+        time.sleep(seconds)  # the measurement itself, once a flush has waited live.stall
+        return size() > before
 
     @property
     def closed(self) -> bool:

@@ -23,6 +23,7 @@ import os
 import re
 import socket
 import stat
+import struct
 import urllib.parse
 from dataclasses import dataclass
 
@@ -131,39 +132,67 @@ class LiveStream:
         # as typed, rerun+http://LOCALHOST:9876/proxy, did not match, and a closed viewer was
         # taken for a failure of the file)
         parts = urllib.parse.urlsplit(self.viewer)
-        return f"{bracketed(parts.hostname or '')}:{parts.port}" in message  # [::1]:PORT too
+        host = parts.hostname or ""
+        with contextlib.suppress(ValueError):  # an address as Rerun writes it: [::1], not
+            host = ipaddress.ip_address(host).compressed  # [0:0:0:0:0:0:0:1]
+        return f"{bracketed(host)}:{parts.port}" in message  # [::1]:PORT too
 
-    def cut_viewer(self) -> int:
-        """Shut down this process's connections to the viewer (``viewer``'s address), and
-        return how many there were.  Rerun's client, whose socket it is, then fails on it
-        and stops waiting (nor does it connect again): the way to let go of a viewer that
-        stopped reading, since Rerun's flush, disconnect and even dropping the stream wait
-        for it without end.  Linux (``/proc/self/fd``); elsewhere nothing is cut."""
+    def viewer_sockets(self) -> list[socket.socket]:
+        """Copies of this process's connections to the viewer (``viewer``'s address; the
+        caller closes them): Rerun's client's own, which it does not expose.  Linux
+        (``/proc/self/fd``); elsewhere none are found."""
         if self.viewer is None:
-            return 0
+            return []
         parts = urllib.parse.urlsplit(self.viewer)
         try:
             infos = socket.getaddrinfo(parts.hostname, parts.port, proto=socket.IPPROTO_TCP)
-        except OSError:
-            return 0
-        peers = {(_ip(info[4][0]), parts.port) for info in infos}
-        try:
             fds = [int(fd) for fd in os.listdir("/proc/self/fd")]
-        except OSError:
-            return 0
-        cut = 0
+            peers = {(_ip(info[4][0]), parts.port) for info in infos}
+        except (OSError, ValueError):
+            return []
+        found = []
         for fd in fds:
             with contextlib.suppress(OSError):  # gone meanwhile, or no connected socket
                 if not stat.S_ISSOCK(os.fstat(fd).st_mode):
                     continue
-                with socket.socket(fileno=os.dup(fd)) as s:  # a copy: the fd stays Rerun's
-                    if s.family not in (socket.AF_INET, socket.AF_INET6):
-                        continue
-                    peer = s.getpeername()
-                    if (_ip(peer[0]), peer[1]) in peers:
-                        s.shutdown(socket.SHUT_RDWR)
-                        cut += 1
-        return cut
+                s = socket.socket(fileno=os.dup(fd))  # a copy: the fd stays Rerun's
+                inet = s.family in (socket.AF_INET, socket.AF_INET6)
+                try:
+                    peer = s.getpeername() if inet else None
+                except OSError:
+                    peer = None
+                if peer is not None and (_ip(peer[0]), peer[1]) in peers:
+                    found.append(s)
+                else:
+                    s.close()
+        return found
+
+    def viewer_quiet(self, seconds: float) -> bool | None:
+        """Whether the viewer has sent nothing on any connection for ``seconds``: a viewer that
+        reads what it is sent answers (HTTP/2's window updates), one that stopped reading
+        does not (TCP_INFO's last_data_recv).  None when no connection to it is found (not
+        Linux, or none open)."""
+        socks = self.viewer_sockets()
+        try:
+            if not socks:
+                return None
+            return all(_quiet_ms(s) >= seconds * 1000 for s in socks)
+        finally:
+            for s in socks:
+                s.close()
+
+    def cut_viewer(self) -> int:
+        """Shut down this process's connections to the viewer, and return how many there
+        were.  Rerun's client, whose sockets they are, then fails on them and stops waiting
+        (nor does it connect again): the way to let go of a viewer that stopped reading,
+        since Rerun's flush, disconnect and even dropping the stream wait for it without
+        end."""
+        socks = self.viewer_sockets()
+        for s in socks:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+        return len(socks)
 
     def argv(self) -> list[str]:
         """The flags that give a recorder process this stream."""
@@ -204,6 +233,13 @@ class LiveStream:
             check_port_free(self.host, self.port)
         if self.viewer is not None:
             check_viewer(self.viewer)
+
+
+def _quiet_ms(s: socket.socket) -> int:
+    """Milliseconds since a TCP socket last received data (Linux's tcp_info.tcpi_last_data_recv,
+    after 8 one-byte and 11 four-byte fields)."""
+    info = s.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 104)
+    return struct.unpack_from("I", info, 8 + 4 * 11)[0]
 
 
 def _ip(address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:

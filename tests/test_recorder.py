@@ -428,6 +428,40 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
     assert len(held) == 1  # cut off for good: Rerun's client did not connect again
 
 
+def test_a_viewer_is_quiet_only_when_it_sends_nothing() -> None:
+    """What tells a viewer that stopped reading from a flush slow for another reason (the
+    file's disk): a viewer that reads answers (HTTP/2's window updates), one that stopped
+    sends nothing.  Checked on this process's own connection to the viewer's address."""
+    import socket
+    import threading
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(4)
+        port = srv.getsockname()[1]
+        live = LiveStream(viewer=f"rerun+http://[0:0:0:0:0:ffff:7f00:1]:{port}/proxy")
+        assert live.viewer_quiet(0.2) is None  # no connection to it: nothing to tell
+        with socket.create_connection(("127.0.0.1", port)) as c:
+            peer, _ = srv.accept()
+            with peer:
+                stop = threading.Event()
+
+                def answer() -> None:
+                    while not stop.wait(0.05):
+                        peer.send(b"x")
+
+                t = threading.Thread(target=answer, daemon=True)
+                t.start()
+                wait_for(lambda: c.recv(1), 5, "the first answer")
+                assert live.viewer_quiet(0.5) is False  # it answers
+                stop.set()
+                t.join()
+                wait_for(lambda: live.viewer_quiet(0.3), 5, "quiet for 0.3 s")
+    # Rerun writes an address in short: the full IPv6 form names the same viewer
+    v6 = LiveStream(viewer="rerun+http://[0:0:0:0:0:0:0:1]:9876/proxy")
+    assert v6.names_viewer("uri: rerun+http://[::1]:9876/proxy")
+
+
 def test_an_ipv6_serve_host_is_bracketed_for_rerun(tmp_path: Path) -> None:
     """``--serve --serve-host ::1`` passed the checks and the recorder then died on Rerun's
     "invalid socket address syntax": Rerun binds ``[::1]``, not ``::1``."""
