@@ -1,5 +1,6 @@
 """How the tools stop: SIGTERM taken as Ctrl-C, for the one-process tools (spawn
-``--in-process``, trials), and a reader that goes away (``| head``) as no error.
+``--in-process``, trials), a reader that goes away (``| head``) as no error, and a child
+that dies with its parent.
 
 No Zenoh here: trials imports it and runs without a session.
 """
@@ -7,6 +8,7 @@ No Zenoh here: trials imports it and runs without a session.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import select
 import signal
@@ -15,6 +17,14 @@ from collections.abc import Callable, Iterator
 from typing import Any, NoReturn
 
 PIPE_CLOSED = 128 + signal.SIGPIPE  # the exit code of a process a closed pipe ended: 141
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(sig: int = signal.SIGKILL) -> None:
+    """In a child (a ``preexec_fn``, or right after a fork): get ``sig`` when the parent dies,
+    so that no process outlives the one that started it (Linux's PR_SET_PDEATHSIG)."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

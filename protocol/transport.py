@@ -11,8 +11,6 @@ secure router, see :mod:`protocol.security`).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import faulthandler
 import json
 import logging
@@ -294,16 +292,6 @@ LEAN_RUNTIME = (
     "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
     "net: (handover: app), acc: (handover: app))"
 )
-
-
-PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent(sig: int = signal.SIGKILL) -> None:
-    """In a child (a ``preexec_fn``, or right after a fork): get ``sig`` when the parent dies,
-    so that no process outlives the one that started it (Linux's PR_SET_PDEATHSIG)."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
 
 
 def lean_runtime() -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -89,3 +90,14 @@ def free_path(path: Path, *also: str) -> Path:
     while taken(alt := path.with_name(f"{path.stem}-{n}{path.suffix}")):
         n += 1
     return alt
+
+
+def write_whole(path: Path, write: Callable[[Path], object]) -> None:
+    """``write`` the file into a ``.part`` beside ``path``, then move it into place: a kill or
+    a full disk leaves the file of before (or none), never half of one."""
+    part = path.with_name(path.name + ".part")
+    try:
+        write(part)
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import fcntl
-import io
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -118,21 +117,41 @@ def read(path: Path) -> Contents:
         ) from None
     whole = data.rfind(b"\n") + 1
     got = Contents(partial=bool(data) and not data.endswith(b"\n"), whole_bytes=whole)
-    try:
-        # the header from the first line even if it is the partial one (refused if it differs)
-        head = next(csv.reader(io.StringIO(text)), None)
-        got.header = None if head is None else tuple(head)
-        # the complete lines ("\n" is one byte in UTF-8, never inside a character)
-        reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1]))
-        for row in reader:
+    # line by line: trials never writes a newline inside a field, and a whole-file reader
+    # took a stray quote as the start of one field running to the end of the file (every
+    # later row, new ones too, lost in it, and the file refused once it passed csv's limit)
+    lines = text.split("\n")
+    # the header from the first line even if it is the partial one (refused if it differs)
+    head = _fields(lines[0]) if text else None
+    if text and head is None:
+        raise ConfigError(f"{path}: not a results file of trials.py (its first line is no CSV)")
+    got.header = None if head is None else tuple(head)
+    if got.header is not None:
+        for num, line in enumerate(lines[1:-1], start=2):  # the complete lines after it
+            if not line.strip("\r"):
+                continue  # a blank line: no row (as csv.DictReader skips it)
+            fields = _fields(line)
+            if fields is None:
+                got.bad.append((num, "not a line of CSV"))
+                continue
+            row: dict[Any, Any] = dict(zip(got.header, fields, strict=False))
+            if len(fields) > len(got.header):
+                row[None] = fields[len(got.header) :]  # as csv.DictReader's restkey
             problem = row_problem(row)
             if problem is None:
                 got.rows.append(row)
             else:
-                got.bad.append((reader.line_num, problem))
-    except csv.Error as e:
-        raise ConfigError(f"{path}: not a results file of trials.py ({e})") from None
+                got.bad.append((num, problem))
     return got
+
+
+def _fields(line: str) -> list[str] | None:
+    """The fields of one line of CSV (its "\\r" left out); None if csv refuses it (a field
+    longer than csv's limit)."""
+    try:
+        return next(csv.reader([line.rstrip("\r")]), [])
+    except csv.Error:
+        return None
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
@@ -210,4 +229,7 @@ class ResultsFile:
         self.done.add(row["key"])
 
     def close(self) -> None:
-        self._f.close()
+        """Close the file; every row is already flushed, so an error here (the disk that
+        failed an append fails its close again) loses nothing more and is not raised."""
+        with contextlib.suppress(OSError):
+            self._f.close()

@@ -23,6 +23,7 @@ import numpy as np
 from engine import run_function
 from engine.batch import Batch, Pairs, run_batch
 from engine.runner import StepState
+from protocol.interrupt import die_with_parent
 from recorder.inprocess import record_run
 from recorder.readback import RecordingError, load
 from runconfig.roles import role_array
@@ -34,6 +35,9 @@ from world.envmetrics import summarise
 from world.export import export_arrays, write_npz
 
 RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
+# agent-steps (flocks x n x steps) of one batch of the batch engine at most: about a minute
+# of the numpy step (the trust extension, obstacles) on this machine, seconds compiled
+BATCH_AGENT_STEPS = 5_000_000
 
 
 class RunFailed(Exception):
@@ -104,11 +108,17 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
         rec_dir = Path(record).parent if record else Path(tmp)
         cmd = [sys.executable, str(spawn), "--config", str(cfg_path), "--run-id", run_id,
                "--record-dir", str(rec_dir), "--quiet"]  # fmt: skip
-        from protocol.transport import die_with_parent  # here: Zenoh only for this runner
-
         # spawn stops (and stops every process of the trial) when its pool worker dies
         stop = functools.partial(die_with_parent, signal.SIGTERM)
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop)
+        try:
+            out = subprocess.run(
+                cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop
+            )  # fmt: skip
+        except BaseException:  # interrupted: the run is not in results.csv, nor its files
+            if record:  # (a recording of part of the run, under a name no one would find)
+                for suffix in (".rrd", ".log"):
+                    (rec_dir / f"{run_id}{suffix}").unlink(missing_ok=True)
+            raise
         if out.returncode != 0:
             lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
             raise RuntimeError(
@@ -309,9 +319,12 @@ def _pool(jobs: int, work: int) -> Any:
 def _worker_start() -> None:
     """A pool worker leaves Ctrl-C to its parent, which stops the pool (one message, not a
     traceback from every worker), and dies of the pool's SIGTERM (not of a handler its
-    parent may have installed before forking it)."""
+    parent may have installed before forking it), and of its parent's death: a worker left
+    behind by a trials killed with -9 ran its batch on (hours, for the batch engine) for
+    nothing, holding the study's lock (inherited with the fork) all the while."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    die_with_parent(signal.SIGTERM)
 
 
 def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any]:
@@ -342,7 +355,12 @@ def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Pr
             c = t.config
             groups.setdefault((t.cell, c.n, c.steps, c.world), []).append(t)
     per = max(1, -(-sum(len(g) for g in groups.values()) // max(jobs, 1)))
-    batches = [g[a : a + per] for g in groups.values() for a in range(0, len(g), per)]
+    batches = []
+    for (_, n, steps, _), g in groups.items():
+        # no more than BATCH_AGENT_STEPS a batch: its rows land only when it ends, and a
+        # Ctrl-C loses the batches running (all of a study split in `jobs` batches, before)
+        size = min(per, max(1, BATCH_AGENT_STEPS // max(1, n * steps)))
+        batches += [g[a : a + size] for a in range(0, len(g), size)]
     _run_each("batch", [t for t in todo if t.record is not None], jobs, results, progress)
     for rows in _imap(execute_batch, batches, jobs):
         for row in rows:

@@ -228,3 +228,48 @@ def close_watches() -> None:
     """Close every :class:`Watch` a test left open (one that failed before its close)."""
     for watch in list(OPEN_WATCHES):
         watch.close()
+
+
+def descendants(pid: int) -> set[int]:
+    """All descendants of pid, from /proc."""
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = (task / "children").read_text().split()
+            except OSError:
+                continue
+            for c in map(int, kids):
+                if c not in out:
+                    out.add(c)
+                    todo.append(c)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def cmdline(pid: int) -> bytes:
+    """A process's command line, NUL-separated (empty once it has exited)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def working_in(folder: Path) -> set[int]:
+    """The processes whose working directory is ``folder`` (spawn's children inherit it)."""
+    out = set()
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            with contextlib.suppress(OSError):
+                if Path(os.readlink(proc / "cwd")) == folder:
+                    out.add(int(proc.name))
+    return out

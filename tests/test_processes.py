@@ -15,7 +15,20 @@ from typing import Any
 
 import numpy as np
 import pytest
-from procs import ROOT, Procs, Watch, env, free_port, open_viewer, save_stream, wait_for
+from procs import (
+    ROOT,
+    Procs,
+    Watch,
+    alive,
+    cmdline,
+    descendants,
+    env,
+    free_port,
+    open_viewer,
+    save_stream,
+    wait_for,
+    working_in,
+)
 
 from engine.runner import run
 from protocol import messages as m
@@ -218,32 +231,6 @@ def run_spawn(tmp_path: Path, *flags: str, timeout: float) -> subprocess.Complet
     )
 
 
-def descendants(pid: int) -> set[int]:
-    """All descendants of pid, from /proc."""
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                kids = (task / "children").read_text().split()
-            except OSError:
-                continue
-            for c in map(int, kids):
-                if c not in out:
-                    out.add(c)
-                    todo.append(c)
-    return out
-
-
-def alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 @contextlib.contextmanager
 def spawn_running(
     tmp_path: Path, *flags: str, ignore_sigint: bool = False
@@ -280,25 +267,6 @@ def kill_all(tool: subprocess.Popen, kids: set[int], folder: Path) -> None:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(k, signal.SIGKILL)
     tool.wait(5)
-
-
-def cmdline(pid: int) -> bytes:
-    """A process's command line, NUL-separated (empty once it has exited)."""
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return b""
-
-
-def working_in(folder: Path) -> set[int]:
-    """The processes whose working directory is ``folder`` (spawn's children inherit it)."""
-    out = set()
-    for proc in Path("/proc").iterdir():
-        if proc.name.isdigit():
-            with contextlib.suppress(OSError):
-                if Path(os.readlink(proc / "cwd")) == folder:
-                    out.add(int(proc.name))
-    return out
 
 
 def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import tool
+from procs import alive, descendants, env, tool, wait_for, working_in
 
 from agent.adversary import make_agents
 from engine.runner import run
@@ -381,6 +381,29 @@ def test_invalid_rows_run_again_and_are_not_summarised(
     assert (tmp_path / "summary.md").read_text() == table
 
 
+def test_a_stray_quote_costs_its_own_row_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A field that opens a quote and never closes it: the whole-file reader took every line
+    after it, new rows too, as the rest of that field (those runs ran again at every resume,
+    and the summary left them out with exit 0).  Now only its own line is bad."""
+    args = [*SMALL, "--engine", "reference", "--out", str(tmp_path)]
+    assert trials.main(args) == 0
+    path = tmp_path / "results.csv"
+    head, first, second = path.read_text().splitlines()
+    bad = first.split(",")
+    bad[1] = '"' + bad[1]  # no closing quote
+    path.write_text("\n".join([head, ",".join(bad), second]) + "\n")
+    capsys.readouterr()
+    assert trials.main(args) == 0
+    err = capsys.readouterr().err
+    assert "1 row(s) not as trials.py writes them" in err and "e.g. line 2" in err, err
+    assert "1 run(s) in" in err and "1 skipped" in err, err
+    rows = results.read_rows(path)
+    assert sorted(r["seed"] for r in rows) == ["0", "1"]  # the row after it, and the rerun
+    assert "| 0 | on | on | 2 |" in (tmp_path / "summary.md").read_text()
+
+
 def test_row_checks() -> None:
     good = {c: "" for c in results.COLUMNS}
     good.update(key="k", adversaries="0", seed="1", steps="20", negotiate="on", bump="on")
@@ -558,6 +581,35 @@ def test_run_grid_returns_rows_in_grid_order(tmp_path: Path) -> None:
     assert [r["key"] for r in got.rows] == [t.key for t in tasks]
 
 
+def test_batches_are_capped_so_rows_land_as_the_study_goes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The batch engine ran a study as `jobs` batches, each of its share of every run: no row
+    was written until a batch ended, and a Ctrl-C lost them all.  A batch now holds at most
+    BATCH_AGENT_STEPS agent-steps; the rows are those of the uncapped batches."""
+    base = scenario.override(scenario.load("heterogeneous"), {"steps": 10})
+    tasks = gr.build_tasks(base, gr.grid(["close"], [1], [True], [True]), list(range(5)), {})
+    null = io.StringIO()
+    want = runs.run_grid(tasks, tmp_path / "a", runner="batch", stream=null).rows
+    sizes: list[int] = []
+    real = runs.execute_batch
+
+    def counted(batch: list) -> list:
+        sizes.append(len(batch))
+        return real(batch)
+
+    n = tasks[0].config.n
+    monkeypatch.setattr(runs, "BATCH_AGENT_STEPS", 2 * n * 10)
+    monkeypatch.setattr(runs, "execute_batch", counted)
+    got = runs.run_grid(tasks, tmp_path / "b", runner="batch", stream=null).rows
+    assert sizes == [2, 2, 1]
+    assert [r["key"] for r in got] == [r["key"] for r in want]
+    for a, b in zip(got, want, strict=True):
+        assert {k: v for k, v in a.items() if k != "wall_s"} == {
+            k: v for k, v in b.items() if k != "wall_s"
+        }
+
+
 def test_track_mean_is_over_the_steps_that_have_one() -> None:
     """One step without a tracking error (no live agent) made the run's mean NaN."""
     from world.envmetrics import summarise
@@ -590,3 +642,40 @@ def test_a_failed_batch_names_its_runs(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(runs, "run_batch_inprocess", fails)
     with pytest.raises(runs.RunFailed, match="runs honest, .*seeds 0,1 failed: out of memory"):
         runs.execute_batch(tasks)
+
+
+def test_workers_of_a_trials_killed_with_9_die_with_it(tmp_path: Path) -> None:
+    """A trials killed with -9 left its pool's workers running their runs (hours of a batch)
+    for nothing, holding the study's lock: the next trials on that --out was refused until
+    they ended.  They now die with their parent, and the lock is free."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    flags = ["--seeds", "0-1", "--adversaries", "0", "--engine", "reference", "--steps"]
+    flags += ["200000", "--jobs", "2", "--out", str(out)]
+    cmd = [sys.executable, str(ROOT / "tools" / "trials.py"), *flags]
+    study = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    workers: set[int] = set()
+    try:
+        workers = wait_for(lambda: len(descendants(study.pid)) >= 2 and descendants(study.pid),
+                           60, "the pool's two workers")  # fmt: skip
+        wait_for(lambda: (out / results.LOCK_NAME).exists(), 30, "the lock file")
+        os.kill(study.pid, signal.SIGKILL)
+        study.wait(10)
+        wait_for(lambda: not any(alive(w) for w in workers), 20, "the workers to die")
+        with results.lock(out):  # free: no orphan holds it
+            pass
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(study.pid, signal.SIGKILL)
+        for p in workers | working_in(tmp_path):
+            if p != os.getpid() and alive(p):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p, signal.SIGKILL)
+        study.wait(5)

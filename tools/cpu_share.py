@@ -118,7 +118,7 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
     from agent import law as law_mod
     from agent import process as ap
     from protocol import messages as msgs
-    from protocol.transport import die_with_parent
+    from protocol.interrupt import die_with_parent
 
     acc: dict[str, list[float]] = {}
 
@@ -192,7 +192,7 @@ def _agents(run_id: str, endpoint: str, n: int) -> int:
 def tied() -> None:
     """A child's ``preexec_fn``: SIGTERM when this process dies (spawn then stops its run as
     on Ctrl-C), so that a killed benchmark leaves no run behind."""
-    from protocol.transport import die_with_parent
+    from protocol.interrupt import die_with_parent
 
     die_with_parent(signal.SIGTERM)
 

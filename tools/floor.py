@@ -29,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import zenoh  # noqa: E402  (imported once, then forked, as spawn does)
 
 from protocol import messages as m  # noqa: E402
-from protocol.interrupt import exit_with  # noqa: E402
+from protocol.interrupt import die_with_parent, exit_with  # noqa: E402
 from protocol.parser import Parser  # noqa: E402
-from protocol.transport import die_with_parent, lean_runtime, make_config, publisher  # noqa: E402
+from protocol.transport import lean_runtime, make_config, publisher  # noqa: E402
 from tools.spawn import free_port, wait_port  # noqa: E402
 
 KEY = "floor/{pid}/{kind}/{i}"

@@ -31,12 +31,11 @@ from engine import ENGINES  # noqa: E402
 from engine.compiled import KERNELS  # noqa: E402  (numba only once a kernel is built)
 from protocol import messages as m  # noqa: E402
 from protocol.config import ConfigError  # noqa: E402
-from protocol.interrupt import exit_with, sigterm_as_ctrl_c  # noqa: E402
+from protocol.interrupt import die_with_parent, exit_with, sigterm_as_ctrl_c  # noqa: E402
 from protocol.keys import Keys, check_run_id  # noqa: E402
 from protocol.parser import Parser  # noqa: E402
 from protocol.transport import (  # noqa: E402
     Stopper,
-    die_with_parent,
     endpoint_address,
     make_config,
     zenoh_reason,

@@ -54,7 +54,7 @@ from protocol.parser import Parser  # noqa: E402
 from recorder.inprocess import Interrupted  # noqa: E402
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import DEFAULT_KIND, KINDS  # noqa: E402
-from runconfig.outputs import OutputError, output_dir  # noqa: E402
+from runconfig.outputs import OutputError, output_dir, write_whole  # noqa: E402
 from runconfig.roles import bounds_warnings  # noqa: E402
 from study.aggregate import aggregate  # noqa: E402
 from study.grid import (  # noqa: E402
@@ -255,16 +255,39 @@ def run_study(
         )
         return 130
     except RunFailed as e:  # the pool stops at it; the runs finished are in results.csv
-        print(f"trials: {e}; {_kept(tasks, out)}; the same command runs the rest", file=sys.stderr)
+        print(
+            f"trials: {e}; {_kept(tasks, out)}; the same command runs the rest (and that run "
+            "again: it fails again while its cause remains)",
+            file=sys.stderr,
+        )
+        return 1
+    except OSError as e:  # results.csv could not be written (a full disk, ulimit -f)
+        print(f"trials: cannot write {_os_reason(e)}; {_kept(tasks, out)}", file=sys.stderr)
         return 1
     wall = time.perf_counter() - t0
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
-    (out / "summary.md").write_text(table + "\n")
-    write_summary_csv(out / "summary.csv", summaries)
-    msg = plot(out / "cells.png", summaries)
-    if len({c.trust for c in cells}) == 2:  # trust on and off: the trust extension's figure
-        msg += "\n" + plot_trust(out / "trust.png", summaries)
+    try:
+        with sigterm_as_ctrl_c():  # each file whole or as it was: written beside, then moved
+            write_whole(out / "summary.md", lambda p: p.write_text(table + "\n"))
+            write_whole(out / "summary.csv", lambda p: write_summary_csv(p, summaries))
+            msg = plot(out / "cells.png", summaries)
+            if len({c.trust for c in cells}) == 2:  # trust on and off: the extension's figure
+                msg += "\n" + plot_trust(out / "trust.png", summaries)
+    except KeyboardInterrupt:
+        print(
+            f"\ntrials: interrupted while writing the summary; every run is in "
+            f"{out / 'results.csv'}: the same command writes the summary",
+            file=sys.stderr,
+        )
+        return 130
+    except OSError as e:
+        print(
+            f"trials: cannot write the summary: {_os_reason(e)}; every run is in "
+            f"{out / 'results.csv'}",
+            file=sys.stderr,
+        )
+        return 1
     print(table)
     if res.other:
         print(
@@ -279,6 +302,11 @@ def run_study(
     )
     print(msg, file=sys.stderr)
     return 0
+
+
+def _os_reason(e: OSError) -> str:
+    """What an OSError says, as one line: the file and why."""
+    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)
 
 
 def _kept(tasks: list[Task], out: Path) -> str:
