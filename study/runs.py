@@ -35,9 +35,10 @@ from world.envmetrics import summarise
 from world.export import export_arrays, write_npz
 
 RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
-# agent-steps (flocks x n x steps) of one batch of the batch engine at most: about a minute
-# of the numpy step (the trust extension, obstacles) on this machine, seconds compiled
-BATCH_AGENT_STEPS = 5_000_000
+# agent-steps (flocks x n x steps) of one batch of the batch engine at most: about a minute of
+# the numpy step of the trust extension (15,000 agent-steps/s, 10 flocks of n = 30 on this
+# machine, 2026-12-21), a second compiled (1.1 million a second)
+BATCH_AGENT_STEPS = 1_000_000
 
 
 class RunFailed(Exception):
