@@ -88,8 +88,12 @@ def choose(
     if why is None:
         try:
             return CompiledStep(batch, pairs, threads_for(batch.B, threads))
-        except (ImportError, OSError, MemoryError) as e:  # numba, LLVM, compiling: a ulimit -v
+        except (ImportError, OSError, MemoryError) as e:  # numba or LLVM: a ulimit -v
+            # (numba compiles at the first call, outside this: a MemoryError there ends the
+            # run, which spawn says in one line)
             why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+            if isinstance(e, MemoryError) and kernel == "compiled":
+                raise
             if kernel == "compiled":
                 raise ConfigError(
                     f"the compiled kernel's numba failed to load or compile ({why})"

@@ -134,7 +134,8 @@ class AgentParams:
             raise ConfigError(f"{who}: eps must be > 0 (sigma-norm divides by it)")
         for name in ("r", "d_obs"):  # sigma(z) = (sqrt(1 + eps z^2) - 1) / eps rounds to 0
             z = getattr(self, name)
-            if math.isfinite(z) and z > 0 and 1.0 + self.eps * (z * z) == 1.0:
+            # sqrt may round 1 + eps z^2 back to 1 even when the sum is a step above it
+            if math.isfinite(z) and z > 0 and math.sqrt(1.0 + self.eps * (z * z)) == 1.0:
                 raise ConfigError(
                     f"{who}: eps = {self.eps} is too small for {name} = {z}: the sigma-norm of "
                     f"{name} rounds to 0, and the law divides by it"

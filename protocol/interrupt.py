@@ -66,10 +66,11 @@ def exit_with(main: Callable[[], int]) -> NoReturn:
 
 
 def _stdout_closed() -> bool:
-    """Whether standard output is a pipe whose reader has gone (poll says POLLERR)."""
+    """Whether standard output is a pipe whose reader has gone (poll says POLLERR), or a
+    socket whose other end has (POLLHUP)."""
     try:
         poll = select.poll()
         poll.register(sys.stdout.fileno(), select.POLLOUT)
-        return any(ev & select.POLLERR for _, ev in poll.poll(0))
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0))
     except (OSError, ValueError):
         return False

@@ -47,6 +47,9 @@ def record_run(
         result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))
     except KeyboardInterrupt:  # (closed by the finally before this reaches the caller)
         raise Interrupted(recorder.steps_logged, recorder.path) from None
+    except MemoryError as e:  # the caller says what the recording holds: steps_logged
+        e.steps_logged = recorder.steps_logged  # type: ignore[attr-defined]
+        raise
     finally:
         recorder.close()
     return result, recorder.path

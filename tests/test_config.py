@@ -50,6 +50,8 @@ def test_every_parameter_is_documented_with_symbol_and_unit() -> None:
 
 AGENT_BAD: list[tuple[dict[str, Any], str]] = [
     ({"eps": 1e-19}, "eps"),  # the sigma-norm of r rounds to 0: a ZeroDivisionError per step
+    # 1 + eps r^2 a float step above 1, which sqrt rounds back to 1: sigma(r) = 0 all the same
+    ({"eps": 2.0**-52 / 169 * 1.0000001, "d_obs": 13.0}, "eps"),
     ({"r": 0.0}, "r"),
     ({"r": -1.0}, "r"),
     ({"d_min": 10.0, "d_max": 10.0}, "d_min"),

@@ -192,6 +192,10 @@ def test_a_trace_that_could_not_be_written_keeps_its_steps(
     with pytest.raises(OSError, match="No space"):
         tw.close()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz.part"]  # nothing half-written
+    # and writing it from its part on the same full disk: a failure (1), not bad input (2)
+    assert trace.main([str(tmp_path / "run.npz.part")]) == 1
+    assert trace.main([str(tmp_path / "none.npz.part")]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz.part"]
     monkeypatch.undo()
 
     part = tmp_path / "run.npz.part"

@@ -186,3 +186,11 @@ def test_a_reader_that_goes_away_is_no_traceback(recorded: tuple, tmp_path: Path
         res = subprocess.run(cmd, stdout=out, stderr=subprocess.PIPE, text=True, timeout=120)
     assert res.returncode == 141, res.stderr
     assert "Traceback" not in res.stderr and "BrokenPipe" not in res.stderr, res.stderr
+    # the same for a socket whose other end has gone (poll says POLLHUP there, not POLLERR)
+    import socket
+
+    ours, theirs = socket.socketpair()
+    theirs.close()
+    with ours:
+        res = subprocess.run(cmd, stdout=ours, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert res.returncode == 141, res.stderr

@@ -291,13 +291,16 @@ def run_in_process(
         print(f"recording: {e.path}")
         return 130
     except MemoryError as e:  # past the check of what is available: a ulimit, another process
+        numba = " or --kernel numpy (numba compiles in memory)" if args.engine == "batch" else ""
         print(
             f"{tty_newline()}spawn: out of memory ({str(e) or 'MemoryError'}): the machine or a "
             "limit on this process (ulimit -v) gave less than the run needs; fewer --steps, "
-            "no --export, or --no-record",
+            f"no --export, --no-record{numba}",
             file=sys.stderr,
         )
-        if rrd is not None and rrd.exists():  # closed by record_run: the steps done, if any
+        steps = getattr(e, "steps_logged", 0)
+        if rrd is not None and steps:  # closed by record_run: the steps done
+            print(f"spawn: the recording holds the first {steps} step(s)", file=sys.stderr)
             print(f"recording: {rrd}")
         return 1
     except KeyboardInterrupt:

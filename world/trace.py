@@ -200,11 +200,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("part", help="the part file: <trace>.npz.part")
     ap.add_argument("--out", help="the .npz to write (default: the part's name without .part)")
     args = ap.parse_args(argv)
+    if not os.access(args.part, os.R_OK) or not Path(args.part).is_file():
+        print(f"world.trace: {args.part}: no part file to read there", file=sys.stderr)
+        return 2
     try:
         path = convert(args.part, args.out)
-    except (OSError, TraceError) as e:
+    except TraceError as e:  # not a part file: bad input
         print(f"world.trace: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # the trace could not be written (a full disk): a failure
+        print(f"world.trace: {e}", file=sys.stderr)
+        return 1
     print(f"trace written to {path}")
     return 0
 
