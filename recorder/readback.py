@@ -131,17 +131,18 @@ def load(path: str | Path) -> Recording:
                 raise RecordingError(
                     f"{path}: truncated at byte {size} and unreadable: {_short(e2)}"
                 ) from None
+    closed = any(ent == CLOSED_ENTITY for ent, _ in chunks)
     try:
         rec = _assemble(path, chunks)
     except RecordingError as e:
-        if not clean:
+        if not (clean or closed):  # (a file closed cleanly with no step is not cut)
             raise RecordingError(
                 f"{e} (the file is truncated: cut before the first flush)"
             ) from None
         raise
     # a clean close ends with Rerun's end-of-stream frame (and its footer), or, for a file
     # written without a footer (recorder.rrd.FOOTER_MAX_STEPS), with the ``closed`` property
-    rec.truncated = not (clean or any(ent == CLOSED_ENTITY for ent, _ in chunks))
+    rec.truncated = not (clean or closed)
     rec.complete_bytes = complete
     rec.file_bytes = size
     return rec
