@@ -273,3 +273,16 @@ def working_in(folder: Path) -> set[int]:
                 if Path(os.readlink(proc / "cwd")) == folder:
                     out.add(int(proc.name))
     return out
+
+
+def kill_all(tool: subprocess.Popen, kids: set[int], folder: Path) -> None:
+    """Kill ``tool`` (started in a session of its own) with its process group, ``kids`` and
+    whatever is left from a tool that exited first (what the tests look for) or outside its
+    group (spawn's router): every process working in ``folder``; then reap it."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(tool.pid, signal.SIGKILL)
+    for k in kids | working_in(folder):
+        if k != os.getpid() and alive(k):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+    tool.wait(5)

@@ -24,10 +24,10 @@ from procs import (
     descendants,
     env,
     free_port,
+    kill_all,
     open_viewer,
     save_stream,
     wait_for,
-    working_in,
 )
 
 from engine.runner import run
@@ -254,19 +254,6 @@ def spawn_running(
         yield spawn
     finally:
         kill_all(spawn, descendants(spawn.pid), tmp_path)  # (before the kill: then init's)
-
-
-def kill_all(tool: subprocess.Popen, kids: set[int], folder: Path) -> None:
-    """Kill ``tool`` (started in a session of its own) with its process group, ``kids`` and
-    whatever is left from a tool that exited first (what the tests look for) or outside its
-    group (spawn's router): every process working in ``folder``; then reap it."""
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(tool.pid, signal.SIGKILL)
-    for k in kids | working_in(folder):
-        if k != os.getpid() and alive(k):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(k, signal.SIGKILL)
-    tool.wait(5)
 
 
 def test_a_world_that_fails_after_the_run_fails_spawn(tmp_path: Path) -> None:

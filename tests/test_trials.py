@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import alive, descendants, env, tool, wait_for, working_in
+from procs import alive, descendants, env, kill_all, tool, wait_for
 
 from agent.adversary import make_agents
 from engine.runner import run
@@ -672,10 +672,4 @@ def test_workers_of_a_trials_killed_with_9_die_with_it(tmp_path: Path) -> None:
         with results.lock(out):  # free: no orphan holds it
             pass
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(study.pid, signal.SIGKILL)
-        for p in workers | working_in(tmp_path):
-            if p != os.getpid() and alive(p):
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(p, signal.SIGKILL)
-        study.wait(5)
+        kill_all(study, workers, tmp_path)
