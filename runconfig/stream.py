@@ -36,8 +36,9 @@ VIEWER_TIMEOUT = 2.0  # s, to find the viewer listening before the run starts
 # s a flush may wait for the viewer (--connect-viewer) before it is taken for one that stopped
 # reading (frozen, or something on its port that accepts and never answers) and cut off: Rerun
 # sends the file and the viewer through one stream, whose flush waits for both, so such a
-# viewer held the file up for good.  3 s of a run at n = 100 in lockstep is about 15,000
-# messages, inside the recorder's inbox (recorder.process.INBOX): nothing is lost meanwhile.
+# viewer held the file up for good.  The stall and the look at the file after it
+# (recorder.rrd.FILE_GROWS), 3.5 s of a run at n = 100 in lockstep, are about 17,500 messages:
+# inside the recorder's inbox (recorder.process.INBOX, 20,000), so nothing is lost meanwhile.
 VIEWER_STALL = 3.0
 # Rerun's own syntax (re_memory::MemoryLimit::parse), checked here so that a typo stops the
 # run before it starts, not the recorder at its first flush
