@@ -54,6 +54,7 @@ import logging
 import math
 import platform
 import subprocess
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -124,9 +125,6 @@ HEATMAP_COLUMNS = 600  # time bins of the separation-error heatmap
 # stayed there (2026-12-19).  250,000 cells caps n = 30 at 278 steps, n = 100 at 25; n = 7
 # stays at flush_steps (1,000).  At n = 30 and 100 the smaller flushes cost no more CPU a step.
 FLUSH_CELLS = 250_000
-# s to watch the file grow when a flush has waited for a viewer: the disk slow, not the viewer
-# (recorder.rrd.RunRecorder._flush_past_viewer)
-FILE_GROWS = 0.5
 
 
 def role_color(role: str) -> tuple[int, int, int]:
@@ -864,7 +862,7 @@ class RunRecorder:
         self._flush_sinks()
         self.rec.send_property(CLOSED, rr.AnyValues(steps=self.steps_logged))
         self._flush_sinks()
-        self.rec.disconnect()
+        self._disconnect()
         self._closed = True
 
     def _flush_sinks(self) -> None:
@@ -888,21 +886,55 @@ class RunRecorder:
                 )
 
     def _flush_past_viewer(self) -> None:
-        """Flush, in waits of ``live.stall`` s.  After a wait that did not end it: if the file
-        did not grow meanwhile and the viewer sent nothing (:meth:`LiveStream.viewer_quiet`),
-        the viewer stopped reading: its connection is cut (:meth:`LiveStream.cut_viewer`) and
-        the flush then fails for it as for a closed viewer.  A flush slow for another reason
-        (the file's disk, a viewer slow to take it) is waited for, the viewer kept."""
-        said = False
+        """Flush, in waits of ``live.stall`` s.  Once neither the viewer took a byte
+        (:meth:`LiveStream.viewer_progress`) nor the file grew over a whole wait, the viewer
+        stopped reading: its connection is cut (:meth:`LiveStream.cut_viewer`) and the flush
+        then fails for it as for a closed viewer.  A flush slow for another reason (the
+        file's disk, a viewer on a slow link) is waited for, the viewer kept."""
+        self._wait_past_viewer(lambda: self.rec.flush(timeout_sec=self.live.stall), "a flush")
+
+    def _disconnect(self) -> None:
+        """Rerun's disconnect, which waits for the viewer's answer to the end of the stream
+        without end when the viewer stopped reading (everything sent fitted in the buffers,
+        so no flush had to wait): in a thread, past a viewer that takes nothing, as a flush."""
+        if self.live.viewer is None or self._viewer_gone:
+            self.rec.disconnect()
+            return
+        failed: list[RuntimeError] = []
+
+        def disconnect() -> None:
+            try:
+                self.rec.disconnect()
+            except RuntimeError as e:  # raised below, in the caller's thread
+                failed.append(e)
+
+        done = threading.Thread(target=disconnect, daemon=True)
+        done.start()
+
+        def wait() -> None:
+            done.join(self.live.stall)
+            if done.is_alive():
+                raise RuntimeError("timed out")  # as a flush that did not end says it
+
+        self._wait_past_viewer(wait, "the end of the recording")
+        done.join()
+        if failed and not self.live.names_viewer(str(failed[0])):
+            raise failed[0]
+
+    def _wait_past_viewer(self, attempt: Callable[[], None], what: str) -> None:
+        """Run ``attempt`` (which raises a RuntimeError saying "timed out" after
+        ``live.stall`` s) until it ends; past two in a row in which the viewer took nothing
+        and the file did not grow, cut the viewer off first."""
+        said, mark = False, None
         while True:
             try:
-                self.rec.flush(timeout_sec=self.live.stall)
+                attempt()
                 return
             except RuntimeError as e:
                 if "timed out" not in str(e):
                     raise
-            quiet = self.live.viewer_quiet(self.live.stall)
-            if quiet and not self._file_grows() and self.live.cut_viewer():
+            now = (self.live.viewer_progress(), self._file_size())
+            if now[0] is not None and now == mark and self.live.cut_viewer():
                 self._viewer_gone = True
                 _log.warning(
                     "the viewer at %s took nothing for %g s: cut off; the run goes on to %s",
@@ -910,30 +942,24 @@ class RunRecorder:
                     self.live.stall,
                     self.path,
                 )
-                self.rec.flush()
-                return
-            if not said:
+                attempt = self.rec.flush if what == "a flush" else attempt
+                continue
+            if mark is not None and not said:
                 said = True
                 why = (
                     "no connection to the viewer found to check (Linux only)"
-                    if quiet is None
-                    else "the file is still being written, or the viewer still answers"
+                    if now[0] is None
+                    else "the viewer still takes what it is sent, or the file grows"
                 )
-                wait = self.live.stall
-                _log.warning("a flush of %s has waited %g s (%s); waiting on", self.path, wait, why)
+                wait = 2 * self.live.stall
+                _log.warning("%s has waited %g s (%s); waiting on", what, wait, why)
+            mark = now
 
-    def _file_grows(self, seconds: float = FILE_GROWS) -> bool:
-        """Whether the file is still being written: larger ``seconds`` from now."""
-
-        def size() -> int:
-            try:
-                return self.path.stat().st_size
-            except OSError:
-                return -1
-
-        before = size()
-        time.sleep(seconds)  # the measurement itself, once a flush has waited live.stall
-        return size() > before
+    def _file_size(self) -> int:
+        try:
+            return self.path.stat().st_size
+        except OSError:
+            return -1
 
     @property
     def closed(self) -> bool:

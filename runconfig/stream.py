@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import ipaddress
 import os
 import re
@@ -26,6 +27,7 @@ import stat
 import struct
 import urllib.parse
 from dataclasses import dataclass
+from typing import Any
 
 GRPC_PORT = 9876  # Rerun's usual port for a live stream, and the one its viewer listens on
 SERVE_HOST = "127.0.0.1"  # this host only: the stream has no authentication
@@ -36,10 +38,11 @@ VIEWER_TIMEOUT = 2.0  # s, to find the viewer listening before the run starts
 # s a flush may wait for the viewer (--connect-viewer) before it is taken for one that stopped
 # reading (frozen, or something on its port that accepts and never answers) and cut off: Rerun
 # sends the file and the viewer through one stream, whose flush waits for both, so such a
-# viewer held the file up for good.  The stall and the look at the file after it
-# (recorder.rrd.FILE_GROWS), 3.5 s of a run at n = 100 in lockstep, are about 17,500 messages:
-# inside the recorder's inbox (recorder.process.INBOX, 20,000), so nothing is lost meanwhile.
-VIEWER_STALL = 3.0
+# viewer held the file up for good.  It is cut off after two such waits in which neither the
+# viewer took a byte nor the file grew (recorder.rrd.RunRecorder._flush_past_viewer): 4 s of a
+# run at n = 100 in lockstep are about 16,500 messages, inside the recorder's inbox
+# (recorder.process.INBOX, 20,000), so nothing is lost meanwhile.
+VIEWER_STALL = 2.0
 # Rerun's own syntax (re_memory::MemoryLimit::parse), checked here so that a typo stops the
 # run before it starts, not the recorder at its first flush
 _MEMORY = re.compile(r"(\d+(\.\d+)?) ?(B|kB|MB|GB|TB|KiB|MiB|GiB|TiB)|0|(\d+(\.\d+)?)%")
@@ -95,7 +98,7 @@ class LiveStream:
     host: str = SERVE_HOST
     memory: str = SERVE_MEMORY
     viewer: str | None = None
-    stall: float = VIEWER_STALL  # s: a viewer that takes nothing this long is cut off
+    stall: float = VIEWER_STALL  # s: see VIEWER_STALL
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> LiveStream:
@@ -146,16 +149,16 @@ class LiveStream:
             return []
         parts = urllib.parse.urlsplit(self.viewer)
         try:
-            infos = socket.getaddrinfo(parts.hostname, parts.port, proto=socket.IPPROTO_TCP)
+            peers = _peers(parts.hostname or "", parts.port or 0)
             fds = [int(fd) for fd in os.listdir("/proc/self/fd")]
-            peers = {(_ip(info[4][0]), parts.port) for info in infos}
         except (OSError, ValueError):
             return []
-        found = []
+        found, seen = [], set()
         for fd in fds:
             with contextlib.suppress(OSError):  # gone meanwhile, or no connected socket
-                if not stat.S_ISSOCK(os.fstat(fd).st_mode):
-                    continue
+                st = os.fstat(fd)
+                if not stat.S_ISSOCK(st.st_mode) or (st.st_dev, st.st_ino) in seen:
+                    continue  # (a copy made below may take a number listed: seen once)
                 s = socket.socket(fileno=os.dup(fd))  # a copy: the fd stays Rerun's
                 inet = s.family in (socket.AF_INET, socket.AF_INET6)
                 try:
@@ -163,21 +166,20 @@ class LiveStream:
                 except OSError:
                     peer = None
                 if peer is not None and (_ip(peer[0]), peer[1]) in peers:
+                    seen.add((st.st_dev, st.st_ino))
                     found.append(s)
                 else:
                     s.close()
         return found
 
-    def viewer_quiet(self, seconds: float) -> bool | None:
-        """Whether the viewer has sent nothing on any connection for ``seconds``: a viewer that
-        reads what it is sent answers (HTTP/2's window updates), one that stopped reading
-        does not (TCP_INFO's last_data_recv).  None when no connection to it is found (not
-        Linux, or none open)."""
+    def viewer_progress(self) -> int | None:
+        """Bytes the viewer has taken so far over every connection to it (TCP_INFO's
+        bytes_acked): a viewer that reads, even over a slow link, takes more; one that
+        stopped reading takes nothing once the buffers between are full.  None when no
+        connection to it is found (not Linux, or none open)."""
         socks = self.viewer_sockets()
         try:
-            if not socks:
-                return None
-            return all(_quiet_ms(s) >= seconds * 1000 for s in socks)
+            return sum(_acked(s) for s in socks) if socks else None
         finally:
             for s in socks:
                 s.close()
@@ -236,11 +238,19 @@ class LiveStream:
             check_viewer(self.viewer)
 
 
-def _quiet_ms(s: socket.socket) -> int:
-    """Milliseconds since a TCP socket last received data (Linux's tcp_info.tcpi_last_data_recv,
-    after 8 one-byte and 11 four-byte fields)."""
-    info = s.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 104)
-    return struct.unpack_from("I", info, 8 + 4 * 11)[0]
+def _acked(s: socket.socket) -> int:
+    """Bytes a TCP socket's peer has acknowledged (Linux's tcp_info.tcpi_bytes_acked, a u64 at
+    byte 120; Linux 4.1 on)."""
+    info = s.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 232)
+    return struct.unpack_from("Q", info, 120)[0]
+
+
+@functools.lru_cache(maxsize=8)
+def _peers(host: str, port: int) -> frozenset[tuple[Any, int]]:
+    """The addresses ``host``:``port`` resolves to, once (a lookup that fails raises, and is
+    tried again next time)."""
+    infos = socket.getaddrinfo(host, port, proto=socket.IPPROTO_TCP)
+    return frozenset((_ip(info[4][0]), port) for info in infos)
 
 
 def _ip(address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:

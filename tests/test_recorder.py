@@ -8,6 +8,7 @@ import json
 import os
 import re
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -413,7 +414,7 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
         live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy", stall=0.5)
         cfg = config(steps=300)
         try:
-            with caplog.at_level("WARNING", logger="recorder.rrd"):
+            with watchdog(120), caplog.at_level("WARNING", logger="recorder.rrd"):
                 # flush often, so the run's data is well past what the socket buffers take
                 _, path = record_run(cfg, tmp_path / "f.rrd", "f", live=live, flush_steps=20)
         finally:
@@ -428,38 +429,73 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
     assert len(held) == 1  # cut off for good: Rerun's client did not connect again
 
 
-def test_a_viewer_is_quiet_only_when_it_sends_nothing() -> None:
-    """What tells a viewer that stopped reading from a flush slow for another reason (the
-    file's disk): a viewer that reads answers (HTTP/2's window updates), one that stopped
-    sends nothing.  Checked on this process's own connection to the viewer's address."""
+def test_a_viewer_s_progress_is_what_it_has_taken() -> None:
+    """What tells a viewer that stopped reading from one on a slow link (or a flush slow for
+    the file's disk): the bytes it has taken, which stop once the buffers between are full
+    and grow again as it reads.  Checked on this process's own connection to its address."""
     import socket
-    import threading
 
     with socket.socket() as srv:
         srv.bind(("127.0.0.1", 0))
         srv.listen(4)
         port = srv.getsockname()[1]
+        # the IPv4 address mapped into IPv6, as a dual-stack socket names its peer
         live = LiveStream(viewer=f"rerun+http://[0:0:0:0:0:ffff:7f00:1]:{port}/proxy")
-        assert live.viewer_quiet(0.2) is None  # no connection to it: nothing to tell
+        assert live.viewer_progress() is None  # no connection to it: nothing to tell
         with socket.create_connection(("127.0.0.1", port)) as c:
             peer, _ = srv.accept()
             with peer:
-                stop = threading.Event()
-
-                def answer() -> None:
-                    while not stop.wait(0.05):
-                        peer.send(b"x")
-
-                t = threading.Thread(target=answer, daemon=True)
-                t.start()
-                wait_for(lambda: c.recv(1), 5, "the first answer")
-                assert live.viewer_quiet(0.5) is False  # it answers
-                stop.set()
-                t.join()
-                wait_for(lambda: live.viewer_quiet(0.3), 5, "quiet for 0.3 s")
+                c.setblocking(False)
+                with contextlib.suppress(BlockingIOError):
+                    while True:  # until every buffer between is full: a viewer not reading
+                        c.send(b"x" * 65536)
+                first = wait_for(live.viewer_progress, 5, "the bytes taken")
+                wait_for(lambda: live.viewer_progress() == first, 5, "no more taken")
+                assert len(live.viewer_sockets()) == 1  # one connection, seen once
+                peer.settimeout(5)
+                peer.recv(1 << 20)  # it reads: it takes more
+                wait_for(lambda: live.viewer_progress() > first, 5, "more taken")
     # Rerun writes an address in short: the full IPv6 form names the same viewer
     v6 = LiveStream(viewer="rerun+http://[0:0:0:0:0:0:0:1]:9876/proxy")
     assert v6.names_viewer("uri: rerun+http://[::1]:9876/proxy")
+
+
+def test_a_viewer_frozen_before_the_run_does_not_hold_up_its_end(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A real viewer (Rerun's CLI) stopped with SIGSTOP: a short run's data all fits in the
+    buffers, so every flush ends, and Rerun's disconnect at the close waited for the viewer's
+    answer without end.  The close now waits past it as a flush does."""
+    from procs import open_viewer
+
+    port = free_port()
+    with watchdog(120), open_viewer(tmp_path / "seen.rrd", port) as viewer:
+        os.kill(viewer.pid, signal.SIGSTOP)
+        try:
+            live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy", stall=0.5)
+            cfg = config(steps=30)
+            with caplog.at_level("WARNING", logger="recorder.rrd"):
+                _, path = record_run(cfg, tmp_path / "z.rrd", "z", live=live)
+        finally:
+            os.kill(viewer.pid, signal.SIGCONT)
+    got = load(path)
+    assert len(got.k) == 31 and not got.truncated
+    said = [r.getMessage() for r in caplog.records]
+    assert any("took nothing for 0.5 s: cut off" in m for m in said), said
+
+
+@contextlib.contextmanager
+def watchdog(seconds: float) -> Iterator[None]:
+    """Fail the test process with every thread's traceback if the block takes longer than
+    ``seconds``: a hang in Rerun (what these tests guard against) would otherwise hold the
+    suite until CI's own limit."""
+    import faulthandler
+
+    faulthandler.dump_traceback_later(seconds, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def test_an_ipv6_serve_host_is_bracketed_for_rerun(tmp_path: Path) -> None:
