@@ -39,6 +39,8 @@ RunFn = Callable[[RunConfig, str | None], dict[str, Any]]
 # the numpy step of the trust extension (15,000 agent-steps/s, 10 flocks of n = 30 on this
 # machine, 2026-12-21), a second compiled (1.1 million a second)
 BATCH_AGENT_STEPS = 1_000_000
+# the name of a --processes run's recording until it is whole (then renamed to the run's)
+PARTIAL = "trial-"
 
 
 class RunFailed(Exception):
@@ -105,21 +107,13 @@ def run_processes(config: RunConfig, record: str | None = None) -> dict[str, Any
     with tempfile.TemporaryDirectory(prefix="trial-") as tmp:
         cfg_path = Path(tmp) / "config.json"
         cfg_path.write_text(json.dumps(config.to_dict(), allow_nan=False))
-        run_id = f"trial-{config_key(config)}-{os.getpid()}"
+        run_id = f"{PARTIAL}{config_key(config)}-{os.getpid()}"
         rec_dir = Path(record).parent if record else Path(tmp)
         cmd = [sys.executable, str(spawn), "--config", str(cfg_path), "--run-id", run_id,
                "--record-dir", str(rec_dir), "--quiet"]  # fmt: skip
         # spawn stops (and stops every process of the trial) when its pool worker dies
         stop = functools.partial(die_with_parent, signal.SIGTERM)
-        try:
-            out = subprocess.run(
-                cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop
-            )  # fmt: skip
-        except BaseException:  # interrupted: the run is not in results.csv, nor its files
-            if record:  # (a recording of part of the run, under a name no one would find)
-                for suffix in (".rrd", ".log"):
-                    (rec_dir / f"{run_id}{suffix}").unlink(missing_ok=True)
-            raise
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, preexec_fn=stop)
         if out.returncode != 0:
             lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
             raise RuntimeError(
@@ -295,6 +289,13 @@ def run_grid(
             _run_batches(todo, jobs, results, progress)
         else:
             _run_each(runner, todo, jobs, results, progress)
+    except KeyboardInterrupt:
+        # the recordings of --processes runs cut short (not in results.csv, and under a name
+        # no one would look for: their runs run again, recorded again)
+        for part in (out / "runs").glob(f"{PARTIAL}*-*.*"):
+            if part.suffix in (".rrd", ".log"):
+                part.unlink(missing_ok=True)
+        raise
     finally:
         progress.close()
         results.close()
@@ -314,10 +315,10 @@ def run_grid(
 
 def _pool(jobs: int, work: int) -> Any:
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    return ctx.Pool(min(jobs, work), initializer=_worker_start)
+    return ctx.Pool(min(jobs, work), initializer=_worker_start, initargs=(os.getpid(),))
 
 
-def _worker_start() -> None:
+def _worker_start(parent: int) -> None:
     """A pool worker leaves Ctrl-C to its parent, which stops the pool (one message, not a
     traceback from every worker), and dies of the pool's SIGTERM (not of a handler its
     parent may have installed before forking it), and of its parent's death: a worker left
@@ -326,6 +327,8 @@ def _worker_start() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with_parent(signal.SIGTERM)
+    if os.getppid() != parent:  # the parent died before the line above: no signal will come
+        os._exit(1)
 
 
 def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any]:
