@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from runconfig.outputs import write_whole
 from study.aggregate import SUMMARY, CellSummary
 from study.grid import onoff
 from study.results import fmt_cell
@@ -97,6 +98,6 @@ def plot(path: Path, summaries: list[CellSummary]) -> str:
             ax.set_xscale("symlog", linthresh=1)
     fig.suptitle("semi-trust trials: mean ± sd over seeds (red: bump off)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_whole(path, lambda part: fig.savefig(part, dpi=110, format="png"))  # whole or none
     plt.close(fig)
     return f"plot: {path}"

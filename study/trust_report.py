@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runconfig.outputs import write_whole
 from study.aggregate import CellSummary
 
 
@@ -70,6 +71,6 @@ def plot_trust(path: Path, summaries: list[CellSummary], export: Path | None = N
         ax2.legend(fontsize=8, loc="lower left")
         ax2.set_title(f"trust in one run: {Path(export).stem}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_whole(path, lambda part: fig.savefig(part, dpi=110, format="png"))  # whole or none
     plt.close(fig)
     return f"plot: {path}"

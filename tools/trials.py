@@ -268,7 +268,7 @@ def run_study(
     summaries = aggregate(res.rows, cells)
     table = markdown(summaries)
     try:
-        with sigterm_as_ctrl_c():  # summary.md and .csv whole or as they were (the figures not)
+        with sigterm_as_ctrl_c():  # each file whole or as it was: written beside, then moved
             write_whole(out / "summary.md", lambda p: p.write_text(table + "\n"))
             write_whole(out / "summary.csv", lambda p: write_summary_csv(p, summaries))
             msg = plot(out / "cells.png", summaries)
