@@ -92,9 +92,9 @@ def choose(
             # (numba compiles at the first call, outside this: a MemoryError there ends the
             # run, which spawn says in one line)
             why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-            if isinstance(e, MemoryError) and kernel == "compiled":
-                raise
             if kernel == "compiled":
+                if isinstance(e, MemoryError):  # out of memory: a failure, not bad input
+                    raise
                 raise ConfigError(
                     f"the compiled kernel's numba failed to load or compile ({why})"
                 ) from None

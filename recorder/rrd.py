@@ -872,7 +872,7 @@ class RunRecorder:
         (frozen, or no viewer at all on its port), which Rerun's flush would wait for without
         end: :meth:`_flush_past_viewer`."""
         try:
-            if self.live.viewer is None or self._viewer_gone:
+            if not self._viewer_on:
                 self.rec.flush()
             else:
                 self._flush_past_viewer()
@@ -891,13 +891,14 @@ class RunRecorder:
         stopped reading: its connection is cut (:meth:`LiveStream.cut_viewer`) and the flush
         then fails for it as for a closed viewer.  A flush slow for another reason (the
         file's disk, a viewer on a slow link) is waited for, the viewer kept."""
-        self._wait_past_viewer(lambda: self.rec.flush(timeout_sec=self.live.stall), "a flush")
+        if self._wait_past_viewer(lambda: self.rec.flush(timeout_sec=self.live.stall), "a flush"):
+            self.rec.flush()  # the viewer cut off: this one fails for it, after the file
 
     def _disconnect(self) -> None:
         """Rerun's disconnect, which waits for the viewer's answer to the end of the stream
         without end when the viewer stopped reading (everything sent fitted in the buffers,
         so no flush had to wait): in a thread, past a viewer that takes nothing, as a flush."""
-        if self.live.viewer is None or self._viewer_gone:
+        if not self._viewer_on:
             self.rec.disconnect()
             return
         failed: list[RuntimeError] = []
@@ -917,19 +918,24 @@ class RunRecorder:
                 raise RuntimeError("timed out")  # as a flush that did not end says it
 
         self._wait_past_viewer(wait, "the end of the recording")
-        done.join()
+        done.join()  # (ended, or ending: a viewer cut off is let go of at once)
         if failed and not self.live.names_viewer(str(failed[0])):
             raise failed[0]
 
-    def _wait_past_viewer(self, attempt: Callable[[], None], what: str) -> None:
+    @property
+    def _viewer_on(self) -> bool:
+        """Whether a viewer (--connect-viewer) is still streamed to."""
+        return self.live.viewer is not None and not self._viewer_gone
+
+    def _wait_past_viewer(self, attempt: Callable[[], None], what: str) -> bool:
         """Run ``attempt`` (which raises a RuntimeError saying "timed out" after
-        ``live.stall`` s) until it ends; past two in a row in which the viewer took nothing
-        and the file did not grow, cut the viewer off first."""
+        ``live.stall`` s) until it ends: False.  Once two in a row passed in which the viewer
+        took nothing and the file did not grow, cut the viewer off instead: True."""
         said, mark = False, None
         while True:
             try:
                 attempt()
-                return
+                return False
             except RuntimeError as e:
                 if "timed out" not in str(e):
                     raise
@@ -942,8 +948,7 @@ class RunRecorder:
                     self.live.stall,
                     self.path,
                 )
-                attempt = self.rec.flush if what == "a flush" else attempt
-                continue
+                return True
             if mark is not None and not said:
                 said = True
                 why = (
