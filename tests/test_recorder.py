@@ -8,8 +8,9 @@ import json
 import os
 import re
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -352,20 +353,7 @@ def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
     """Something listens at the viewer's URL but is no viewer (a viewer closed between the
     check and the start would be the same): Rerun fails the recorder's flush for the viewer,
     and the recording goes on, whole, with one warning."""
-    import socket
-    import threading
-
-    with socket.socket() as srv:
-        srv.bind(("127.0.0.1", 0))
-        srv.listen(16)
-        port = srv.getsockname()[1]
-
-        def hang_up() -> None:
-            with contextlib.suppress(OSError):
-                while True:
-                    srv.accept()[0].close()
-
-        threading.Thread(target=hang_up, daemon=True).start()
+    with fake_viewer(lambda conn: conn.close()) as port:
         live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy")
         live.check()  # it listens
         cfg = config(steps=300)
@@ -393,24 +381,13 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
 ) -> None:
     """Something at the viewer's URL accepts the connection and never reads from it (a frozen
     viewer does the same): Rerun's flush waited for it without end, so the file ended where
-    it stopped and an in-process run hung.  The flush now waits ``stall`` seconds, the
-    connection is cut, and the recording goes on, whole, with one warning; no second
+    it stopped and an in-process run hung.  Once two waits of ``stall`` s pass in which it
+    took nothing, the connection is cut, and the recording goes on, whole, with one warning; no second
     connection is made."""
     import socket
-    import threading
 
     held: list[socket.socket] = []
-    with socket.socket() as srv:
-        srv.bind(("127.0.0.1", 0))
-        srv.listen(16)
-        port = srv.getsockname()[1]
-
-        def hold() -> None:
-            with contextlib.suppress(OSError):
-                while True:
-                    held.append(srv.accept()[0])  # kept open, never read
-
-        threading.Thread(target=hold, daemon=True).start()
+    with fake_viewer(held.append) as port:  # each connection kept open, never read
         live = LiveStream(viewer=f"rerun+http://127.0.0.1:{port}/proxy", stall=0.5)
         cfg = config(steps=300)
         try:
@@ -482,6 +459,26 @@ def test_a_viewer_frozen_before_the_run_does_not_hold_up_its_end(
     assert len(got.k) == 31 and not got.truncated
     said = [r.getMessage() for r in caplog.records]
     assert any("took nothing for 0.5 s: cut off" in m for m in said), said
+
+
+@contextlib.contextmanager
+def fake_viewer(on_accept: Callable[[Any], object]) -> Iterator[int]:
+    """Something listening at a viewer's address (its port yielded) that is no viewer: each
+    connection it accepts goes to ``on_accept`` (close it, or keep it and never read)."""
+    import socket
+    import threading
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(16)
+
+        def accept() -> None:
+            with contextlib.suppress(OSError):  # (the listening socket closed: the end)
+                while True:
+                    on_accept(srv.accept()[0])
+
+        threading.Thread(target=accept, daemon=True).start()
+        yield srv.getsockname()[1]
 
 
 @contextlib.contextmanager
