@@ -64,6 +64,7 @@ def test_table_and_figures(recorded: tuple, tmp_path: Path, capsys: pytest.Captu
         for name in review.FIGURES:
             png = out / f"{name}.png"
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert not list(out.glob("*.part"))  # each figure written beside, then moved in
     else:
         assert "matplotlib is not installed" in text
 

@@ -28,7 +28,7 @@ from protocol.interrupt import exit_with  # noqa: E402
 from protocol.parser import Parser  # noqa: E402
 from recorder.readback import Recording, RecordingError, load  # noqa: E402
 from recorder.rrd import role_color  # noqa: E402
-from runconfig.outputs import OutputError, output_dir, output_file  # noqa: E402
+from runconfig.outputs import OutputError, output_dir, output_file, write_whole  # noqa: E402
 from world.export import export_arrays, write_npz  # noqa: E402
 from world.metrics import settled_time  # noqa: E402
 from world.pairs import ERROR_BIN_WIDTH, ERROR_BINS, error_histogram, sparse_export  # noqa: E402
@@ -455,8 +455,10 @@ def _fig_paths(plt: Any, rec: Recording, path: Path) -> Path:
 def _save(fig: object, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    fig.savefig(path)
-    plt.close(fig)
+    try:  # whole or none: a kill or a full disk leaves the figure of before, not half of one
+        write_whole(path, lambda part: fig.savefig(part, format=path.suffix.lstrip(".") or "png"))
+    finally:
+        plt.close(fig)
     return path
 
 
