@@ -382,8 +382,8 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
     """Something at the viewer's URL accepts the connection and never reads from it (a frozen
     viewer does the same): Rerun's flush waited for it without end, so the file ended where
     it stopped and an in-process run hung.  Once two waits of ``stall`` s pass in which it
-    took nothing, the connection is cut, and the recording goes on, whole, with one warning; no second
-    connection is made."""
+    took nothing, the connection is cut, and the recording goes on, whole, with one warning;
+    no second connection is made."""
     import socket
 
     held: list[socket.socket] = []
