@@ -71,3 +71,14 @@ def test_a_recorder_that_dropped_messages_is_reported(monkeypatch) -> None:  # n
     assert [r.value for r in lost] == [6, 6] and all(r.mark == "FAIL" for r in lost)
     shares = [r for r in rows if "sandwiched" in r.case]
     assert [round(r.value) for r in shares] == [90, 90]
+
+
+def test_a_flag_spawn_refuses_is_the_profiles_one_line(
+    tmp_path: Path, monkeypatch, capsys  # noqa: ANN001
+) -> None:
+    """It was a traceback around spawn's own line (RuntimeError: spawn did not name...)."""
+    cpu_share = tool("cpu_share")
+    monkeypatch.chdir(tmp_path)
+    assert cpu_share.main(["--n", "2", "--spread", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cpu_share: spawn: scenario: spread must be finite and > 0, got -1.0"]

@@ -101,7 +101,10 @@ class Samples:
         that saw at least ``alive`` processes."""
         full = [a for a, s in enumerate(self.cpu) if len(s) >= alive]
         if len(full) < 4:
-            raise RuntimeError("the run was too short to sample; give it more steps")
+            raise RuntimeError(
+                f"the run ended before samples {SAMPLE} s apart saw every process of it 4 "
+                "times: give it more --steps"
+            )
         a = full[int(len(full) * WINDOW[0])]
         b = full[min(len(full) - 1, int(len(full) * WINDOW[1]))]
         used = {p: self.cpu[b][p] - c for p, c in self.cpu[a].items() if p in self.cpu[b]}
@@ -203,15 +206,30 @@ def router_of(line: str) -> re.Match[str] | None:
     return re.search(r"router (tcp/[^\s;,]+)", line)
 
 
+class Refused(RuntimeError):
+    """spawn.py or floor.py refused the run's flags (their one line; this tool exits 2)."""
+
+
 def lockstep(
     n: int, steps: int, spread: float | None = None, record_dir: str | None = None
 ) -> dict[str, float]:
     """CPU per step of a lockstep run of n agents: ms per role, us per agent-step by part;
-    recorded into ``record_dir`` when given (the recorder is a role then)."""
+    recorded into ``record_dir`` when given (the recorder is a role then).  spawn's log goes
+    there too, or into a temporary folder, never into the working folder's ``runs/``."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="cpu-share-") as tmp:
+        return _lockstep(n, steps, spread, record_dir, tmp)
+
+
+def _lockstep(
+    n: int, steps: int, spread: float | None, record_dir: str | None, tmp: str
+) -> dict[str, float]:
     rid = f"cpu-{n}-{os.getpid()}"
     cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", str(n), "--steps", str(steps),
-           "--no-agents", "--quiet", "--run-id", rid]  # fmt: skip
-    cmd += ["--record-dir", record_dir] if record_dir else ["--no-record"]
+           "--no-agents", "--quiet", "--run-id", rid, "--record-dir", record_dir or tmp]  # fmt: skip
+    if not record_dir:
+        cmd += ["--no-record"]
     if spread is not None:
         cmd += ["--spread", repr(spread)]
     spawn = subprocess.Popen(
@@ -223,7 +241,14 @@ def lockstep(
         head = spawn.stdout.readline()
         found = router_of(head)
         if not found:
-            raise RuntimeError(f"spawn did not name its router: {head!r}")
+            try:  # a refusal ends spawn at once; anything else is killed below
+                spawn.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                raise RuntimeError(f"spawn did not name its router: {head!r}") from None
+            said = (head + spawn.stdout.read()).strip()
+            if spawn.returncode == 2:  # spawn refused a flag: its own line says which
+                raise Refused(said.splitlines()[-1] if said else "spawn.py refused the run")
+            raise RuntimeError(f"spawn.py failed (exit {spawn.returncode}): {said[-500:]!r}")
         agents = subprocess.Popen(
             [sys.executable, __file__, "--agents", rid, found.group(1), str(n)],
             stdout=subprocess.PIPE,
@@ -342,9 +367,17 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--n must be >= 1 and --steps >= 50")
     import tempfile
 
-    with tempfile.TemporaryDirectory() as tmp:
-        ls = lockstep(args.n, args.steps, args.spread, tmp if args.record else None)
-    print(json.dumps({"lockstep": ls, "floor": floor(args.n, args.steps)}, indent=1))
+    try:
+        with tempfile.TemporaryDirectory(prefix="cpu-share-") as tmp:
+            ls = lockstep(args.n, args.steps, args.spread, tmp if args.record else None)
+        fl = floor(args.n, args.steps)
+    except Refused as e:
+        print(f"cpu_share: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # a run that failed or was too short: one line, not a traceback
+        print(f"cpu_share: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({"lockstep": ls, "floor": fl}, indent=1))
     return 0
 
 
