@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from procs import tool
 
 bench = tool("bench")
@@ -74,7 +75,7 @@ def test_a_recorder_that_dropped_messages_is_reported(monkeypatch) -> None:  # n
 
 
 def test_a_flag_spawn_refuses_is_the_profiles_one_line(
-    tmp_path: Path, monkeypatch, capsys  # noqa: ANN001
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
     """It was a traceback around spawn's own line (RuntimeError: spawn did not name...)."""
     cpu_share = tool("cpu_share")

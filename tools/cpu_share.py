@@ -227,7 +227,8 @@ def _lockstep(
 ) -> dict[str, float]:
     rid = f"cpu-{n}-{os.getpid()}"
     cmd = [sys.executable, str(ROOT / "tools" / "spawn.py"), "--n", str(n), "--steps", str(steps),
-           "--no-agents", "--quiet", "--run-id", rid, "--record-dir", record_dir or tmp]  # fmt: skip
+           "--no-agents", "--quiet", "--run-id", rid,
+           "--record-dir", record_dir or tmp]  # fmt: skip
     if not record_dir:
         cmd += ["--no-record"]
     if spread is not None:
