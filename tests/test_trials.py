@@ -673,3 +673,22 @@ def test_workers_of_a_trials_killed_with_9_die_with_it(tmp_path: Path) -> None:
             pass
     finally:
         kill_all(study, workers, tmp_path)
+
+
+def test_ctrl_c_while_the_grid_is_resolved_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A grid of 100,000 seeds takes most of a minute to resolve, in silence: a Ctrl-C then
+    was a traceback from deep in the resolve. Now a line says so, and one says nothing ran."""
+
+    def interrupted(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trials, "build_tasks", interrupted)
+    monkeypatch.setattr(trials, "RESOLVE_NOTICE", 2)
+    out = tmp_path / "study"
+    assert trials.main(["--seeds", "0-1", "--adversaries", "0", "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == "trials: resolving the grid's 2 runs"
+    assert err[-1] == "trials: interrupted while resolving the grid: nothing was run"
+    assert not out.exists()

@@ -73,6 +73,10 @@ from study.runs import RunFailed, run_grid  # noqa: E402
 from study.trust_report import plot_trust  # noqa: E402
 from world.pairs import DENSE_PAIRS_MAX_N, sparse  # noqa: E402
 
+# runs in a grid from which resolving them is said first: about 0.5 ms and 6 KB a run (100,000
+# runs: most of a minute and 650 MB before the first run)
+RESOLVE_NOTICE = 10_000
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(
@@ -81,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
         conflict_handler="resolve",  # --negotiate / --bump below are grid axes, not scalars
     )
     cli.add_scenario_args(p, adversaries=False)
+    # a scenario flag, out of the help: trials refuses it (the seeds are the grid's --seeds)
+    p.add_argument("--seed", type=int, default=None, help=argparse.SUPPRESS)
     g = p.add_argument_group("grid")
     g.add_argument(
         "--seeds", default="0-9", help="seeds, e.g. 0-9 or 0,3,5-7 (default: %(default)s)"
@@ -190,13 +196,22 @@ def main(argv: list[str] | None = None) -> int:
             else {"batch": "batch", "reference": "inprocess"}[args.engine or "batch"]
         )
         out = Path(args.out)
-        tasks = build_tasks(
-            cli.scenario_from_args(args),
-            cells,
-            seeds,
-            kparams,
-            out / "runs" if args.record else None,
-        )
+        runs = len(cells) * len(seeds)
+        if runs >= RESOLVE_NOTICE:  # else a silent minute (and memory) before anything shows
+            print(f"trials: resolving the grid's {runs:,} runs", file=sys.stderr)
+        try:
+            tasks = build_tasks(
+                cli.scenario_from_args(args),
+                cells,
+                seeds,
+                kparams,
+                out / "runs" if args.record else None,
+            )
+        except KeyboardInterrupt:
+            print(
+                "\ntrials: interrupted while resolving the grid: nothing was run", file=sys.stderr
+            )
+            return 130
         big = max((t.config.n for t in tasks), default=0)
         # study.honest reads every step's (n, n) arrays: only the reference keeps them for more
         if sparse(big) and (args.record or runner != "inprocess"):
@@ -295,8 +310,9 @@ def run_study(
             f"flags): the summary covers this grid's {len(res.rows)} only",
             file=sys.stderr,
         )
+    jobs = min(args.jobs, res.executed) or 1  # the pool has no more workers than runs
     print(
-        f"\n{res.executed} run(s) in {wall:.1f} s on {args.jobs} job(s), {res.skipped} skipped; "
+        f"\n{res.executed} run(s) in {wall:.1f} s on {jobs} job(s), {res.skipped} skipped; "
         f"results: {out / 'results.csv'}, table: {out / 'summary.md'}",
         file=sys.stderr,
     )
