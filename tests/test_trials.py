@@ -687,7 +687,10 @@ def test_ctrl_c_while_the_grid_is_resolved_is_one_line(
     monkeypatch.setattr(trials, "build_tasks", interrupted)
     monkeypatch.setattr(trials, "RESOLVE_NOTICE", 2)
     out = tmp_path / "study"
-    assert trials.main(["--seeds", "0-1", "--adversaries", "0", "--out", str(out)]) == 130
+    assert (
+        trials.main(["--seeds", "0-1", "--adversaries", "0", "--bump", "on", "--out", str(out)])
+        == 130
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0] == "trials: resolving the grid's 2 runs"
     assert err[-1] == "trials: interrupted while resolving the grid: nothing was run"
