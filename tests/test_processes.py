@@ -616,6 +616,37 @@ def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
     wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
 
 
+def test_a_world_killed_mid_run_leaves_a_whole_recording_and_says_where_its_trace_is(
+    tmp_path: Path,
+) -> None:
+    """kill -9 of the world: spawn said only "the world exited early" and exit 1, though the
+    recorder held the steps the world had sent and the trace's part file could be written.  It
+    now closes the recording (whole, its steps from 0 on), prints the table of the steps seen
+    with the recording's path, and names the part file and the command that writes it."""
+    from recorder.readback import load
+
+    trace = tmp_path / "t.npz"
+    flags = ("--n", "3", "--duration", "600", "--realtime", "--quiet", "--run-id", "noworld")
+    log = tmp_path / "noworld.log"
+    with spawn_running(tmp_path, *flags, "--trace", str(trace)) as spawn:
+        part = tmp_path / "t.npz.part"
+        wait_for(lambda: part.is_file() and part.stat().st_size > 0, 60, "the trace's first part")
+        kids = descendants(spawn.pid)
+        world = [k for k in kids if b"-m\0world\0" in cmdline(k)]
+        assert len(world) == 1, kids
+        os.kill(world[0], signal.SIGKILL)
+        out, _ = spawn.communicate(timeout=30)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 1, text
+    assert f"spawn: the world exited early; see {log}" in text, text
+    assert f"recording: {tmp_path / 'noworld.rrd'}" in text, text
+    assert f"{part}: python -m world.trace {part} writes it" in text, text
+    rec = load(tmp_path / "noworld.rrd")
+    assert not rec.truncated and len(rec.k) > 0
+    assert np.array_equal(rec.k, np.arange(len(rec.k)))
+    wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
+
+
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
     out = run_spawn(tmp_path, "--n", "7", "--steps", "300", "--run-id", "whole", timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr

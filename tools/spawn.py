@@ -56,6 +56,7 @@ STOP_BUDGET = 2.0
 STOP_END = 0.8  # s after the signal: the world's lifecycle end has come by then ...
 STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
 STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
+LOST_SUMMARY = 5.0  # s: the world died: the recorder, stopped, has closed its file by then
 AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
 ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within this
 
@@ -540,6 +541,7 @@ class Spawner:
         # (<id>-2.log and <id>-2.rrd), as the recorder never overwrites
         self.log_path = free_path(self.record_dir / f"{run_id}.rrd", ".log").with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
+        self.lost: str | None = None  # the needed process that exited before the run's end
         if args.config:
             self.scen_flags = [f"--config={Path(args.config).resolve()}"]
         else:
@@ -682,8 +684,17 @@ class Spawner:
             ]
             code = self.supervise()
         if self.end is None:
-            if self.stop.is_set():
+            if self.stop.is_set() or self.lost is not None:
                 self._report_interrupted()
+            if self.lost == "world" and self.args.trace:
+                part = Path(self.args.trace).resolve()
+                part = part.with_name(part.name + ".part")
+                if part.exists():
+                    print(
+                        f"spawn: the world's trace was not written; what it had streamed is in "
+                        f"{part}: python -m world.trace {part} writes it",
+                        file=sys.stderr,
+                    )
             return code or 1
         self._report()
         return code
@@ -761,7 +772,8 @@ class Spawner:
             )
 
     def _report_interrupted(self) -> None:
-        """Interrupted before the world's end came: the steps seen, and the recording."""
+        """Interrupted, or the world or the recorder lost, before the world's end came: the
+        steps seen, and the recording."""
         seen = {"run": self.run_id, "scenario": self.config.name, "agents": self.config.n}
         print(table({**seen, "steps": (self.state or {}).get("step"), "violations": None}))
         self._print_path()
@@ -812,6 +824,11 @@ class Spawner:
                     bar.close()
                     print(f"spawn: the {gone} exited early; see {self.log_path}", file=sys.stderr)
                     tail(self.log_path)
+                    self.lost = gone
+                    if gone == "world" and self.alive("recorder"):
+                        # the recording holds the steps the world sent: closed now, it is whole
+                        self._kill("recorder", signal.SIGTERM)
+                        self.got_summary.wait(LOST_SUMMARY)
                     return 1
                 break
         bar.update(self.state)
