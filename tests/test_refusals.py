@@ -216,6 +216,9 @@ def test_flags_that_would_change_nothing_are_refused(tmp_path: Path) -> None:
     spawn = [py, str(ROOT / "tools" / "spawn.py"), "--steps", "5", "--in-process", "--no-record"]
     refused([*spawn, "--trust-tol", "3"], tmp_path,
             "spawn: --trust-tol: the trust extension's, and it is off in this run")  # fmt: skip
+    # 0 == False: a process flag of 0 passed the check of flags --in-process would ignore
+    refused([*spawn, "--max-misses", "0"], tmp_path,
+            "spawn: --max-misses: for a run of processes, not --in-process")  # fmt: skip
     trials = [py, str(ROOT / "tools" / "trials.py"), "--seeds", "0", "--steps", "5"]
     refused([*trials, "--trust-decay", "3", "--out", str(tmp_path / "t")], tmp_path,
             "--trust is off in every cell")  # fmt: skip
