@@ -943,9 +943,12 @@ class RunRecorder:
             if now[0] is not None and now == mark and self.live.cut_viewer():
                 self._viewer_gone = True
                 _log.warning(
-                    "the viewer at %s took nothing for %g s: cut off; the run goes on to %s",
+                    "the viewer at %s took nothing for %g s (%s waited %g s): cut off; the run "
+                    "goes on to %s",
                     self.live.viewer,
                     self.live.stall,
+                    what,
+                    2 * self.live.stall,
                     self.path,
                 )
                 return True
