@@ -17,7 +17,9 @@ class Interrupted(Exception):
     with the ``steps`` logged so far, at ``path``."""
 
     def __init__(self, steps: int, path: Path) -> None:
-        super().__init__(f"interrupted after {steps} recorded steps")
+        # the states of steps 0..K-1 (review counts steps as K - 1, the intervals between)
+        said = f"steps 0 to {steps - 1} recorded" if steps else "no step recorded"
+        super().__init__(f"interrupted with {said}")
         self.steps, self.path = steps, path
 
 
