@@ -63,7 +63,7 @@ def available() -> list[str]:
 def load(name_or_path: str) -> Scenario:
     """Load a bundled scenario by name, or a TOML file by path."""
     path = Path(name_or_path)
-    if not path.suffix:
+    if not path.suffix and "/" not in name_or_path:  # a name (a path has a folder or a suffix)
         path = SCENARIO_DIR / f"{name_or_path}.toml"
     if not path.is_file():
         raise ConfigError(

@@ -419,3 +419,13 @@ def test_spawn_refuses_bad_values_with_the_name() -> None:
     )
     assert out.returncode == 2
     assert "tau" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_scenario_file_without_toml_is_read_as_a_file(tmp_path: Path) -> None:
+    """A TOML file named without .toml was looked up as a bundled scenario's name: 'no
+    scenario', though the file was there."""
+    path = tmp_path / "mine"
+    path.write_text('name = "mine"\nn = 3\n')
+    assert scenario.load(str(path)).n == 3
+    with pytest.raises(ConfigError, match="no scenario 'mine'"):
+        scenario.load("mine")  # a bare name is still a bundled one's
