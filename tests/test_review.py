@@ -174,6 +174,11 @@ def test_cli_help_and_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture) -
     res = subprocess.run([sys.executable, tool, str(bad)], capture_output=True, text=True, env=env)
     assert res.returncode == 2
     assert res.stderr.startswith("review: ") and "Traceback" not in res.stderr
+    for bounds in (["-1", "5"], ["5", "inf"]):  # the bump figure of bounds no agent can have
+        with pytest.raises(SystemExit) as ex:
+            review.main([str(bad), "--bounds", *bounds])
+        assert ex.value.code == 2
+    assert "0 < D_MIN < D_MAX" in capsys.readouterr().err
 
 
 def test_a_reader_that_goes_away_is_no_traceback(recorded: tuple, tmp_path: Path) -> None:

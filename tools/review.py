@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{', '.join(given)}: for the figures, not with --no-figures")
     args.bounds = (5.0, 15.0) if args.bounds is None else args.bounds
     args.p = 4.0 if args.p is None else args.p
-    if not args.bounds[0] < args.bounds[1]:
-        parser.error("--bounds: D_MIN must be < D_MAX")
+    if not 0 < args.bounds[0] < args.bounds[1] < math.inf:  # as the law's d_min, d_max
+        parser.error("--bounds: D_MIN and D_MAX must be finite, with 0 < D_MIN < D_MAX")
     if not args.p > 1:
         parser.error("--p must be > 1")
     try:  # the outputs, before the recording is read (it may take minutes)

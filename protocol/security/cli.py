@@ -94,7 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     pc.add_argument("dir", type=Path)
     pc.add_argument("--agents", type=int, required=True, help="agent-0 .. agent-<N-1>")
     pc.add_argument("--names", nargs="*", default=[], help="more certificate names")
-    pc.add_argument("--router-host", action="append", default=[], help=hosts_help)
+    pc.add_argument(
+        "--router-host",
+        action="append",
+        default=[],
+        help="a host name or address the router's certificate is valid for",
+    )
     pc.add_argument("--force", action="store_true", help="delete every *.pem in DIR first")
     args = p.parse_args(argv)
     try:
