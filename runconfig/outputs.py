@@ -8,6 +8,7 @@ tools call these on their output flags first and refuse with the reason (exit 2)
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Callable
@@ -43,8 +44,9 @@ def _folder_problem(p: Path) -> str | None:
     try:  # as root, permission bits say nothing (os.access says yes): write a file
         with tempfile.TemporaryFile(dir=p):
             pass
-    except OSError as e:
-        return f"cannot be written in ({e.strerror})"
+    except OSError as e:  # (/proc says "No such file or directory" of a folder that is there)
+        why = "no file can be made there" if e.errno == errno.ENOENT else e.strerror
+        return f"cannot be written in ({why})"
     return None
 
 
