@@ -29,7 +29,7 @@ from agent import law
 from agent.trust import W0
 from agent.trust import gate as trust_gate
 from engine.environment import BatchEnvironment
-from engine.runner import RunResult, StepState
+from engine.runner import PROGRESS_SECONDS, Progress, RunResult, StepState
 from engine.trust_batch import RESIDUAL_CELL_BYTES, RESIDUAL_CELLS, BatchTrust, weighted_terms
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
@@ -43,7 +43,6 @@ from world.pairs import SensedPairs, recorded, sparse, sparse_export
 DENSE_MEMORY_MAX = 4_000_000  # pair slots (B n^2) up to which the memory is a flat array
 PAIR_MEAN_MAX_N = 256  # pair_mean (all n(n-1)/2 pairs, n^2 per step) up to this n, else NaN
 BLOCK_MIN_FLOCKS = 8  # small flocks: from this many flocks, broadcast instead of gather (CPU time)
-PROGRESS_SECONDS = 1.0  # a progress callback at most this often
 SKIN = 2.0  # m: k-d tree candidates reach r + SKIN, reused until an agent moves SKIN / 2
 
 
@@ -579,16 +578,6 @@ def small_pages(shape: tuple[int, ...]) -> np.ndarray:
     if size < 1 << 22:
         return np.zeros(shape)
     return np.frombuffer(mmap.mmap(-1, size), dtype=float).reshape(shape)  # zeroed by the OS
-
-
-@dataclass
-class Progress:
-    """What a progress callback gets: steps done of ``steps``, flocks, steps per second."""
-
-    k: int
-    steps: int
-    flocks: int
-    rate: float
 
 
 def run_batch(

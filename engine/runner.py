@@ -7,6 +7,7 @@ numbers bit for bit.  This is the reference the process runtime is checked again
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +40,19 @@ class StepState:
     # s, dist, d, dhat are None (no (n, n) array)
     pairs: Any = None
     w: np.ndarray | None = None  # (n, n) trust w_ij (agent/trust.py), NaN where none; None: off
+
+
+PROGRESS_SECONDS = 1.0  # a progress callback at most this often (both engines)
+
+
+@dataclass
+class Progress:
+    """What a progress callback gets: steps done of ``steps``, flocks, steps per second."""
+
+    k: int
+    steps: int
+    flocks: int
+    rate: float
 
 
 @dataclass
@@ -87,11 +101,14 @@ def run(
     record: bool = True,
     on_step: Callable[[StepState], None] | None = None,
     agents: list[Agent] | None = None,
+    progress: Callable[[Progress], None] | None = None,
 ) -> RunResult:
     """Run ``config.steps`` steps in-process and return the arrays of k = 0..K.
 
     ``record=False`` keeps only metrics (for benchmarks); ``on_step`` sees every StepState;
-    ``agents`` replaces the honest agents (anything with ``step(obs)`` and ``memory_rows(n)``).
+    ``agents`` replaces the honest agents (anything with ``step(obs)`` and ``memory_rows(n)``);
+    ``progress`` is called at most every PROGRESS_SECONDS, and at the end, as the batch
+    engine's.
     """
     n, dim, steps = config.n, config.dim, config.steps
     world = make_world(config)
@@ -111,6 +128,7 @@ def run(
     ws = np.zeros((shape, n, n)) if has_trust else None
     env = config.environment
     envm = np.zeros((steps + 1, len(ENV_METRIC_NAMES))) if env else None
+    t0 = last = time.perf_counter()
     for k in range(steps + 1):
         obs, s, dist = world.observe()
         _, x, v, _ = world.arrays()
@@ -129,6 +147,11 @@ def run(
         if k == steps:
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
+        if progress is not None and (now := time.perf_counter()) - last >= PROGRESS_SECONDS:
+            progress(Progress(k + 1, steps, 1, (k + 1) / (now - t0)))
+            last = now
+    if progress is not None:
+        progress(Progress(steps, steps, 1, steps / max(time.perf_counter() - t0, 1e-9)))
     t = np.arange(steps + 1) * ts
     extra = {} if envm is None else {n: envm[:, c] for c, n in enumerate(ENV_METRIC_NAMES)}
     if ws is not None and record:

@@ -313,3 +313,16 @@ def _spawn() -> Any:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_the_reference_reports_progress_as_the_batch_engine_does() -> None:
+    """An --in-process run of the reference engine printed nothing until its end (an hour's
+    run: an hour of silence); its progress is the batch engine's, and the numbers unchanged."""
+    from engine.runner import Progress, run
+
+    cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": 40}))
+    seen: list[Progress] = []
+    res = run(cfg, progress=seen.append)
+    assert seen and seen[-1].k == seen[-1].steps == 40 and seen[-1].flocks == 1
+    assert seen[-1].rate > 0
+    assert np.array_equal(res.x, run(cfg).x)

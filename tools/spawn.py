@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -253,7 +254,11 @@ def run_in_process(
                     f"recording n = {config.n} (> {DENSE_PAIRS_MAX_N}) in-process needs the batch "
                     "engine (--engine batch: per-pair data sparse) or --no-record"
                 )
-            opts = batch_options(args, config, every) if args.engine == "batch" else {}
+            opts = (
+                batch_options(args, config, every)
+                if args.engine == "batch"
+                else {"progress": progress_line(args)}
+            )
             if args.engine != "batch":
                 reference_fits(config, keep)
             if args.no_record:
@@ -377,6 +382,19 @@ def exported(res: Any, config: RunConfig, every: int) -> tuple[Any, ...]:
 RECORD_MAX_BYTES_SHARE = 0.5  # a recording's (n, n) buffers may take this much of the memory
 
 
+def progress_line(args: argparse.Namespace) -> Callable[[Any], None] | None:
+    """An in-process run's progress line on stderr (either engine's ``progress``; None with
+    --quiet)."""
+
+    def progress(p: Any) -> None:
+        flocks = f"  flocks {p.flocks}" if p.flocks > 1 else ""
+        line = f"step {p.k}/{p.steps}{flocks}  {p.rate:,.0f} steps/s"
+        end = "\r" if sys.stderr.isatty() else "\n"
+        print(line.ljust(60), end=end, file=sys.stderr, flush=True)
+
+    return None if args.quiet else progress
+
+
 def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -> dict[str, Any]:
     """The batch engine's progress line, memory limit and ``record_every``; refuses a
     recording whose (n, n) buffers (the recorder's heatmap and every step's d, dhat) would not
@@ -398,13 +416,8 @@ def batch_options(args: argparse.Namespace, config: RunConfig, every: int = 1) -
                 "--no-record (the summary is still printed)"
             )
 
-    def progress(p: Any) -> None:
-        line = f"step {p.k}/{p.steps}  flocks {p.flocks}  {p.rate:,.0f} steps/s"
-        end = "\r" if sys.stderr.isatty() else "\n"
-        print(line.ljust(60), end=end, file=sys.stderr, flush=True)
-
     return {
-        "progress": None if args.quiet else progress,
+        "progress": progress_line(args),
         "memory_limit": avail,
         "record_every": every,
         "kernel": args.kernel or "auto",
