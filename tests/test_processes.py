@@ -97,6 +97,7 @@ def test_lockstep_of_100_processes_loses_nothing_and_equals_in_process(tmp_path:
     pairs = [re.split(r"\s{2,}", line.strip(), maxsplit=1) for line in out.stdout.splitlines()]
     table = {p[0]: p[1] for p in pairs if len(p) == 2}
     assert table["missed steps"] == "0", out.stdout
+    assert f"trace: {trace}" in out.stdout.splitlines(), out.stdout  # where it went
     got = np.load(trace)
     cfg = scenario.resolve(
         scenario.override(scenario.load("heterogeneous"), {"steps": steps, "n": n, "spread": 60.0})
@@ -648,10 +649,12 @@ def test_a_world_killed_mid_run_leaves_a_whole_recording_and_says_where_its_trac
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
-    out = run_spawn(tmp_path, "--n", "7", "--steps", "300", "--run-id", "whole", timeout=180)
+    flags = ("--n", "7", "--steps", "300", "--run-id", "whole", "--adversaries", "2")
+    out = run_spawn(tmp_path, *flags, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr
     for label in ("settled time", "edges", "components", "violations", "wall time"):
         assert label in out.stdout
+    assert re.search(r"^adversaries +2 close \(ids 5, 6\)$", out.stdout, re.M), out.stdout
     assert f"recording: {tmp_path / 'whole.rrd'}" in out.stdout
     assert (tmp_path / "whole.rrd").stat().st_size > 0
 

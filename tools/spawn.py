@@ -42,6 +42,7 @@ from protocol.transport import (  # noqa: E402
     zenoh_reason,
 )
 from runconfig import cli  # noqa: E402
+from runconfig.kinds import HONEST  # noqa: E402
 from runconfig.outputs import available_bytes, free_path, output_dir, output_file  # noqa: E402
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
@@ -329,6 +330,7 @@ def run_in_process(
                 "run": run_id,
                 "scenario": config.name,
                 "agents": config.n,
+                "adversaries": adversaries(config),
                 "steps": len(res.t) - 1,
                 "settled": settled,
                 "edges": res.metric("edges")[-1],
@@ -446,6 +448,21 @@ def reference_fits(config: RunConfig, keep: bool) -> None:
         )
 
 
+def adversaries(config: RunConfig) -> str | None:
+    """The table's adversaries row: how many of each kind, and their ids (None: none)."""
+    kinds: dict[str, list[int]] = {}
+    for i in range(config.n):
+        if (role := config.role(i)) != HONEST:
+            kinds.setdefault(role, []).append(i)
+    return (
+        "; ".join(
+            f"{len(ids)} {kind} (id{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))})"
+            for kind, ids in kinds.items()
+        )
+        or None
+    )
+
+
 def table(s: dict[str, Any]) -> str:
     """The final summary table."""
 
@@ -460,6 +477,7 @@ def table(s: dict[str, Any]) -> str:
         ("run", fmt(s.get("run"))),
         ("scenario", fmt(s.get("scenario"))),
         ("agents", fmt(s.get("agents"))),
+        *([("adversaries", s["adversaries"])] if s.get("adversaries") else []),
         ("steps", fmt(s.get("steps"))),
         ("settled time", "never" if s.get("settled") is None else fmt(s["settled"], " s")),
         ("edges", fmt(s.get("edges"))),
@@ -589,6 +607,8 @@ class Spawner:
             print(f"spawn: {', '.join(failed)}; see {self.log_path}", file=sys.stderr)
             tail(self.log_path)
             return 1
+        if code == 0 and self.args.trace:  # the world writes it after its end: it has exited
+            print(f"trace: {Path(self.args.trace).resolve()}")
         return code
 
     def exit_code(self, name: str) -> int | None:
@@ -764,6 +784,7 @@ class Spawner:
         """The summary table, from the world's lifecycle end and the recorder's summary."""
         s = dict(self.end.get("stats", {}))
         s.update(run=self.run_id, scenario=self.config.name, agents=self.config.n)
+        s.update(adversaries=adversaries(self.config))
         if self.summary is not None:
             keys = ("violations", "settled", "edges", "components")
             for key in (*keys, "steps_missing", "telemetry_missing"):
@@ -791,7 +812,8 @@ class Spawner:
     def _report_interrupted(self) -> None:
         """Interrupted, or the world or the recorder lost, before the world's end came: the
         steps seen, and the recording."""
-        seen = {"run": self.run_id, "scenario": self.config.name, "agents": self.config.n}
+        seen = {"run": self.run_id, "scenario": self.config.name, "agents": self.config.n,
+                "adversaries": adversaries(self.config)}  # fmt: skip
         print(table({**seen, "steps": (self.state or {}).get("step"), "violations": None}))
         self._print_path()
 
