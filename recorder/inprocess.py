@@ -16,10 +16,10 @@ class Interrupted(Exception):
     """Ctrl-C (KeyboardInterrupt) during :func:`record_run`: the recording is closed cleanly,
     with the ``steps`` logged so far, at ``path``."""
 
-    def __init__(self, steps: int, path: Path) -> None:
-        # the states of steps 0..K-1 (review counts steps as K - 1, the intervals between)
-        said = f"steps 0 to {steps - 1} recorded" if steps else "no step recorded"
-        super().__init__(f"interrupted with {said}")
+    def __init__(self, steps: int, path: Path, last: int | None = None) -> None:
+        # states, not steps: with --record-every, 0, 10, ... (review counts K, not K + 1)
+        said = f"after step {last} ({steps} states recorded)" if steps else "before any step"
+        super().__init__(f"interrupted {said}")
         self.steps, self.path = steps, path
 
 
@@ -48,7 +48,7 @@ def record_run(
         run = runner.run if engine == "reference" else run_function(engine)
         result = run(config, record=record, on_step=recorder.on_step, **(run_options or {}))
     except KeyboardInterrupt:  # (closed by the finally before this reaches the caller)
-        raise Interrupted(recorder.steps_logged, recorder.path) from None
+        raise Interrupted(recorder.steps_logged, recorder.path, recorder.last_step) from None
     except MemoryError as e:  # the caller says what the recording holds: steps_logged
         e.steps_logged = recorder.steps_logged  # type: ignore[attr-defined]
         raise

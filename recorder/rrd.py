@@ -267,6 +267,7 @@ class RunRecorder:
         self.ts = config.world.ts
         self.url: str | None = None
         self.steps_logged = 0
+        self.last_step: int | None = None  # the step of the newest state logged
         self._closed = False
         self._last_flush = time.monotonic()
         self._buf: list[_Row] = []
@@ -493,6 +494,7 @@ class RunRecorder:
         self._buf.append(row)
         self._buf_cells += len(pairs.i) if self.large else m * m
         self.steps_logged += 1
+        self.last_step = int(k)
         if (
             len(self._buf) >= self.flush_steps
             or self._buf_cells >= FLUSH_CELLS

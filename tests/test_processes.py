@@ -355,11 +355,11 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     text = out.decode(errors="replace")
     assert spawn.returncode == 130, text
     assert "Traceback" not in text, text
-    said = re.search(r"spawn: interrupted with steps 0 to (\d+) recorded in [\d.]+ s; the "
-                     r"recording is closed", text)  # fmt: skip
+    said = re.search(r"spawn: interrupted after step (\d+) \((\d+) states recorded\) in "
+                     r"[\d.]+ s; the recording is closed", text)  # fmt: skip
     assert said and f"recording: {rrd}" in text, text
     rec = load(rrd)
-    assert not rec.truncated and rec.steps == int(said[1]) + 1 > 1
+    assert not rec.truncated and rec.steps == int(said[2]) == int(said[1]) + 1 > 1
     assert np.array_equal(rec.k, np.arange(rec.steps))
     # the export needs the run's end; it says so, and how to get the steps recorded
     review = f"python tools/review.py {rrd} --export {npz}"
