@@ -640,12 +640,36 @@ def test_a_world_killed_mid_run_leaves_a_whole_recording_and_says_where_its_trac
     text = out.decode(errors="replace")
     assert spawn.returncode == 1, text
     assert f"spawn: the world exited early; see {log}" in text, text
-    assert f"recording: {tmp_path / 'noworld.rrd'}" in text, text
+    assert f"recording: {tmp_path / 'noworld.rrd'}" in text.splitlines(), text  # its summary came
     assert f"{part}: python -m world.trace {part} writes it" in text, text
     rec = load(tmp_path / "noworld.rrd")
     assert not rec.truncated and len(rec.k) > 0
     assert np.array_equal(rec.k, np.arange(len(rec.k)))
     wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
+
+
+def test_a_world_killed_before_step_0_names_no_steps_and_no_earlier_trace(tmp_path: Path) -> None:
+    """The same before the run starts: the recording has no step, and a part file an earlier
+    run left at the trace's path is not this run's (the world opens its own at step 0)."""
+    trace = tmp_path / "t.npz"
+    stale = tmp_path / "t.npz.part"
+    stale.write_text("an earlier run's")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    flags = ("--n", "3", "--no-agents", "--quiet", "--run-id", "early", "--trace", str(trace))
+    log = tmp_path / "early.log"
+    with spawn_running(tmp_path, *flags) as spawn:
+        wait_for(
+            lambda: log.is_file() and "recording run early" in log.read_text(), 60, "the recorder"
+        )
+        kids = descendants(spawn.pid)
+        world = [k for k in kids if b"-m\0world\0" in cmdline(k)]
+        assert len(world) == 1, kids
+        os.kill(world[0], signal.SIGKILL)
+        out, _ = spawn.communicate(timeout=60)
+    text = out.decode(errors="replace")
+    assert spawn.returncode == 1, text
+    assert f"recording: {tmp_path / 'early.rrd'} (no step in it)" in text.splitlines(), text
+    assert "world.trace" not in text, text
 
 
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:

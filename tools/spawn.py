@@ -58,7 +58,9 @@ STOP_BUDGET = 2.0
 STOP_END = 0.8  # s after the signal: the world's lifecycle end has come by then ...
 STOP_SUMMARY = 1.3  # ... and the recorder's summary (its file closed)
 STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the router
-LOST_SUMMARY = 5.0  # s: the world died: the recorder, stopped, has closed its file by then
+# s: the world died: the recorder, stopped, closes its file (a backlog to write, a viewer to
+# wait past) within this, as at a run's end, else it is killed and its file is cut
+LOST_SUMMARY = 30.0
 AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
 ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within this
 
@@ -577,6 +579,7 @@ class Spawner:
         self.log_path = free_path(self.record_dir / f"{run_id}.rrd", ".log").with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
         self.lost: str | None = None  # the needed process that exited before the run's end
+        self.started_at = time.time()  # (wall clock: compared with files' times)
         if args.config:
             self.scen_flags = [f"--config={Path(args.config).resolve()}"]
         else:
@@ -726,7 +729,8 @@ class Spawner:
             if self.lost == "world" and self.args.trace:
                 part = Path(self.args.trace).resolve()
                 part = part.with_name(part.name + ".part")
-                if part.exists():
+                # this run's (the world opens it at step 0): not one an earlier run left
+                if part.exists() and part.stat().st_mtime >= self.started_at:
                     print(
                         f"spawn: the world's trace was not written; what it had streamed is in "
                         f"{part}: python -m world.trace {part} writes it",
@@ -798,7 +802,9 @@ class Spawner:
 
     def _print_path(self) -> None:
         if self.summary is not None and self.summary.get("path"):
-            print(f"recording: {self.summary['path']}")
+            steps = self.summary.get("steps")  # the last step recorded: -1 for none
+            none = isinstance(steps, int) and steps < 0
+            print(f"recording: {self.summary['path']}{' (no step in it)' if none else ''}")
         elif self.rec_path is not None and self.rec_path.exists():  # no summary (yet)
             rec = self.rec_path
             print(f"recording: {rec} (no summary from the recorder; see {self.log_path})")
@@ -867,7 +873,14 @@ class Spawner:
                     if gone == "world" and self.alive("recorder"):
                         # the recording holds the steps the world sent: closed now, it is whole
                         self._kill("recorder", signal.SIGTERM)
-                        self.got_summary.wait(LOST_SUMMARY)
+                        until = time.monotonic() + LOST_SUMMARY
+                        while (
+                            self.alive("recorder")
+                            and not self.stop.is_set()
+                            and time.monotonic() < until
+                        ):
+                            self.got_summary.wait(0.1)
+                        self.got_summary.wait(0.5 if not self.stop.is_set() else 0.0)
                     return 1
                 break
         bar.update(self.state)
