@@ -207,7 +207,7 @@ def router_of(line: str) -> re.Match[str] | None:
 
 
 class Refused(RuntimeError):
-    """spawn.py or floor.py refused the run's flags (their one line; this tool exits 2)."""
+    """spawn.py refused the run's flags (its one line; this tool exits 2)."""
 
 
 def lockstep(
@@ -215,11 +215,19 @@ def lockstep(
 ) -> dict[str, float]:
     """CPU per step of a lockstep run of n agents: ms per role, us per agent-step by part;
     recorded into ``record_dir`` when given (the recorder is a role then).  spawn's log goes
-    there too, or into a temporary folder, never into the working folder's ``runs/``."""
+    there too, or into a temporary folder (never the working folder's ``runs/``), removed
+    unless the run failed: the error names the log, which is then kept."""
+    import shutil
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="cpu-share-") as tmp:
-        return _lockstep(n, steps, spread, record_dir, tmp)
+    tmp = tempfile.mkdtemp(prefix="cpu-share-")
+    try:
+        out = _lockstep(n, steps, spread, record_dir, tmp)
+    except Refused:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def _lockstep(
@@ -267,6 +275,10 @@ def _lockstep(
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
+    if spawn.returncode != 0:  # a table of part of a run, or none: no figures from it
+        said = [ln for ln in table.splitlines() if ln.startswith("spawn: ")]
+        why = said[0] if said else "no message"
+        raise RuntimeError(f"spawn.py failed (exit {spawn.returncode}): {why} (log kept)")
     rate = _table_value(table, "steps/s")
     wall, used = samples.window(n + 4 + bool(record_dir))
     done = rate * wall
@@ -366,18 +378,23 @@ def main(argv: list[str] | None = None) -> int:
         return _agents(args.agents[0], args.agents[1], int(args.agents[2]))
     if args.n < 1 or args.steps < 50:
         p.error("--n must be >= 1 and --steps >= 50")
+    import shutil
     import tempfile
 
+    rec = tempfile.mkdtemp(prefix="cpu-share-rec-") if args.record else None
     try:
-        with tempfile.TemporaryDirectory(prefix="cpu-share-") as tmp:
-            ls = lockstep(args.n, args.steps, args.spread, tmp if args.record else None)
+        ls = lockstep(args.n, args.steps, args.spread, rec)
         fl = floor(args.n, args.steps)
     except Refused as e:
         print(f"cpu_share: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # a run that failed or was too short: one line, not a traceback
         print(f"cpu_share: {e}", file=sys.stderr)
+        rec = None  # the failed run's log and recording are kept (spawn's line names them)
         return 1
+    finally:
+        if rec is not None:
+            shutil.rmtree(rec, ignore_errors=True)
     print(json.dumps({"lockstep": ls, "floor": fl}, indent=1))
     return 0
 
