@@ -933,7 +933,7 @@ class RunRecorder:
         """Run ``attempt`` (which raises a RuntimeError saying "timed out" after
         ``live.stall`` s) until it ends: False.  Once two in a row passed in which the viewer
         took nothing and the file did not grow, cut the viewer off instead: True."""
-        said, mark = False, None
+        said, mark, t0 = False, None, time.monotonic()
         while True:
             try:
                 attempt()
@@ -945,12 +945,12 @@ class RunRecorder:
             if now[0] is not None and now == mark and self.live.cut_viewer():
                 self._viewer_gone = True
                 _log.warning(
-                    "the viewer at %s took nothing for %g s (%s waited %g s): cut off; the run "
-                    "goes on to %s",
+                    "the viewer at %s took nothing for %g s (%s waited %.1f s): cut off; the "
+                    "run goes on to %s",
                     self.live.viewer,
                     self.live.stall,
                     what,
-                    2 * self.live.stall,
+                    time.monotonic() - t0,
                     self.path,
                 )
                 return True

@@ -401,7 +401,9 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
     assert len(got.k) == 301 and not got.truncated
     assert np.array_equal(got.x, run(cfg).x)
     said = [r.getMessage() for r in caplog.records]
-    cut = [m for m in said if "took nothing for 0.5 s (" in m and "waited 1 s): cut off" in m]
+    cut = [
+        m for m in said if re.search(r"took nothing for 0.5 s \(.* waited [\d.]+ s\): cut off", m)
+    ]
     assert len(cut) == 1 and len([m for m in said if "the run goes on to" in m]) == 1, said
     assert len(held) == 1  # cut off for good: Rerun's client did not connect again
 
@@ -458,7 +460,9 @@ def test_a_viewer_frozen_before_the_run_does_not_hold_up_its_end(
     got = load(path)
     assert len(got.k) == 31 and not got.truncated
     said = [r.getMessage() for r in caplog.records]
-    assert any("took nothing for 0.5 s (" in m and "waited 1 s): cut off" in m for m in said), said
+    assert any(
+        re.search(r"took nothing for 0.5 s \(.* waited [\d.]+ s\): cut off", m) for m in said
+    )
 
 
 @contextlib.contextmanager
