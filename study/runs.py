@@ -250,6 +250,7 @@ class GridResult:
     skipped: int
     rows: list[dict[str, str]]
     other: int = 0
+    workers: int = 1  # the processes the runs ran in (the pool's, or 1: trials itself)
 
 
 def run_grid(
@@ -286,9 +287,9 @@ def run_grid(
     progress = Progress(len(todo), len(tasks) - len(todo), stream)
     try:
         if runner == "batch":
-            _run_batches(todo, jobs, results, progress)
+            workers = _run_batches(todo, jobs, results, progress)
         else:
-            _run_each(runner, todo, jobs, results, progress)
+            workers = _run_each(runner, todo, jobs, results, progress)
     except KeyboardInterrupt:
         # the recordings of --processes runs cut short (not in results.csv, and under a name
         # no one would look for: their runs run again, recorded again)
@@ -310,7 +311,7 @@ def run_grid(
         else:
             other += 1
     rows = sorted(mine.values(), key=lambda r: order[r["key"]])
-    return GridResult(len(todo), len(tasks) - len(todo), rows, other)
+    return GridResult(len(todo), len(tasks) - len(todo), rows, other, workers)
 
 
 def _pool(jobs: int, work: int) -> Any:
@@ -331,9 +332,14 @@ def _worker_start(parent: int) -> None:
         os._exit(1)
 
 
+def _workers(jobs: int, items: int) -> int:
+    """How many processes :func:`_imap` runs ``items`` in (1: this one)."""
+    return 1 if jobs <= 1 or items <= 1 else min(jobs, items)
+
+
 def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any]:
     """``fn`` over ``items``, ``jobs`` in parallel (in this process for one job or item)."""
-    if jobs <= 1 or len(items) <= 1:
+    if _workers(jobs, len(items)) == 1:
         yield from map(fn, items)
         return
     with _pool(jobs, len(items)) as pool:
@@ -342,17 +348,18 @@ def _imap(fn: Callable[[Any], Any], items: list[Any], jobs: int) -> Iterator[Any
 
 def _run_each(
     runner: str, todo: list[Task], jobs: int, results: ResultsFile, progress: Progress
-) -> None:
-    """One task at a time, ``jobs`` in parallel."""
+) -> int:
+    """One task at a time, ``jobs`` in parallel; the processes it ran them in."""
     for row in _imap(execute, [(runner, t) for t in todo], jobs):
         results.append(row)
         progress.step(_what(row))
+    return _workers(jobs, len(todo))
 
 
-def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Progress) -> None:
+def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Progress) -> int:
     """The unrecorded tasks of each cell (same n, world and steps) as one batch (split in
     up to ``jobs`` batches, so every core works), ``jobs`` batches in parallel; recorded
-    tasks one at a time with the batch engine."""
+    tasks one at a time with the batch engine.  The processes it ran them in (the most)."""
     groups: dict[tuple[Any, ...], list[Task]] = {}
     for t in todo:
         if t.record is None:
@@ -365,11 +372,13 @@ def _run_batches(todo: list[Task], jobs: int, results: ResultsFile, progress: Pr
         # Ctrl-C loses the batches running (all of a study split in `jobs` batches, before)
         size = min(per, max(1, BATCH_AGENT_STEPS // max(1, n * steps)))
         batches += [g[a : a + size] for a in range(0, len(g), size)]
-    _run_each("batch", [t for t in todo if t.record is not None], jobs, results, progress)
+    recorded = [t for t in todo if t.record is not None]
+    workers = _run_each("batch", recorded, jobs, results, progress) if recorded else 0
     for rows in _imap(execute_batch, batches, jobs):
         for row in rows:
             results.append(row)
             progress.step(_what(row))
+    return max(workers, _workers(jobs, len(batches)))
 
 
 def _what(row: dict[str, Any]) -> str:

@@ -695,3 +695,13 @@ def test_ctrl_c_while_the_grid_is_resolved_is_one_line(
     assert err[0] == "trials: resolving the grid's 2 runs"
     assert err[-1] == "trials: interrupted while resolving the grid: nothing was run"
     assert not out.exists()
+
+
+def test_the_closing_line_counts_the_processes_the_runs_ran_in(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """It said '--jobs' (1000 with --jobs 1000): the batch engine runs 5 seeds of one cell in
+    3 batches at --jobs 4 (2, 2 and 1), so in 3 processes."""
+    flags = ["--seeds", "0-4", "--bump", "on", "--adversaries", "0", "--steps", "20"]
+    assert trials.main([*flags, "--jobs", "4", "--out", str(tmp_path / "a")]) == 0
+    assert "5 run(s) in" in (err := capsys.readouterr().err) and " on 3 job(s)," in err, err

@@ -73,9 +73,9 @@ from study.runs import RunFailed, run_grid  # noqa: E402
 from study.trust_report import plot_trust  # noqa: E402
 from world.pairs import DENSE_PAIRS_MAX_N, sparse  # noqa: E402
 
-# runs in a grid from which resolving them is said first: about 0.5 ms and 6 KB a run (100,000
-# runs: most of a minute and 650 MB before the first run)
-RESOLVE_NOTICE = 10_000
+# runs in a grid from which resolving them is said first: 0.5-1.5 ms and 6 KB a run (100,000
+# runs: one or two minutes and 650 MB before the first run; 3,000: a few seconds)
+RESOLVE_NOTICE = 3_000
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,13 +200,14 @@ def main(argv: list[str] | None = None) -> int:
         if runs >= RESOLVE_NOTICE:  # else a silent minute (and memory) before anything shows
             print(f"trials: resolving the grid's {runs:,} runs", file=sys.stderr)
         try:
-            tasks = build_tasks(
-                cli.scenario_from_args(args),
-                cells,
-                seeds,
-                kparams,
-                out / "runs" if args.record else None,
-            )
+            with sigterm_as_ctrl_c():
+                tasks = build_tasks(
+                    cli.scenario_from_args(args),
+                    cells,
+                    seeds,
+                    kparams,
+                    out / "runs" if args.record else None,
+                )
         except KeyboardInterrupt:
             print(
                 "\ntrials: interrupted while resolving the grid: nothing was run", file=sys.stderr
@@ -310,9 +311,8 @@ def run_study(
             f"flags): the summary covers this grid's {len(res.rows)} only",
             file=sys.stderr,
         )
-    jobs = min(args.jobs, res.executed) or 1  # the pool has no more workers than runs
     print(
-        f"\n{res.executed} run(s) in {wall:.1f} s on {jobs} job(s), {res.skipped} skipped; "
+        f"\n{res.executed} run(s) in {wall:.1f} s on {res.workers} job(s), {res.skipped} skipped; "
         f"results: {out / 'results.csv'}, table: {out / 'summary.md'}",
         file=sys.stderr,
     )
