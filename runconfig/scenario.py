@@ -66,8 +66,11 @@ def load(name_or_path: str) -> Scenario:
     if not path.suffix and "/" not in name_or_path:  # a name (a path has a folder or a suffix)
         path = SCENARIO_DIR / f"{name_or_path}.toml"
     if not path.is_file():
+        # a bare name is a bundled scenario's, even with a file of that name here
+        mine = f" (the file here: ./{name_or_path})" if Path(name_or_path).is_file() else ""
         raise ConfigError(
-            f"no scenario {name_or_path!r}: give a TOML file or one of {', '.join(available())}"
+            f"no scenario {name_or_path!r}{mine}: give a TOML file or one of "
+            f"{', '.join(available())}"
         )
     try:
         data = tomllib.loads(path.read_text())

@@ -421,7 +421,9 @@ def test_spawn_refuses_bad_values_with_the_name() -> None:
     assert "tau" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_a_scenario_file_without_toml_is_read_as_a_file(tmp_path: Path) -> None:
+def test_a_scenario_file_without_toml_is_read_as_a_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A TOML file named without .toml was looked up as a bundled scenario's name: 'no
     scenario', though the file was there."""
     path = tmp_path / "mine"
@@ -429,3 +431,6 @@ def test_a_scenario_file_without_toml_is_read_as_a_file(tmp_path: Path) -> None:
     assert scenario.load(str(path)).n == 3
     with pytest.raises(ConfigError, match="no scenario 'mine'"):
         scenario.load("mine")  # a bare name is still a bundled one's
+    monkeypatch.chdir(tmp_path)  # ... with a hint when a file of that name is here
+    with pytest.raises(ConfigError, match=re.escape("no scenario 'mine' (the file here: ./mine)")):
+        scenario.load("mine")
