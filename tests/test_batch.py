@@ -315,14 +315,19 @@ def _spawn() -> Any:
     return mod
 
 
-def test_the_reference_reports_progress_as_the_batch_engine_does() -> None:
+def test_the_reference_reports_progress_as_the_batch_engine_does(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """An --in-process run of the reference engine printed nothing until its end (an hour's
     run: an hour of silence); its progress is the batch engine's, and the numbers unchanged."""
-    from engine.runner import Progress, run
+    from engine import runner
 
+    monkeypatch.setattr(runner, "PROGRESS_SECONDS", 0.0)  # a report after every step
     cfg = scenario.resolve(scenario.override(scenario.load("heterogeneous"), {"steps": 40}))
-    seen: list[Progress] = []
-    res = run(cfg, progress=seen.append)
-    assert seen and seen[-1].k == seen[-1].steps == 40 and seen[-1].flocks == 1
-    assert seen[-1].rate > 0
-    assert np.array_equal(res.x, run(cfg).x)
+    seen: list[runner.Progress] = []
+    res = runner.run(cfg, progress=seen.append)
+    assert [p.k for p in seen] == [*range(1, 41), 40]  # each step, then the end's
+    assert all(p.steps == 40 and p.flocks == 1 and p.rate > 0 for p in seen)
+    ref = runner.run(cfg)
+    for a, b in ((res.x, ref.x), (res.v, ref.v), (res.d, ref.d), (res.dhat, ref.dhat)):
+        assert np.array_equal(a, b, equal_nan=True)

@@ -672,6 +672,17 @@ def test_a_world_killed_before_step_0_names_no_steps_and_no_earlier_trace(tmp_pa
     assert "world.trace" not in text, text
 
 
+@pytest.mark.parametrize("engine", ["reference", "batch"])
+def test_an_in_process_run_shows_its_progress_unless_quiet(tmp_path: Path, engine: str) -> None:
+    """The batch engine's progress line, and the reference engine's (it showed none)."""
+    flags = ("--in-process", "--engine", engine, "--no-record", "--steps", "60")
+    out = run_spawn(tmp_path, *flags, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"^step 60/60  [\d,]+ steps/s", out.stderr, re.M), out.stderr
+    quiet = run_spawn(tmp_path, *flags, "--quiet", timeout=120)
+    assert quiet.returncode == 0 and "step " not in quiet.stderr, quiet.stderr
+
+
 def test_spawn_runs_a_whole_run_and_prints_the_table(tmp_path: Path) -> None:
     flags = ("--n", "7", "--steps", "300", "--run-id", "whole", "--adversaries", "2")
     out = run_spawn(tmp_path, *flags, timeout=180)

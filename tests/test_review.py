@@ -64,9 +64,34 @@ def test_table_and_figures(recorded: tuple, tmp_path: Path, capsys: pytest.Captu
         for name in review.FIGURES:
             png = out / f"{name}.png"
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
-        assert not list(out.glob("*.part"))  # each figure written beside, then moved in
     else:
         assert "matplotlib is not installed" in text
+
+
+@pytest.mark.skipif(not HAVE_MPL, reason="needs matplotlib")
+def test_a_figure_cut_by_a_full_disk_leaves_the_one_of_before(
+    recorded: tuple, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A figure was written in place: a full disk (or a kill) mid-write left half a PNG, and
+    the OSError was a traceback."""
+    import errno
+
+    from matplotlib.figure import Figure
+
+    _, _, path = recorded
+    out = tmp_path / "fig"
+    out.mkdir()
+    (out / "flock.png").write_bytes(b"the figure of an earlier review")
+
+    def full(self: Figure, fname: object, **kw: object) -> None:
+        Path(str(fname)).write_bytes(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", full)
+    assert review.main([str(path), "--out", str(out)]) == 1
+    assert "No space left on device" in capsys.readouterr().err
+    assert (out / "flock.png").read_bytes() == b"the figure of an earlier review"
+    assert not list(out.glob("*.part"))
 
 
 def test_export_round_trips(recorded: tuple, tmp_path: Path) -> None:

@@ -831,8 +831,9 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=3,
         help="runs of each case (default 3; lockstep at n = 300 and 1,000 runs once): the "
-        "in-process rows take the best, lockstep and recording the median of the shares of "
-        "runs each sandwiched between two runs of its reference (the floor, the unrecorded run)",
+        "in-process and batch rows take the best, lockstep and recording the median of the "
+        "shares of runs each sandwiched between two runs of its reference (the floor, the "
+        "unrecorded run)",
     )
     parser.add_argument(
         "--large", action="store_true", help="lockstep at n = 1,000 too (profile: n = 300 too)"

@@ -93,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
             written = write_figures(rec, out, bounds=tuple(args.bounds), p=args.p)
         except ImportError:
             print("review: matplotlib is not installed (pip install -e '.[plot]'): no figures")
+        except OSError as e:  # a full disk: each figure is whole or as it was (write_whole)
+            print(f"review: the figures in {out} were not all written: {e}", file=sys.stderr)
+            return 1
         else:
             print(f"figures: {', '.join(str(w) for w in written)}")
             if rec.config.environment and rec.config.dim != 2:
