@@ -313,3 +313,31 @@ def test_zenoh_errors_are_said_without_rust_source_paths() -> None:
     )
     assert zenoh_reason(nested).endswith("Address already in use (os error 98)]")
     assert zenoh_reason(RuntimeError("Timeout! at /src/zenoh/net/a.rs:12.")) == "Timeout!"
+
+
+def test_a_folder_that_takes_no_file_is_not_called_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """/proc is there, but making a file in it fails with ENOENT: the refusal said "No such
+    file or directory" of a folder that exists."""
+    import errno
+    import tempfile
+
+    from runconfig import outputs
+
+    def enoent(*args: object, **kw: object) -> None:
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", enoent)
+    with pytest.raises(outputs.OutputError, match=r"cannot be written in \(no file can be made"):
+        outputs.output_dir(tmp_path, "--out")
+
+
+def test_trials_hides_seed_and_refuses_it(capsys: pytest.CaptureFixture) -> None:
+    """--seed is a scenario flag trials refuses (the grid's seeds are --seeds): out of --help."""
+    trials = tool("trials")
+    with pytest.raises(SystemExit):
+        trials.main(["--help"])
+    assert "--seeds" in (text := capsys.readouterr().out) and "--seed " not in text
+    assert trials.main(["--seed", "3"]) == 2
+    assert "use --seeds" in capsys.readouterr().err
