@@ -204,11 +204,9 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.in_process:
         if args.trace:
             raise ValueError("--trace is the world process's: --in-process writes --export")
+        values = {flag: getattr(args, on) for flag, on in PROCESS_FLAGS.items()}
         # `is`, not `in (None, False)`: --deadline 0 or --max-misses 0 equals False
-        given = [
-            f for f, on in PROCESS_FLAGS.items() if getattr(args, on) is not None
-            and getattr(args, on) is not False
-        ]  # fmt: skip
+        given = [flag for flag, v in values.items() if v is not None and v is not False]
         if given:
             raise ValueError(f"{', '.join(given)}: for a run of processes, not --in-process")
         if args.record_every is not None and args.record_every < 1:
