@@ -595,6 +595,15 @@ def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: P
     assert not list(tmp_path.glob("*.rrd"))
 
 
+def kill_9(spawn: subprocess.Popen, role: str) -> set[int]:
+    """kill -9 the one ``python -m ROLE`` process spawn started; every process it started."""
+    kids = descendants(spawn.pid)
+    found = [k for k in kids if f"-m\0{role}\0".encode() in cmdline(k)]
+    assert len(found) == 1, kids
+    os.kill(found[0], signal.SIGKILL)
+    return kids
+
+
 def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
     """A recorder gone before the run's end (kill -9 here) ends spawn at once, with exit code
     1 and why, and every process it started gone: the world would run on unrecorded (or
@@ -606,10 +615,7 @@ def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
         wait_for(
             lambda: log.is_file() and "recording run norec" in log.read_text(), 60, "the recorder"
         )
-        kids = descendants(spawn.pid)
-        recorder = [k for k in kids if b"-m\0recorder\0" in cmdline(k)]
-        assert len(recorder) == 1, kids
-        os.kill(recorder[0], signal.SIGKILL)
+        kids = kill_9(spawn, "recorder")
         out, _ = spawn.communicate(timeout=30)
     text = out.decode(errors="replace")
     assert spawn.returncode == 1, text
@@ -632,10 +638,7 @@ def test_a_world_killed_mid_run_leaves_a_whole_recording_and_says_where_its_trac
     with spawn_running(tmp_path, *flags, "--trace", str(trace)) as spawn:
         part = tmp_path / "t.npz.part"
         wait_for(lambda: part.is_file() and part.stat().st_size > 0, 60, "the trace's first part")
-        kids = descendants(spawn.pid)
-        world = [k for k in kids if b"-m\0world\0" in cmdline(k)]
-        assert len(world) == 1, kids
-        os.kill(world[0], signal.SIGKILL)
+        kids = kill_9(spawn, "world")
         out, _ = spawn.communicate(timeout=30)
     text = out.decode(errors="replace")
     assert spawn.returncode == 1, text
@@ -661,15 +664,13 @@ def test_a_world_killed_before_step_0_names_no_steps_and_no_earlier_trace(tmp_pa
         wait_for(
             lambda: log.is_file() and "recording run early" in log.read_text(), 60, "the recorder"
         )
-        kids = descendants(spawn.pid)
-        world = [k for k in kids if b"-m\0world\0" in cmdline(k)]
-        assert len(world) == 1, kids
-        os.kill(world[0], signal.SIGKILL)
+        kids = kill_9(spawn, "world")
         out, _ = spawn.communicate(timeout=60)
     text = out.decode(errors="replace")
     assert spawn.returncode == 1, text
     assert f"recording: {tmp_path / 'early.rrd'} (no step in it)" in text.splitlines(), text
     assert "world.trace" not in text, text
+    wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
 
 
 @pytest.mark.parametrize("engine", ["reference", "batch"])
