@@ -210,6 +210,10 @@ class Refused(RuntimeError):
     """spawn.py refused the run's flags (its one line; this tool exits 2)."""
 
 
+class SpawnFailed(RuntimeError):
+    """spawn.py's run failed: its own line, which names its log (kept for it)."""
+
+
 def lockstep(
     n: int, steps: int, spread: float | None = None, record_dir: str | None = None
 ) -> dict[str, float]:
@@ -221,13 +225,15 @@ def lockstep(
     import tempfile
 
     tmp = tempfile.mkdtemp(prefix="cpu-share-")
+    keep = False
     try:
-        out = _lockstep(n, steps, spread, record_dir, tmp)
-    except Refused:
-        shutil.rmtree(tmp, ignore_errors=True)
+        return _lockstep(n, steps, spread, record_dir, tmp)
+    except SpawnFailed:
+        keep = record_dir is None  # (else the log is in record_dir)
         raise
-    shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    finally:
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _lockstep(
@@ -277,8 +283,9 @@ def _lockstep(
                 p.wait()
     if spawn.returncode != 0:  # a table of part of a run, or none: no figures from it
         said = [ln for ln in table.splitlines() if ln.startswith("spawn: ")]
-        why = said[0] if said else "no message"
-        raise RuntimeError(f"spawn.py failed (exit {spawn.returncode}): {why} (log kept)")
+        log = Path(record_dir or tmp) / f"{rid}.log"
+        why = said[0] if said else f"no message; its log: {log}"
+        raise SpawnFailed(f"spawn.py failed (exit {spawn.returncode}): {why} (log kept)")
     rate = _table_value(table, "steps/s")
     wall, used = samples.window(n + 4 + bool(record_dir))
     done = rate * wall
@@ -388,10 +395,16 @@ def main(argv: list[str] | None = None) -> int:
     except Refused as e:
         print(f"cpu_share: {e}", file=sys.stderr)
         return 2
-    except RuntimeError as e:  # a run that failed or was too short: one line, not a traceback
+    except SpawnFailed as e:  # its log (and recording) kept: spawn's line names them
         print(f"cpu_share: {e}", file=sys.stderr)
-        rec = None  # the failed run's log and recording are kept (spawn's line names them)
+        rec = None
         return 1
+    except RuntimeError as e:  # a run too short to sample, a floor that failed: one line
+        print(f"cpu_share: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\ncpu_share: interrupted", file=sys.stderr)
+        return 130
     finally:
         if rec is not None:
             shutil.rmtree(rec, ignore_errors=True)
