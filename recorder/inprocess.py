@@ -51,6 +51,7 @@ def record_run(
         raise Interrupted(recorder.steps_logged, recorder.path, recorder.last_step) from None
     except MemoryError as e:  # the caller says what the recording holds: steps_logged
         e.steps_logged = recorder.steps_logged  # type: ignore[attr-defined]
+        e.last_step = recorder.last_step  # type: ignore[attr-defined]
         raise
     finally:
         recorder.close()

@@ -94,6 +94,16 @@ def free_path(path: Path, *also: str) -> Path:
     return alt
 
 
+def file_key(path: Path) -> tuple[int, int, int] | None:
+    """What tells one file at ``path`` from the next (inode, mtime in ns, size; None: no
+    file): a file left there earlier is not one written since, whatever the clocks say."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+
 def write_whole(path: Path, write: Callable[[Path], object]) -> None:
     """``write`` the file into a ``.part`` beside ``path``, then move it into place: a kill or
     a full disk leaves the file of before (or none), never half of one."""

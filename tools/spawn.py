@@ -43,11 +43,18 @@ from protocol.transport import (  # noqa: E402
 )
 from runconfig import cli  # noqa: E402
 from runconfig.kinds import HONEST  # noqa: E402
-from runconfig.outputs import available_bytes, free_path, output_dir, output_file  # noqa: E402
+from runconfig.outputs import (  # noqa: E402
+    available_bytes,
+    file_key,
+    free_path,
+    output_dir,
+    output_file,
+)
 from runconfig.roles import role_array  # noqa: E402
 from runconfig.run import RunConfig  # noqa: E402
 from runconfig.stream import LiveStream, add_stream_args  # noqa: E402
 from world.process import DEADLINE, MAX_MISSES, lockstep_problem  # noqa: E402
+from world.trace import npz_path, part_path  # noqa: E402
 
 STOP_GRACE = 1.5  # s: at the end of a run, children get SIGTERM, then SIGKILL after this
 # Ctrl-C or SIGTERM: every process is gone within STOP_BUDGET s of the signal (README).  The
@@ -61,6 +68,9 @@ STOP_CHILDREN = 1.6  # ... and the children are gone, else SIGKILL; then the rou
 # s: the world died: the recorder, stopped, closes its file (a backlog to write, a viewer to
 # wait past) within this, as at a run's end, else it is killed and its file is cut
 LOST_SUMMARY = 30.0
+# s: at a run's end, a world with --trace writes the .npz from its part file (about 1 s for
+# 30,000 steps of 100 agents): it is waited for this long before being stopped
+TRACE_WAIT = 120.0
 AGENT_JOIN_TIMEOUT = 120.0  # s: the world's default --start-timeout
 ROUTER_PROBE = 2.0  # s: --connect's router must accept a TCP connection within this
 
@@ -310,8 +320,12 @@ def run_in_process(
             file=sys.stderr,
         )
         steps = getattr(e, "steps_logged", 0)
-        if rrd is not None and steps:  # closed by record_run: the steps done
-            print(f"spawn: the recording holds the first {steps} step(s)", file=sys.stderr)
+        if rrd is not None and steps:  # closed by record_run: the states logged (--record-every)
+            last = getattr(e, "last_step", None)
+            print(
+                f"spawn: the recording holds the run up to step {last} ({steps} states)",
+                file=sys.stderr,
+            )
             print(f"recording: {rrd}")
         return 1
     except KeyboardInterrupt:
@@ -454,13 +468,22 @@ def adversaries(config: RunConfig) -> str | None:
     for i in range(config.n):
         if (role := config.role(i)) != HONEST:
             kinds.setdefault(role, []).append(i)
-    return (
-        "; ".join(
-            f"{len(ids)} {kind} (id{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))})"
-            for kind, ids in kinds.items()
-        )
-        or None
-    )
+    return "; ".join(f"{len(ids)} {kind} ({id_ranges(ids)})" for kind, ids in kinds.items()) or None
+
+
+def id_ranges(ids: list[int]) -> str:
+    """``id 5``, ``ids 5, 6``, ``ids 3500-4999``: ascending ids, runs of three or more as
+    ranges (a row of 1,500 adversaries stays one line)."""
+    parts: list[str] = []
+    a = 0
+    while a < len(ids):
+        b = a
+        while b + 1 < len(ids) and ids[b + 1] == ids[b] + 1:
+            b += 1
+        run = ids[a : b + 1]
+        parts += [f"{run[0]}-{run[-1]}"] if len(run) > 2 else [str(i) for i in run]
+        a = b + 1
+    return f"id{'s' if len(ids) > 1 else ''} {', '.join(parts)}"
 
 
 def table(s: dict[str, Any]) -> str:
@@ -577,7 +600,11 @@ class Spawner:
         self.log_path = free_path(self.record_dir / f"{run_id}.rrd", ".log").with_suffix(".log")
         self.rec_path: Path | None = None  # the recorder's file, once it is started
         self.lost: str | None = None  # the needed process that exited before the run's end
-        self.started_at = time.time()  # (wall clock: compared with files' times)
+        # the trace's files as the world writes them, and what was at the part's path before
+        # this run: a part left by an earlier run is not this one's to name
+        self.trace = npz_path(args.trace).resolve() if args.trace else None
+        self.part = part_path(self.trace) if self.trace else None
+        self.stale_part = file_key(self.part) if self.part else None
         if args.config:
             self.scen_flags = [f"--config={Path(args.config).resolve()}"]
         else:
@@ -599,17 +626,17 @@ class Spawner:
             self.log.close()
         # a world or recorder that failed after the run's end (the world's trace, the
         # recording's last write) failed the run, though the summary came
-        failed = [
+        failed = [  # (a negative code: killed by that signal, for not exiting in time)
             f"the {name} exited with code {c}"
             for name in ("world", "recorder")
-            if (c := self.exit_code(name)) is not None and c > 0
+            if (c := self.exit_code(name)) is not None and c != 0
         ]
         if code == 0 and failed:
             print(f"spawn: {', '.join(failed)}; see {self.log_path}", file=sys.stderr)
             tail(self.log_path)
             return 1
-        if code == 0 and self.args.trace:  # the world writes it after its end: it has exited
-            print(f"trace: {Path(self.args.trace).resolve()}")
+        if code == 0 and self.trace is not None:  # written after the world's end: it exited 0
+            print(f"trace: {self.trace}")
         return code
 
     def exit_code(self, name: str) -> int | None:
@@ -724,11 +751,10 @@ class Spawner:
         if self.end is None:
             if self.stop.is_set() or self.lost is not None:
                 self._report_interrupted()
-            if self.lost == "world" and self.args.trace:
-                part = Path(self.args.trace).resolve()
-                part = part.with_name(part.name + ".part")
-                # this run's (the world opens it at step 0): not one an earlier run left
-                if part.exists() and part.stat().st_mtime >= self.started_at:
+            part = self.part
+            # this run's (the world opens it at step 0): not one an earlier run left
+            if self.lost == "world" and part is not None and file_key(part) != self.stale_part:
+                if part.exists():
                     print(
                         f"spawn: the world's trace was not written; what it had streamed is in "
                         f"{part}: python -m world.trace {part} writes it",
@@ -872,12 +898,14 @@ class Spawner:
                         # the recording holds the steps the world sent: closed now, it is whole
                         self._kill("recorder", signal.SIGTERM)
                         until = time.monotonic() + LOST_SUMMARY
-                        while (
-                            self.alive("recorder")
-                            and not self.stop.is_set()
-                            and time.monotonic() < until
-                        ):
-                            self.got_summary.wait(0.1)
+                        said = time.monotonic() + 2.0
+                        while self.alive("recorder") and time.monotonic() < until:
+                            if self.stop.wait(0.05):
+                                break
+                            if said is not None and time.monotonic() > said:
+                                said = None
+                                print("spawn: waiting for the recorder to close the recording",
+                                      file=sys.stderr)  # fmt: skip
                         self.got_summary.wait(0.5 if not self.stop.is_set() else 0.0)
                     return 1
                 break
@@ -925,6 +953,11 @@ class Spawner:
         deadline = time.monotonic() + (0.0 if self.stop.is_set() else 1.0)
         while time.monotonic() < deadline and any(self.alive(n) for n in order[:-1]):
             self.stop.wait(0.05)
+        if self.trace is not None and not self.stop.is_set():  # it writes the trace now
+            deadline = time.monotonic() + TRACE_WAIT
+            while time.monotonic() < deadline and self.alive("world"):
+                if self.stop.wait(0.05):
+                    break
         for name in order:
             if self.alive(name):
                 self._kill(name, signal.SIGTERM)

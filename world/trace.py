@@ -45,12 +45,18 @@ def npz_path(path: str | Path) -> Path:
     return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
 
 
+def part_path(path: str | Path) -> Path:
+    """The part file a world streams the trace ``path`` to: ``<trace>.npz.part``."""
+    p = npz_path(path)
+    return p.with_name(p.name + ".part")
+
+
 class TraceWriter:
     """Append one step at a time (:meth:`add`); :meth:`close` writes the ``.npz``."""
 
     def __init__(self, path: str | Path, n: int, dim: int, ts: float) -> None:
         self.path = npz_path(path)
-        self.part = self.path.with_name(self.path.name + ".part")
+        self.part = part_path(path)
         self.layout = _Layout(n, dim, ts, 0, set())  # what the part file holds, as it grows
         self._f = self.part.open("wb")
         self._f.write(_MAGIC + _FILE.pack(n, dim, ts))
