@@ -27,6 +27,7 @@ from procs import (
     kill_all,
     open_viewer,
     save_stream,
+    tool,
     wait_for,
 )
 
@@ -347,7 +348,7 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
     head = (empty / "e.rrd").stat().st_size
     rrd, npz = tmp_path / "ip.rrd", tmp_path / "ip.npz"
     flags = ("--in-process", "--n", "3", "--steps", "1000000", "--run-id", "ip", "--quiet")
-    flags += ("--export", str(npz))
+    flags += ("--export", str(npz), "--record-every", "3")  # states of steps 0, 3, 6, ...
     with spawn_running(tmp_path, *flags, ignore_sigint=ignored) as spawn:
         wait_for(lambda: rrd.exists() and rrd.stat().st_size > head + 50_000, 120, "steps in it")
         spawn.send_signal(sig)
@@ -359,8 +360,8 @@ def test_ctrl_c_or_sigterm_of_an_in_process_run_closes_its_recording(
                      r"[\d.]+ s; the recording is closed", text)  # fmt: skip
     assert said and f"recording: {rrd}" in text, text
     rec = load(rrd)
-    assert not rec.truncated and rec.steps == int(said[2]) == int(said[1]) + 1 > 1
-    assert np.array_equal(rec.k, np.arange(rec.steps))
+    assert not rec.truncated and rec.steps == int(said[2]) > 1
+    assert np.array_equal(rec.k, 3 * np.arange(rec.steps)) and rec.k[-1] == int(said[1])
     # the export needs the run's end; it says so, and how to get the steps recorded
     review = f"python tools/review.py {rrd} --export {npz}"
     assert f"--export {npz} was not written (the run did not end); {review} writes" in text, text
@@ -671,6 +672,13 @@ def test_a_world_killed_before_step_0_names_no_steps_and_no_earlier_trace(tmp_pa
     assert f"recording: {tmp_path / 'early.rrd'} (no step in it)" in text.splitlines(), text
     assert "world.trace" not in text, text
     wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
+
+
+def test_the_tables_adversaries_row_stays_one_short_line() -> None:
+    spawn = tool("spawn")
+    assert spawn.id_ranges([5]) == "id 5" and spawn.id_ranges([5, 6]) == "ids 5, 6"
+    assert spawn.id_ranges([1, 2, 3, 7, 9, 10, 11, 12]) == "ids 1-3, 7, 9-12"
+    assert spawn.id_ranges(list(range(3500, 5000))) == "ids 3500-4999"  # not 1,500 ids
 
 
 @pytest.mark.parametrize("engine", ["reference", "batch"])

@@ -402,7 +402,7 @@ def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
     assert np.array_equal(got.x, run(cfg).x)
     said = [r.getMessage() for r in caplog.records]
     cut = [
-        m for m in said if re.search(r"took nothing for 0.5 s \(.* waited [\d.]+ s\): cut off", m)
+        m for m in said if re.search(r"took nothing for 0.5 s \(.* waited \d+\.\d s\): cut off", m)
     ]
     assert len(cut) == 1 and len([m for m in said if "the run goes on to" in m]) == 1, said
     assert len(held) == 1  # cut off for good: Rerun's client did not connect again
@@ -461,7 +461,7 @@ def test_a_viewer_frozen_before_the_run_does_not_hold_up_its_end(
     assert len(got.k) == 31 and not got.truncated
     said = [r.getMessage() for r in caplog.records]
     assert any(
-        re.search(r"took nothing for 0.5 s \(.* waited [\d.]+ s\): cut off", m) for m in said
+        re.search(r"took nothing for 0.5 s \(.* waited \d+\.\d s\): cut off", m) for m in said
     )
 
 

@@ -705,3 +705,33 @@ def test_the_closing_line_counts_the_processes_the_runs_ran_in(
     flags = ["--seeds", "0-4", "--bump", "on", "--adversaries", "0", "--steps", "20"]
     assert trials.main([*flags, "--jobs", "4", "--out", str(tmp_path / "a")]) == 0
     assert "5 run(s) in" in (err := capsys.readouterr().err) and " on 3 job(s)," in err, err
+
+
+def test_sigterm_while_the_grid_is_resolved_is_the_same_one_line(tmp_path: Path) -> None:
+    """SIGTERM there was Python's default: no line, and -15 for a shell to read."""
+    import signal
+    import subprocess
+    import sys
+
+    from procs import ROOT
+
+    out = tmp_path / "big"
+    cmd = [sys.executable, str(ROOT / "tools" / "trials.py"), "--seeds", "0-100000",
+           "--adversaries", "0", "--bump", "on", "--steps", "1", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, env=env(), stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        assert proc.stderr is not None
+        first = proc.stderr.readline()  # blocks until trials says it resolves (or exits)
+        assert first.startswith("trials: resolving the grid's 100,001 runs"), first
+        proc.send_signal(signal.SIGTERM)
+        err = proc.stderr.read()
+        assert proc.wait(timeout=60) == 130, err
+    finally:
+        kill_all(proc, set(), tmp_path)
+    assert (
+        err.strip().splitlines()[-1]
+        == "trials: interrupted while resolving the grid: nothing was run"
+    )
+    assert not out.exists()
