@@ -197,10 +197,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         out = Path(args.out)
         runs = len(cells) * len(seeds)
-        if runs >= RESOLVE_NOTICE:  # else a silent minute (and memory) before anything shows
-            print(f"trials: resolving the grid's {runs:,} runs", file=sys.stderr)
         try:
             with sigterm_as_ctrl_c():
+                if runs >= RESOLVE_NOTICE:  # else a silent minute (and memory) before anything
+                    print(f"trials: resolving the grid's {runs:,} runs", file=sys.stderr)
                 tasks = build_tasks(
                     cli.scenario_from_args(args),
                     cells,
