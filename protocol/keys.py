@@ -26,9 +26,12 @@ RUN_ID_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 
 
 def check_run_id(run_id: str) -> str:
-    """A run id is 1-64 characters of letters, digits, '_', '.', '-' (no key separators)."""
-    if not RUN_ID_RE.fullmatch(run_id):  # "^...$" with match took a final newline too
-        raise ValueError(f"invalid run id {run_id!r}: use 1-64 letters, digits, '_', '.' or '-'")
+    """A run id is 1-64 characters of letters, digits, '_', '.', '-' (no key separators), not
+    dots alone (the id names the run's files: ``runs/..rrd`` would be a hidden file)."""
+    if not RUN_ID_RE.fullmatch(run_id) or not run_id.strip("."):  # fullmatch: no final newline
+        raise ValueError(
+            f"invalid run id {run_id!r}: use 1-64 letters, digits, '_', '.' or '-', not dots alone"
+        )
     return run_id
 
 

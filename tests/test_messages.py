@@ -249,8 +249,9 @@ def test_a_state_batch_is_its_states_in_order_checked_as_one() -> None:
 def test_a_run_id_is_its_characters_and_nothing_after_them() -> None:
     from protocol.keys import check_run_id
 
-    assert check_run_id("run-1.a_b") == "run-1.a_b"
-    for bad in ("a/b", "abc\n", "", "x" * 65, "a*", "a b"):  # "abc\n" passed "^...$"
+    assert check_run_id("run-1.a_b") == "run-1.a_b" and check_run_id(".x") == ".x"
+    # "abc\n" passed "^...$"; "." and ".." named hidden files (runs/..rrd)
+    for bad in ("a/b", "abc\n", "", "x" * 65, "a*", "a b", ".", "..", "..."):
         with pytest.raises(ValueError, match="invalid run id"):
             check_run_id(bad)
 
