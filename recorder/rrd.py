@@ -90,6 +90,10 @@ from world.pairs import (
 from world.physics import graph, sense
 
 _log = logging.getLogger(__name__)  # debug: each flush's last step (tests/test_faults.py)
+# what Rerun 0.41's gRPC client says when a flush fails over the viewer's connection once this
+# process has shut it down (LiveStream.cut_viewer), naming no address (seen once in CI, on a
+# busy machine; the usual error names the viewer's host and port)
+CUT_CLIENT_FAILED = "gRPC connection is open, but flush still failed"
 APPLICATION_ID = "disagree"
 RECORD_DIR = Path("runs")
 FORMAT_VERSION = 1  # layout of the entities above; readers check it
@@ -879,7 +883,7 @@ class RunRecorder:
             else:
                 self._flush_past_viewer()
         except RuntimeError as e:
-            if not self.live.names_viewer(str(e)):  # not the viewer's client: a real failure
+            if not self._viewer_error(str(e)):  # not the viewer's client: a real failure
                 raise
             if not self._viewer_gone:
                 self._viewer_gone = True
@@ -921,8 +925,16 @@ class RunRecorder:
 
         self._wait_past_viewer(wait, "the end of the recording")
         done.join()  # (ended, or ending: a viewer cut off is let go of at once)
-        if failed and not self.live.names_viewer(str(failed[0])):
+        if failed and not self._viewer_error(str(failed[0])):
             raise failed[0]
+
+    def _viewer_error(self, message: str) -> bool:
+        """Whether Rerun's error ``message`` is its viewer client's: it names the viewer's
+        address, or (once the viewer is cut off) it is the client's flush failing over the
+        connection this process shut down, which names no address."""
+        return self.live.names_viewer(message) or (
+            self._viewer_gone and CUT_CLIENT_FAILED in message
+        )
 
     @property
     def _viewer_on(self) -> bool:

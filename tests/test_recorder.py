@@ -374,6 +374,17 @@ def test_a_viewer_that_is_gone_costs_the_live_view_not_the_file(
     assert LiveStream(viewer="rerun+http://[::1]:9876/proxy").names_viewer(
         "uri: rerun+http://[::1]:9876/proxy"
     )
+    # the client's flush over a connection this process cut names no address (CI, once): the
+    # viewer's only once it is cut off, never the served stream's server
+    from types import SimpleNamespace
+
+    from recorder.rrd import CUT_CLIENT_FAILED, RunRecorder
+
+    said = f"RuntimeError: {CUT_CLIENT_FAILED}. Probably a bug in the Rerun SDK"
+    for gone in (False, True):
+        rec = SimpleNamespace(live=live, _viewer_gone=gone)
+        assert RunRecorder._viewer_error(rec, said) is gone  # type: ignore[arg-type]
+        assert not RunRecorder._viewer_error(rec, "gRPC server thread shut down")  # type: ignore[arg-type]
 
 
 def test_a_viewer_that_stops_reading_is_cut_off_and_the_file_goes_on(
