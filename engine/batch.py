@@ -29,7 +29,7 @@ from agent import law
 from agent.trust import W0
 from agent.trust import gate as trust_gate
 from engine.environment import BatchEnvironment
-from engine.runner import PROGRESS_SECONDS, Progress, RunResult, StepState
+from engine.runner import PROGRESS_SECONDS, Progress, ProgressClock, RunResult, StepState
 from engine.trust_batch import RESIDUAL_CELL_BYTES, RESIDUAL_CELLS, BatchTrust, weighted_terms
 from protocol.config import ConfigError
 from protocol.geometry import norm, pair_distances
@@ -639,7 +639,7 @@ def run_batch(
     ws = np.zeros((B, shape, n, n)) if record and batch.trust is not None and not big else None
     mets = small_pages((B, steps + 1, len(METRIC_NAMES)))
     envm = np.zeros((B, steps + 1, len(ENV_METRIC_NAMES))) if c0.environment else None
-    t0 = last = time.perf_counter()
+    clock = ProgressClock(progress, steps, B)
     row = 0
     hook_every = max(1, int(on_step_every))
 
@@ -687,12 +687,8 @@ def run_batch(
                 break
             step.advance(pr)
             k += 1
-        now = time.perf_counter()
-        if progress is not None and now - last >= PROGRESS_SECONDS:
-            progress(Progress(k, steps, B, k / (now - t0)))
-            last = now
-    if progress is not None:
-        progress(Progress(steps, steps, B, steps / max(time.perf_counter() - t0, 1e-9)))
+        clock.step(k)
+    clock.end()
     t = np.arange(steps + 1) * c0.world.ts
     out = []
     for f, c in enumerate(configs):

@@ -55,6 +55,29 @@ class Progress:
     rate: float
 
 
+class ProgressClock:
+    """A run's ``progress`` callback (either engine's): after a step, at most every
+    PROGRESS_SECONDS, and once at the end; nothing when ``progress`` is None."""
+
+    def __init__(self, progress: Callable[[Progress], None] | None, steps: int, flocks: int):
+        self.progress, self.steps, self.flocks = progress, steps, flocks
+        self.t0 = self.last = time.perf_counter()
+
+    def step(self, k: int) -> None:
+        """``k`` steps done."""
+        if self.progress is None:
+            return
+        now = time.perf_counter()
+        if now - self.last >= PROGRESS_SECONDS:
+            self.progress(Progress(k, self.steps, self.flocks, k / (now - self.t0)))
+            self.last = now
+
+    def end(self) -> None:
+        if self.progress is not None:
+            wall = max(time.perf_counter() - self.t0, 1e-9)
+            self.progress(Progress(self.steps, self.steps, self.flocks, self.steps / wall))
+
+
 @dataclass
 class RunResult:
     """Arrays of a run, k = 0..K (see the export format in ``docs/model.md``)."""
@@ -128,7 +151,7 @@ def run(
     ws = np.zeros((shape, n, n)) if has_trust else None
     env = config.environment
     envm = np.zeros((steps + 1, len(ENV_METRIC_NAMES))) if env else None
-    t0 = last = time.perf_counter()
+    clock = ProgressClock(progress, steps, 1)
     for k in range(steps + 1):
         obs, s, dist = world.observe()
         _, x, v, _ = world.arrays()
@@ -147,11 +170,8 @@ def run(
         if k == steps:
             break
         world.integrate({i: agents[i].step(obs[i]) for i in range(n)})
-        if progress is not None and (now := time.perf_counter()) - last >= PROGRESS_SECONDS:
-            progress(Progress(k + 1, steps, 1, (k + 1) / (now - t0)))
-            last = now
-    if progress is not None:
-        progress(Progress(steps, steps, 1, steps / max(time.perf_counter() - t0, 1e-9)))
+        clock.step(k + 1)
+    clock.end()
     t = np.arange(steps + 1) * ts
     extra = {} if envm is None else {n: envm[:, c] for c, n in enumerate(ENV_METRIC_NAMES)}
     if ws is not None and record:
