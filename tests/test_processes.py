@@ -9,7 +9,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -596,13 +596,25 @@ def test_a_live_stream_port_in_use_is_refused_before_anything_starts(tmp_path: P
     assert not list(tmp_path.glob("*.rrd"))
 
 
-def kill_9(spawn: subprocess.Popen, role: str) -> set[int]:
-    """kill -9 the one ``python -m ROLE`` process spawn started; every process it started."""
-    kids = descendants(spawn.pid)
-    found = [k for k in kids if f"-m\0{role}\0".encode() in cmdline(k)]
-    assert len(found) == 1, kids
-    os.kill(found[0], signal.SIGKILL)
-    return kids
+def spawn_losing(
+    tmp_path: Path,
+    flags: tuple[str, ...],
+    role: str,
+    ready: Callable[[], bool],
+    what: str,
+    timeout: float = 30,
+) -> tuple[int, str, set[int]]:
+    """spawn FLAGS, and once ``ready()``, kill -9 the one ``python -m ROLE`` process it
+    started: spawn's exit code (within ``timeout`` s), its output, and every process it had
+    started."""
+    with spawn_running(tmp_path, *flags) as spawn:
+        wait_for(ready, 60, what)
+        kids = descendants(spawn.pid)
+        found = [k for k in kids if f"-m\0{role}\0".encode() in cmdline(k)]
+        assert len(found) == 1, kids
+        os.kill(found[0], signal.SIGKILL)
+        out, _ = spawn.communicate(timeout=timeout)
+    return spawn.returncode, out.decode(errors="replace"), kids
 
 
 def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
@@ -612,14 +624,11 @@ def test_spawn_stops_when_its_recorder_exits_early(tmp_path: Path) -> None:
     run unrecorded, had it died before step 0)."""
     flags = ("--n", "3", "--duration", "600", "--realtime", "--quiet", "--run-id", "norec")
     log = tmp_path / "norec.log"
-    with spawn_running(tmp_path, *flags) as spawn:
-        wait_for(
-            lambda: log.is_file() and "recording run norec" in log.read_text(), 60, "the recorder"
-        )
-        kids = kill_9(spawn, "recorder")
-        out, _ = spawn.communicate(timeout=30)
-    text = out.decode(errors="replace")
-    assert spawn.returncode == 1, text
+    code, text, kids = spawn_losing(
+        tmp_path, flags, "recorder",
+        lambda: log.is_file() and "recording run norec" in log.read_text(), "the recorder",
+    )  # fmt: skip
+    assert code == 1, text
     assert f"spawn: the recorder exited early; see {log}" in text, text
     wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
 
@@ -636,13 +645,12 @@ def test_a_world_killed_mid_run_leaves_a_whole_recording_and_says_where_its_trac
     trace = tmp_path / "t.npz"
     flags = ("--n", "3", "--duration", "600", "--realtime", "--quiet", "--run-id", "noworld")
     log = tmp_path / "noworld.log"
-    with spawn_running(tmp_path, *flags, "--trace", str(trace)) as spawn:
-        part = tmp_path / "t.npz.part"
-        wait_for(lambda: part.is_file() and part.stat().st_size > 0, 60, "the trace's first part")
-        kids = kill_9(spawn, "world")
-        out, _ = spawn.communicate(timeout=30)
-    text = out.decode(errors="replace")
-    assert spawn.returncode == 1, text
+    part = tmp_path / "t.npz.part"
+    code, text, kids = spawn_losing(
+        tmp_path, (*flags, "--trace", str(trace)), "world",
+        lambda: part.is_file() and part.stat().st_size > 0, "the trace's first part",
+    )  # fmt: skip
+    assert code == 1, text
     assert f"spawn: the world exited early; see {log}" in text, text
     assert f"recording: {tmp_path / 'noworld.rrd'}" in text.splitlines(), text  # its summary came
     assert f"{part}: python -m world.trace {part} writes it" in text, text
@@ -661,14 +669,11 @@ def test_a_world_killed_before_step_0_names_no_steps_and_no_earlier_trace(tmp_pa
     os.utime(stale, (time.time() - 3600, time.time() - 3600))
     flags = ("--n", "3", "--no-agents", "--quiet", "--run-id", "early", "--trace", str(trace))
     log = tmp_path / "early.log"
-    with spawn_running(tmp_path, *flags) as spawn:
-        wait_for(
-            lambda: log.is_file() and "recording run early" in log.read_text(), 60, "the recorder"
-        )
-        kids = kill_9(spawn, "world")
-        out, _ = spawn.communicate(timeout=60)
-    text = out.decode(errors="replace")
-    assert spawn.returncode == 1, text
+    code, text, kids = spawn_losing(
+        tmp_path, flags, "world",
+        lambda: log.is_file() and "recording run early" in log.read_text(), "the recorder", 60,
+    )  # fmt: skip
+    assert code == 1, text
     assert f"recording: {tmp_path / 'early.rrd'} (no step in it)" in text.splitlines(), text
     assert "world.trace" not in text, text
     wait_for(lambda: not any(alive(k) for k in kids), 10, "every process spawn started to go")
