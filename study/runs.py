@@ -316,7 +316,7 @@ def run_grid(
 
 def _pool(jobs: int, work: int) -> Any:
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    return ctx.Pool(min(jobs, work), initializer=_worker_start, initargs=(os.getpid(),))
+    return ctx.Pool(_workers(jobs, work), initializer=_worker_start, initargs=(os.getpid(),))
 
 
 def _worker_start(parent: int) -> None:

@@ -25,9 +25,11 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -221,9 +223,6 @@ def lockstep(
     recorded into ``record_dir`` when given (the recorder is a role then).  spawn's log goes
     there too, or into a temporary folder (never the working folder's ``runs/``), removed
     unless the run failed: the error names the log, which is then kept."""
-    import shutil
-    import tempfile
-
     tmp = tempfile.mkdtemp(prefix="cpu-share-")
     keep = False
     try:
@@ -385,9 +384,6 @@ def main(argv: list[str] | None = None) -> int:
         return _agents(args.agents[0], args.agents[1], int(args.agents[2]))
     if args.n < 1 or args.steps < 50:
         p.error("--n must be >= 1 and --steps >= 50")
-    import shutil
-    import tempfile
-
     rec = tempfile.mkdtemp(prefix="cpu-share-rec-") if args.record else None
     try:
         ls = lockstep(args.n, args.steps, args.spread, rec)

@@ -459,7 +459,7 @@ def _save(fig: object, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     try:  # whole or none: a kill or a full disk leaves the figure of before, not half of one
-        write_whole(path, lambda part: fig.savefig(part, format=path.suffix.lstrip(".") or "png"))
+        write_whole(path, lambda part: fig.savefig(part, format="png"))  # (every figure's)
     finally:
         plt.close(fig)
     return path
